@@ -1,0 +1,40 @@
+# Two commands set everything up on a fresh machine with Python 3.11:
+#   make train   - train TD3 on HalfCheetahBulletEnv-v0 (1M steps; see recipes/)
+#   make test    - run the test suite
+# Each creates .venv on first use: a pinned torch first (so pip never picks a
+# build of its own), then `pip install -e .[dev]`.
+PYTHON ?= python3.11
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+# torch 2.14.1: torchrl 0.15's compiled extension (segment trees for prioritized
+# replay) loads against it; against 2.13.0 it does not. See README "Which torch".
+TORCH  ?= torch==2.14.1
+STAMP  := $(VENV)/.installed
+
+.PHONY: setup train demo test bench clean
+
+$(STAMP): pyproject.toml
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) (pybullet ships wheels for Python <= 3.11)"; exit 1; }
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check $(TORCH)
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev]"
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+train: $(STAMP)
+	$(PY) recipes/td3_halfcheetah.py $(ARGS)
+
+demo: $(STAMP)
+	$(PY) recipes/td3_inverted_pendulum.py --total-steps 5000 --init-random-steps 1000 --eval-every 2500 --eval-episodes 3 --run-dir runs/demo $(ARGS)
+
+test: $(STAMP)
+	$(PY) -m pytest $(ARGS)
+
+bench: $(STAMP)
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,bench]"
+	$(PY) benchmarks/bench_update.py
+	$(PY) benchmarks/bench_train.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache
