@@ -278,6 +278,9 @@ def plot_runs(
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.ticker import FuncFormatter
+
+    steps_fmt = FuncFormatter(lambda x, _: f"{x / 1e6:g}M" if abs(x) >= 1e6 else f"{x / 1e3:g}k" if x else "0")
 
     groups = load_curves(run_dirs, key)
     if not groups:
@@ -296,6 +299,7 @@ def plot_runs(
         ax.fill_between(steps, mean - std, mean + std, color="C0", alpha=0.2, label="± std across runs")
         ax.set_title(name)
         ax.set_xlabel("environment steps")
+        ax.xaxis.set_major_formatter(steps_fmt)
         ax.set_ylabel("evaluation return")
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right", fontsize="small")
