@@ -1,0 +1,172 @@
+"""The fast path of :class:`~td3_rl.loss.TD3Loss`: MLPs run straight from their parameters.
+
+TorchRL's losses call networks through TensorDicts and ``torch.vmap``, which costs
+more than the matrix products themselves at TD3's sizes on a CPU. When a network
+is a plain stack of ``nn.Linear`` layers and element-wise activations (our
+builders, ``torchrl.modules.MLP``, or an ``nn.Sequential``), we read it once into
+an :class:`MLPProgram` and evaluate it directly on the loss's parameter tensors:
+``addmm`` for one network, and for an ensemble with stacked parameters one wide
+GEMM on the shared first layer followed by batched GEMMs. Anything else is left
+to the generic (vmap) path, so every TorchRL-style network still works.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from tensordict.nn import TensorDictModule
+    >>> net = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.ReLU(),
+    ...                        torch.nn.Linear(4, 1)), in_keys=["x"], out_keys=["y"])
+    >>> prog = MLPProgram.from_module(net)
+    >>> params = TensorDict.from_module(net)
+    >>> x = torch.randn(5, 3)
+    >>> torch.allclose(prog.run(x, prog.tensors(params)), net.module(x))
+    True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import partial
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from td3_rl.networks import MLP, ScaleToBounds, _Actor
+
+__all__ = ["MLPProgram"]
+
+
+def _activation(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor] | None:
+    """The functional form of an element-wise activation, or None if unknown."""
+    if type(module) is nn.ReLU:
+        return torch.relu
+    if type(module) is nn.Tanh:
+        return torch.tanh
+    if type(module) is nn.SiLU:
+        return F.silu
+    if type(module) is nn.ELU:
+        return partial(F.elu, alpha=module.alpha)
+    if type(module) is nn.LeakyReLU:
+        return partial(F.leaky_relu, negative_slope=module.negative_slope)
+    if type(module) is nn.GELU:
+        return partial(F.gelu, approximate=module.approximate)
+    return None
+
+
+@dataclass(frozen=True)
+class _Op:
+    kind: str  # "linear" | "act" | "squash"
+    keys: tuple = ()
+    fn: Callable | None = None
+
+
+def _is_plain_sequential(module: nn.Module) -> bool:
+    """A Sequential whose forward is Sequential's, or one that only concatenates inputs first."""
+    if type(module) in (nn.Sequential, MLP, _Actor):
+        return True
+    try:  # torchrl's MLP concatenates its inputs; a tuple out_features reshapes: not plain.
+        from torchrl.modules import MLP as TorchRLMLP
+    except ImportError:  # pragma: no cover
+        return False
+    return type(module) is TorchRLMLP and isinstance(module.out_features, int) and not getattr(
+        module, "squeeze_output", False
+    )
+
+
+def _flatten(module: nn.Module, prefix: tuple[str, ...], ops: list[_Op]) -> bool:
+    if _is_plain_sequential(module):
+        return all(_flatten(child, prefix + (name,), ops) for name, child in module.named_children())
+    if type(module) in (nn.Linear,):
+        if nn.parameter.is_lazy(module.weight):
+            return False
+        bias = prefix + ("bias",) if module.bias is not None else None
+        ops.append(_Op("linear", (prefix + ("weight",), bias)))
+        return True
+    if type(module) is ScaleToBounds:
+        ops.append(_Op("squash", (prefix + ("loc",), prefix + ("scale",))))
+        return True
+    if type(module) is nn.Identity:
+        return True
+    fn = _activation(module)
+    if fn is None:
+        return False
+    ops.append(_Op("act", fn=fn))
+    return True
+
+
+@dataclass(frozen=True)
+class MLPProgram:
+    """A feed-forward network read into a list of ops over named parameter tensors."""
+
+    ops: tuple[_Op, ...]
+
+    @classmethod
+    def from_module(cls, module: TensorDictModule) -> "MLPProgram | None":
+        """Read a TensorDictModule wrapping an MLP; None if it is anything else."""
+        inner = getattr(module, "module", None)
+        if not isinstance(inner, nn.Module) or not isinstance(module, TensorDictModule):
+            return None
+        if type(inner) is nn.Sequential and len(module.in_keys) != 1:
+            return None  # a bare Sequential cannot take several inputs
+        ops: list[_Op] = []
+        if not _flatten(inner, ("module",), ops) or not any(op.kind == "linear" for op in ops):
+            return None
+        return cls(tuple(ops))
+
+    def keys(self) -> list:
+        """Parameter keys in the order :meth:`run` consumes them (None for a missing bias)."""
+        return [k for op in self.ops for k in op.keys]
+
+    def tensors(self, params: TensorDictBase, detach: bool = False) -> list[torch.Tensor | None]:
+        """Fetch this program's tensors from a (possibly stacked) parameter TensorDict."""
+        out = [None if k is None else params.get(k) for k in self.keys()]
+        if detach:
+            out = [None if t is None else t.detach() for t in out]
+        return out
+
+    def run(self, x: torch.Tensor, tensors: Sequence[torch.Tensor | None]) -> torch.Tensor:
+        """One network: ``x`` is ``[B, in]``, tensors unstacked. Returns ``[B, out]``."""
+        it = iter(tensors)
+        h = x
+        for op in self.ops:
+            if op.kind == "linear":
+                w, b = next(it), next(it)
+                h = F.linear(h, w, b)
+            elif op.kind == "act":
+                h = op.fn(h)
+            else:
+                loc, scale = next(it), next(it)
+                h = torch.addcmul(loc, torch.tanh(h), scale)
+        return h
+
+    def run_ensemble(self, x: torch.Tensor, tensors: Sequence[torch.Tensor | None]) -> torch.Tensor:
+        """``N`` networks with stacked tensors (leading dim N) on a shared ``[B, in]`` input.
+
+        Returns ``[N, B, out]``. The first linear layer is one ``[B, in] x [in, N*out]``
+        GEMM; later layers are batched GEMMs.
+        """
+        it = iter(tensors)
+        h = x
+        for op in self.ops:
+            if op.kind == "linear":
+                w, b = next(it), next(it)
+                n, out_f, in_f = w.shape
+                if h.dim() == 2:
+                    if b is None:
+                        flat = h @ w.reshape(n * out_f, in_f).t()
+                    else:
+                        flat = torch.addmm(b.reshape(-1), h, w.reshape(n * out_f, in_f).t())
+                    h = flat.view(h.shape[0], n, out_f).transpose(0, 1)
+                elif b is None:
+                    h = torch.bmm(h, w.transpose(1, 2))
+                else:
+                    h = torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))
+            elif op.kind == "act":
+                h = op.fn(h)
+            else:
+                loc, scale = next(it), next(it)
+                h = torch.addcmul(loc.unsqueeze(-2), torch.tanh(h), scale.unsqueeze(-2))
+        return h

@@ -1,0 +1,339 @@
+"""TD3Loss against an independent plain-PyTorch computation of the paper's formulas."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+
+from td3_rl import TD3Loss, make_actor, make_critic
+
+OBS, HIDDEN, B = 5, (16, 12), 32
+
+BOUNDS = {
+    "unit": (torch.tensor([-1.0, -1.0]), torch.tensor([1.0, 1.0])),
+    "asymmetric": (torch.tensor([-2.0, 0.0]), torch.tensor([1.0, 3.0])),
+}
+
+
+def make_batch(low, high, seed=1, terminated_frac=0.3, batch=B):
+    g = torch.Generator().manual_seed(seed)
+    act_dim = low.numel()
+    action = low + (high - low) * torch.rand(batch, act_dim, generator=g)
+    term = torch.rand(batch, 1, generator=g) < terminated_frac
+    trunc = (torch.rand(batch, 1, generator=g) < 0.3) & ~term
+    return TensorDict(
+        {
+            "observation": torch.randn(batch, OBS, generator=g),
+            "action": action,
+            "next": {
+                "observation": torch.randn(batch, OBS, generator=g),
+                "reward": torch.randn(batch, 1, generator=g),
+                "terminated": term,
+                "truncated": trunc,
+                "done": term | trunc,
+            },
+        },
+        batch_size=[batch],
+    )
+
+
+def build(low, high, n=2, seed=0, **kw):
+    torch.manual_seed(seed)
+    spec = Bounded(low=low, high=high)
+    actor = make_actor(spec, OBS, hidden_sizes=HIDDEN)
+    critic = make_critic(spec, OBS, hidden_sizes=HIDDEN)
+    loss = TD3Loss(actor, critic, action_spec=spec, num_qvalue_nets=n, **kw)
+    # Make targets differ from the online nets so the test can tell them apart.
+    with torch.no_grad():
+        for name in ("target_actor_network_params", "target_qvalue_network_params"):
+            for key, t in getattr(loss, name).items(True, True):
+                if key[-1] in ("weight", "bias"):  # not the action-scaling buffers
+                    t.add_(0.05 * torch.randn_like(t))
+    return loss
+
+
+# ---------------------------------------------------------------- reference
+def linears(params, prefix):
+    """[(W, b), ...] of an MLP, read by explicit key from a parameter TensorDict."""
+    out, i = [], 0
+    while ("module", *prefix, str(i), "weight") in params.keys(True, True):
+        out.append((params.get(("module", *prefix, str(i), "weight")), params.get(("module", *prefix, str(i), "bias"))))
+        i += 2
+    return out
+
+
+def ref_mlp(x, layers):
+    for j, (w, b) in enumerate(layers):
+        x = x @ w.T + b
+        if j < len(layers) - 1:
+            x = torch.relu(x)
+    return x
+
+
+def ref_actor(obs, layers, low, high):
+    return (high + low) / 2 + (high - low) / 2 * torch.tanh(ref_mlp(obs, layers))
+
+
+def ref_critic(obs, act, layers):
+    return ref_mlp(torch.cat([obs, act], -1), layers).squeeze(-1)
+
+
+def leaf_copy(params, n=None):
+    """Independent leaf copies (grad-enabled) of a parameter TensorDict's tensors."""
+    return params.apply(lambda t: t.detach().clone().requires_grad_(t.requires_grad))
+
+
+def trainable(params):
+    return [t for t in params.values(True, True) if t.requires_grad]
+
+
+def reference(loss, batch, eps, low, high, gamma=0.99, sigma=0.2, c=0.5):
+    n = loss.num_qvalue_nets
+    actor_p = leaf_copy(loss.actor_network_params)
+    critic_p = leaf_copy(loss.qvalue_network_params)
+    t_actor = linears(loss.target_actor_network_params.detach(), ("0",))
+    t_critic = [linears(loss.target_qvalue_network_params.detach()[i], ()) for i in range(n)]
+    critics = [linears(critic_p[i], ()) for i in range(n)]
+    actor = linears(actor_p, ("0",))
+    scale = (high - low) / 2
+    s, a = batch["observation"], batch["action"]
+    s2, r = batch["next", "observation"], batch["next", "reward"].squeeze(-1)
+    term = batch["next", "terminated"].squeeze(-1).float()
+    # target action with clipped, range-scaled smoothing noise
+    a2 = ref_actor(s2, t_actor, low, high) + torch.clamp(sigma * eps, -c, c) * scale
+    a2 = torch.max(torch.min(a2, high), low)
+    q2 = torch.stack([ref_critic(s2, a2, t_critic[i]) for i in range(n)]).min(0).values
+    y = (r + gamma * (1 - term) * q2).detach()
+    qs = [ref_critic(s, a, critics[i]) for i in range(n)]
+    critic_loss = sum(((q - y) ** 2).mean() for q in qs)
+    critic_grads = torch.autograd.grad(critic_loss, trainable(critic_p))
+    pi = ref_actor(s, actor, low, high)
+    actor_loss = -ref_critic(s, pi, [(w.detach(), b.detach()) for w, b in critics[0]]).mean()
+    actor_grads = torch.autograd.grad(actor_loss, trainable(actor_p))
+    return y, critic_loss, critic_grads, actor_loss, actor_grads
+
+
+@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("bounds", ["unit", "asymmetric"])
+@pytest.mark.parametrize("fast_path", [True, False])
+def test_matches_independent_reference(n, bounds, fast_path):
+    low, high = BOUNDS[bounds]
+    loss = build(low, high, n=n, fast_path=fast_path)
+    assert loss._fast() == fast_path
+    batch = make_batch(low, high)
+    torch.manual_seed(123)
+    loss_q, meta = loss.value_loss(batch)
+    torch.manual_seed(123)
+    eps = torch.randn(B, low.numel())
+    y, ref_q, ref_cg, ref_pi, ref_ag = reference(loss, batch, eps, low, high)
+
+    torch.testing.assert_close(meta["target_value"], y, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(loss_q, ref_q, atol=1e-5, rtol=1e-5)
+    assert meta["td_error"].shape == (n, B)
+    loss_q.backward()
+    for g, ref in zip([p.grad for p in trainable(loss.qvalue_network_params)], ref_cg, strict=True):
+        torch.testing.assert_close(g, ref, atol=1e-5, rtol=1e-5)
+    assert all(p.grad is None for p in loss.actor_network_params.values(True, True))
+
+    loss.zero_grad(set_to_none=True)
+    loss_pi, meta_pi = loss.actor_loss(batch)
+    torch.testing.assert_close(loss_pi, ref_pi, atol=1e-5, rtol=1e-5)
+    loss_pi.backward()
+    for g, ref in zip([p.grad for p in trainable(loss.actor_network_params)], ref_ag, strict=True):
+        torch.testing.assert_close(g, ref, atol=1e-5, rtol=1e-5)
+    # gradient isolation: the actor loss never reaches a critic parameter
+    assert all(p.grad is None for p in loss.qvalue_network_params.values(True, True))
+
+
+def test_steps_in_either_order_with_separate_optimizers():
+    low, high = BOUNDS["asymmetric"]
+    loss = build(low, high)
+    opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=1e-3)
+    opt_pi = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-3)
+    batch = make_batch(low, high)
+    for order in ("critic_first", "actor_first"):
+        lq, _ = loss.value_loss(batch)
+        lpi, _ = loss.actor_loss(batch)
+        pairs = [(lq, opt_q), (lpi, opt_pi)]
+        if order == "actor_first":
+            pairs.reverse()
+        for l, opt in pairs:  # no retain_graph anywhere: the graphs are disjoint
+            opt.zero_grad()
+            l.backward()
+            opt.step()
+
+
+def test_value_loss_leaves_targets_without_grad():
+    low, high = BOUNDS["unit"]
+    loss = build(low, high)
+    batch = make_batch(low, high)
+    lq, meta = loss.value_loss(batch)
+    lq.backward()
+    assert not meta["target_value"].requires_grad
+    for name in ("target_actor_network_params", "target_qvalue_network_params"):
+        assert all(t.grad is None and not t.requires_grad for t in getattr(loss, name).values(True, True))
+
+
+def test_terminated_stops_bootstrap_but_truncated_does_not():
+    low, high = BOUNDS["unit"]
+    loss = build(low, high, policy_noise=0.0)
+    batch = make_batch(low, high, terminated_frac=0.0)
+    batch["next", "truncated"][:] = True
+    batch["next", "done"][:] = True
+    _, meta = loss.value_loss(batch)
+    r = batch["next", "reward"].squeeze(-1)
+    torch.testing.assert_close(meta["target_value"], r + 0.99 * meta["next_state_value"])
+    assert not torch.allclose(meta["target_value"], r)
+    batch["next", "terminated"][:] = True
+    _, meta = loss.value_loss(batch)
+    torch.testing.assert_close(meta["target_value"], r)
+
+
+def test_gamma_shorthand_and_value_estimator():
+    from torchrl.objectives.utils import ValueEstimators
+
+    low, high = BOUNDS["unit"]
+    batch = make_batch(low, high, terminated_frac=0.0)
+    loss = build(low, high, gamma=0.5, policy_noise=0.0)
+    _, meta = loss.value_loss(batch)
+    torch.testing.assert_close(meta["target_value"], batch["next", "reward"].squeeze(-1) + 0.5 * meta["next_state_value"])
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.9)
+    _, meta = loss.value_loss(batch)
+    torch.testing.assert_close(meta["target_value"], batch["next", "reward"].squeeze(-1) + 0.9 * meta["next_state_value"])
+
+
+def test_set_keys_remaps_every_read():
+    low, high = BOUNDS["unit"]
+    loss = build(low, high)
+    batch = make_batch(low, high)
+    torch.manual_seed(0)
+    ref, _ = loss.value_loss(batch)
+    renamed = batch.clone()
+    nxt = renamed["next"]
+    nxt.rename_key_("reward", "rew")
+    nxt.rename_key_("terminated", "term")
+    nxt.rename_key_("done", "finished")
+    loss.set_keys(reward="rew", terminated="term", done="finished", priority="prio")
+    torch.manual_seed(0)
+    got, _ = loss.value_loss(renamed)
+    torch.testing.assert_close(got, ref)
+    loss(renamed)
+    assert "prio" in renamed.keys() and renamed["prio"].shape == (B,)
+    assert ("next", "rew") in loss.in_keys
+
+
+def test_state_dict_round_trip_includes_targets():
+    low, high = BOUNDS["asymmetric"]
+    src = build(low, high, seed=0)
+    dst = build(low, high, seed=7)
+    dst.load_state_dict(src.state_dict())
+    batch = make_batch(low, high)
+    for name in ("actor_network_params", "qvalue_network_params", "target_actor_network_params", "target_qvalue_network_params"):
+        assert (getattr(src, name) == getattr(dst, name)).all()
+    torch.manual_seed(3)
+    a, _ = src.value_loss(batch)
+    torch.manual_seed(3)
+    b, _ = dst.value_loss(batch)
+    torch.testing.assert_close(a, b)
+
+
+def test_forward_outputs_like_torchrl():
+    low, high = BOUNDS["unit"]
+    loss = build(low, high)
+    batch = make_batch(low, high)
+    out = loss(batch)
+    for key in ("loss_actor", "loss_qvalue", "pred_value", "state_action_value_actor", "next_state_value", "target_value"):
+        assert key in out.keys()
+    assert batch["td_error"].shape == (B,)
+
+
+def test_priority_weights_are_applied():
+    low, high = BOUNDS["unit"]
+    loss = build(low, high)
+    batch = make_batch(low, high)
+    torch.manual_seed(0)
+    plain, meta = loss.value_loss(batch)
+    w = torch.rand(B)
+    batch.set("priority_weight", w)
+    torch.manual_seed(0)
+    weighted, _ = loss.value_loss(batch)
+    per_sample = meta["td_error"].sum(0)
+    # TorchRL convention: weighted mean = sum(w * l) / sum(w)
+    torch.testing.assert_close(weighted, (per_sample * w).sum() / w.sum(), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(plain, per_sample.mean(), atol=1e-5, rtol=1e-5)
+
+
+def test_single_critic_is_ddpg_style_target():
+    low, high = BOUNDS["unit"]
+    loss = build(low, high, n=1, policy_noise=0.0)
+    batch = make_batch(low, high)
+    lq, meta = loss.value_loss(batch)
+    assert meta["td_error"].shape == (1, B)
+    lq.backward()
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"action_spec": None}, "exactly one of action_spec"),
+        ({"bounds": (-1.0, 1.0)}, "exactly one of action_spec"),
+        ({"noise_clip": -0.1}, "noise_clip"),
+        ({"policy_noise": -0.1}, "policy_noise"),
+        ({"num_qvalue_nets": 0}, "num_qvalue_nets"),
+        ({"loss_function": "huber"}, "loss_function"),
+    ],
+)
+def test_bad_arguments_fail_at_construction(kwargs, match):
+    low, high = BOUNDS["unit"]
+    spec = Bounded(low=low, high=high)
+    args = {"action_spec": spec, **kwargs}
+    if args["action_spec"] is None:
+        del args["action_spec"]
+    with pytest.raises(ValueError, match=match):
+        TD3Loss(make_actor(spec, OBS, hidden_sizes=(4,)), make_critic(spec, OBS, hidden_sizes=(4,)), **args)
+
+
+def test_actor_that_does_not_write_action_is_rejected():
+    from tensordict.nn import TensorDictModule
+
+    low, high = BOUNDS["unit"]
+    spec = Bounded(low=low, high=high)
+    bad = TensorDictModule(torch.nn.Linear(OBS, 2), in_keys=["observation"], out_keys=["act"])
+    with pytest.raises(ValueError, match="must write the action key"):
+        TD3Loss(bad, make_critic(spec, OBS, hidden_sizes=(4,)), action_spec=spec)
+
+
+def test_bounds_argument_equals_spec():
+    low, high = BOUNDS["asymmetric"]
+    spec = Bounded(low=low, high=high)
+    torch.manual_seed(0)
+    a = TD3Loss(make_actor(spec, OBS, hidden_sizes=(4,)), make_critic(spec, OBS, hidden_sizes=(4,)), bounds=(low, high))
+    assert torch.equal(a.min_action, low) and torch.equal(a.max_action, high)
+
+
+def test_runs_under_torch_compile_with_same_numbers():
+    import torch._inductor.config as inductor_config
+
+    low, high = BOUNDS["asymmetric"]
+    loss = build(low, high)
+    batch = make_batch(low, high)
+
+    def both(td):
+        lq, _ = loss.value_loss(td)
+        lpi, _ = loss.actor_loss(td)
+        return lq, lpi
+
+    torch.manual_seed(5)
+    eager = both(batch)
+    old = inductor_config.fallback_random
+    inductor_config.fallback_random = True  # same RNG stream as eager for the smoothing noise
+    try:
+        compiled = torch.compile(both)
+        torch.manual_seed(5)
+        got = compiled(batch)
+    finally:
+        inductor_config.fallback_random = old
+    for g, e in zip(got, eager):
+        torch.testing.assert_close(g, e, atol=1e-5, rtol=1e-5)
