@@ -1,0 +1,305 @@
+"""The ``td3-rl`` command and the command line of the recipes.
+
+Subcommands (one configure function and one run function each, registered in
+:data:`SUBCOMMANDS`; add one with :func:`register_subcommand`):
+
+* ``td3-rl train [--task hopper --seed 3 ...]`` - every :class:`~td3_rl.config.TD3Config`
+  field is an option, generated from the dataclass (help text, default, choices);
+* ``td3-rl eval RUN_DIR [--episodes 10] [--video out.mp4] [--seed S]``;
+* ``td3-rl plot RUN_DIR [RUN_DIR ...] -o curves.png``.
+
+User mistakes (unknown task, bad value, missing run folder or checkpoint) end in
+one line on stderr and exit code 2, without a traceback.
+
+Example:
+    >>> import argparse
+    >>> from td3_rl.config import TD3Config
+    >>> parser = argparse.ArgumentParser()
+    >>> add_config_arguments(parser, TD3Config())
+    >>> ns = parser.parse_args(["--total-steps", "2e5", "--hidden-sizes", "64", "64", "--no-progress"])
+    >>> cfg = config_from_args(ns, TD3Config(task="hopper"))
+    >>> cfg.task, cfg.total_steps, cfg.hidden_sizes, cfg.progress, cfg.seed
+    ('hopper', 200000, (64, 64), False, 0)
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import sys
+import typing
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from td3_rl.config import TD3Config
+
+__all__ = [
+    "CommandError",
+    "Subcommand",
+    "SUBCOMMANDS",
+    "register_subcommand",
+    "add_config_arguments",
+    "config_from_args",
+    "check_config",
+    "run_recipe",
+    "build_parser",
+    "main",
+]
+
+
+class CommandError(Exception):
+    """A user mistake: printed as ``td3-rl: error: <message>``, exit code 2."""
+
+
+@contextlib.contextmanager
+def user_errors(*types: type[BaseException]) -> Iterator[None]:
+    """Turn the given exception types raised in the block into :class:`CommandError`."""
+    try:
+        yield
+    except types as err:
+        raise CommandError(str(err) or type(err).__name__) from err
+
+
+# --------------------------------------------------------------------------
+# TD3Config <-> argparse
+# --------------------------------------------------------------------------
+def _int(text: str) -> int:
+    """An int that may be written as ``200000``, ``200_000`` or ``2e5``."""
+    try:
+        return int(text)
+    except ValueError:
+        value = float(text)
+        if not value.is_integer():
+            raise
+        return int(value)
+
+
+_int.__name__ = "int"  # argparse names the type in "invalid int value: ..."
+
+
+def _show(value: Any) -> str:
+    """How a default reads on the command line."""
+    if isinstance(value, tuple):
+        return " ".join(map(str, value))
+    if isinstance(value, str):
+        return repr(value) if not value else value
+    return str(value)
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, defaults: TD3Config) -> None:
+    """Add one ``--kebab-case`` option per :class:`TD3Config` field to ``parser``.
+
+    Help text comes from the field's ``metadata["help"]`` followed by the default
+    taken from ``defaults`` (a recipe passes its own config, so ``--help`` shows
+    the recipe's values). Choices come from ``metadata["choices"]``; bools become
+    ``--flag/--no-flag``; tuples take one or more ints. Options the user does not
+    give are absent from the parsed namespace, so :func:`config_from_args` only
+    changes what was given.
+    """
+    hints = typing.get_type_hints(TD3Config)
+    group = parser.add_argument_group("TD3 config (defaults shown are this command's)")
+    for f in dataclasses.fields(TD3Config):
+        hint, default = hints[f.name], getattr(defaults, f.name)
+        text = f.metadata.get("help", "").replace("%", "%%")  # argparse %-formats help
+        kwargs: dict[str, Any] = {"dest": f.name, "default": argparse.SUPPRESS}
+        if hint is bool:
+            kwargs["action"] = argparse.BooleanOptionalAction
+            text += f" (default: {'on' if default else 'off'})"
+        else:
+            if typing.get_origin(hint) is tuple:
+                (item, *_), kwargs["nargs"] = typing.get_args(hint), "+"
+                kwargs["type"] = _int if item is int else item
+            else:
+                kwargs["type"] = _int if hint is int else hint
+            kwargs["metavar"] = {int: "N", float: "X"}.get(hint, f.name.upper())
+            if kwargs.get("nargs"):
+                kwargs["metavar"] = "N"
+            if "choices" in f.metadata:
+                kwargs["choices"] = tuple(f.metadata["choices"])
+                kwargs["metavar"] = "{" + ",".join(map(str, kwargs["choices"])) + "}"
+            text += f" (default: {_show(default)})"
+        group.add_argument("--" + f.name.replace("_", "-"), help=text, **kwargs)
+
+
+def config_from_args(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
+    """``base`` with the config options present in ``ns`` applied (others ignored)."""
+    hints = typing.get_type_hints(TD3Config)
+    changes = {}
+    for f in dataclasses.fields(TD3Config):
+        if hasattr(ns, f.name):
+            value = getattr(ns, f.name)
+            changes[f.name] = tuple(value) if typing.get_origin(hints[f.name]) is tuple else value
+    return base.replace(**changes)
+
+
+def check_config(config: TD3Config) -> None:
+    """Validate a config and its task before training starts.
+
+    Raises:
+        CommandError: a value is out of range, the task is unknown, or its action
+            space is not continuous.
+    """
+    from td3_rl.envs import make_env
+
+    with user_errors(ValueError):
+        config.validate()
+        make_env(config.task).close()  # cheap: pybullet connects only on reset
+
+
+def _train_and_report(config: TD3Config) -> dict[str, Any]:
+    """Run :func:`td3_rl.train.train` and print where the results went."""
+    from td3_rl.train import train
+
+    with user_errors(FileNotFoundError):  # e.g. --resume without a checkpoint
+        summary = train(config)
+    final = summary.get("final_eval_mean")
+    print(f"{config.task}: final evaluation return {final if final is None else f'{final:.1f}'}; "
+          f"run folder {summary.get('run_dir', config.resolved_run_dir)}")
+    return summary
+
+
+def run_recipe(config: TD3Config, argv: Sequence[str] | None = None, *, description: str | None = None) -> dict[str, Any]:
+    """Parse command-line overrides of a recipe's config, validate, and train.
+
+    Args:
+        config: the recipe's settings (also the defaults ``--help`` shows).
+        argv: arguments (default: ``sys.argv[1:]``).
+        description: text shown by ``--help`` (a recipe passes its ``__doc__``).
+
+    Returns:
+        The summary dict of :func:`td3_rl.train.train`.
+    """
+    parser = argparse.ArgumentParser(
+        description=description or f"Train TD3 on {config.task}.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_config_arguments(parser, config)
+    cfg = config_from_args(parser.parse_args(argv), config)
+    try:
+        check_config(cfg)
+        return _train_and_report(cfg)
+    except CommandError as err:
+        parser.exit(2, f"{parser.prog}: error: {err}\n")
+
+
+# --------------------------------------------------------------------------
+# Subcommands
+# --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Subcommand:
+    """One ``td3-rl`` subcommand: ``configure`` adds its arguments, ``run`` does the work."""
+
+    name: str
+    help: str
+    configure: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int | None]
+
+
+SUBCOMMANDS: dict[str, Subcommand] = {}
+
+
+def register_subcommand(name: str, help: str, configure: Callable[[argparse.ArgumentParser], None],
+                        run: Callable[[argparse.Namespace], int | None]) -> None:
+    """Add (or replace) a subcommand of ``td3-rl``."""
+    SUBCOMMANDS[name] = Subcommand(name, help, configure, run)
+
+
+def _configure_train(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, metavar="CONFIG_JSON",
+                   help="Start from this saved config.json (e.g. of an earlier run); options override it.")
+    add_config_arguments(p, TD3Config())
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    with user_errors(FileNotFoundError, ValueError):
+        base = TD3Config.load(args.config) if args.config else TD3Config()
+    config = config_from_args(args, base)
+    check_config(config)
+    _train_and_report(config)
+    return 0
+
+
+def _configure_eval(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="Run folder with checkpoints/.")
+    p.add_argument("--episodes", type=_int, default=10, help="Deterministic episodes (default: 10).")
+    p.add_argument("--video", type=Path, metavar="OUT_MP4", help="Write the first episode as an MP4 here.")
+    p.add_argument("--seed", type=_int, help="Seed of the evaluation env (default: the run's seed + 10000, as in training).")
+    p.add_argument("--device", default="cpu", help="Device of the policy (default: cpu).")
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from td3_rl.checkpoint import load_policy
+    from td3_rl.envs import make_env
+    from td3_rl.evaluate import evaluate_policy
+
+    with user_errors(FileNotFoundError, ValueError):
+        if args.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+        policy, config = load_policy(args.run_dir, device=args.device)
+        env = make_env(config.task, device=args.device, render=args.video is not None)
+    seed = config.seed + 10_000 if args.seed is None else args.seed
+    try:
+        result = evaluate_policy(policy, env, args.episodes, video_path=args.video, seed=seed)
+    finally:
+        env.close()
+    print(f"{config.task}: {result['mean']:.1f} ± {result['std']:.1f} over {args.episodes} episodes (seed {seed})")
+    if args.video is not None:
+        print(f"video: {args.video}")
+    return 0
+
+
+def _configure_plot(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR",
+                   help="Run folders, or folders holding runs (e.g. runs/hopper).")
+    p.add_argument("-o", "--output", type=Path, default=Path("curves.png"), help="PNG to write (default: curves.png).")
+    p.add_argument("--by", default="task", help="Config field to group runs by, one panel each (default: task).")
+    p.add_argument("--title", help="Figure title.")
+
+
+def _run_plot(args: argparse.Namespace) -> int:
+    from td3_rl.results import plot_runs
+
+    with user_errors(FileNotFoundError, ValueError):
+        out = plot_runs(args.run_dirs, args.output, key=args.by, title=args.title)
+    print(f"wrote {out}")
+    return 0
+
+
+register_subcommand("train", "Train TD3 (every config field is an option).", _configure_train, _run_train)
+register_subcommand("eval", "Evaluate a run's latest checkpoint; optionally record a video.", _configure_eval, _run_eval)
+register_subcommand("plot", "Plot evaluation curves, mean ± std across runs of each task.", _configure_plot, _run_plot)
+
+
+# --------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    """The ``td3-rl`` parser with every registered subcommand."""
+    parser = argparse.ArgumentParser(prog="td3-rl", description="TD3 on PyBullet tasks with TorchRL.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for cmd in SUBCOMMANDS.values():
+        p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help)
+        cmd.configure(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``td3-rl``; returns the exit code.
+
+    Example:
+        >>> main(["plot", "/no/such/run"])  # prints "td3-rl plot: error: ..." to stderr
+        2
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except CommandError as err:
+        print(f"{parser.prog} {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
