@@ -1,0 +1,40 @@
+"""TD3 on HumanoidBulletEnv-v0 (PyBullet) with the settings of the TD3 paper (Fujimoto et al., 2018).
+
+Humanoid is not in the paper's table and is by far the hardest task here: 1M steps
+is a first look, a real attempt needs several million (--total-steps 5e6).
+
+    python recipes/td3_humanoid.py                                 # 1M steps, seed 0
+    python recipes/td3_humanoid.py --seed 3 --total-steps 200000   # any option overrides
+    python recipes/td3_humanoid.py --help                          # every option, meaning, default
+
+Results go to runs/humanoid/seed<seed>/ (config.json, evaluations.csv, checkpoints/).
+"""
+
+from td3_rl.cli import run_recipe
+from td3_rl.config import TD3Config
+
+CONFIG = TD3Config(
+    task="humanoid",
+    total_steps=1_000_000,
+    init_random_steps=10_000,  # not in the paper; 1e4 as for the other large bodies
+    # networks and optimisation: the paper's 400-300 MLPs, Adam 1e-3, batch 100
+    hidden_sizes=(400, 300),
+    lr_actor=1e-3,
+    lr_critic=1e-3,
+    batch_size=100,
+    buffer_size=1_000_000,
+    gamma=0.99,
+    tau=0.005,
+    # TD3's three changes to DDPG: twin critics (min of 2), target policy smoothing, delayed actor
+    num_critics=2,
+    policy_noise=0.2,
+    noise_clip=0.5,
+    policy_delay=2,
+    exploration_noise=0.1,
+    # the paper's protocol: 10 deterministic episodes every 5000 steps
+    eval_every=5_000,
+    eval_episodes=10,
+)
+
+if __name__ == "__main__":
+    run_recipe(CONFIG, description=__doc__)
