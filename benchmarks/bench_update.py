@@ -1,0 +1,228 @@
+"""Time one full TD3 update on CPU: td3_rl vs TorchRL's TD3Loss vs a plain eager loop.
+
+An "update" is what TD3 does per env step: a critic step every call, and an actor
+step plus a soft update of all targets every second call, all with Adam. Sizes are
+the benchmark protocol's (DESIGN.md §8): hidden 400-300, batch 256, obs 26, act 6.
+
+The implementations run in the same process, alternating, for several repeats;
+the script prints the median ms per update of each and the ratios. Run:
+
+    .venv/bin/python benchmarks/bench_update.py            # defaults below
+    .venv/bin/python benchmarks/bench_update.py --repeats 9 --updates 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import Bounded
+
+OBS, ACT = 26, 6
+
+
+def make_batches(n: int, batch: int, seed: int = 0) -> list[TensorDict]:
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for _ in range(n):
+        out.append(
+            TensorDict(
+                {
+                    "observation": torch.randn(batch, OBS, generator=g),
+                    "action": torch.rand(batch, ACT, generator=g) * 2 - 1,
+                    "next": {
+                        "observation": torch.randn(batch, OBS, generator=g),
+                        "reward": torch.randn(batch, 1, generator=g),
+                        "done": torch.zeros(batch, 1, dtype=torch.bool),
+                        "terminated": torch.rand(batch, 1, generator=g) < 0.01,
+                    },
+                },
+                [batch],
+            )
+        )
+    return out
+
+
+# ------------------------------------------------------------------ td3_rl
+def td3_rl_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
+    from td3_rl import TD3Loss, TargetUpdater, make_actor, make_critic
+    from td3_rl.hooks import DelayedUpdateHook
+    from td3_rl.optim import make_optimizers
+
+    spec = Bounded(-1.0, 1.0, shape=(ACT,))
+    loss = TD3Loss(make_actor(spec, OBS, hidden_sizes=hidden), make_critic(spec, OBS, hidden_sizes=hidden), action_spec=spec)
+    opt_q, opt_pi = make_optimizers(loss, lr_critic=lr, lr_actor=lr)
+    hook = DelayedUpdateHook(loss, opt_q, opt_pi, TargetUpdater(loss, tau=0.005), policy_delay=2)
+    return hook.step
+
+
+# ----------------------------------------------------------------- torchrl
+def torchrl_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
+    from torchrl.objectives import SoftUpdate, TD3Loss
+
+    from td3_rl import make_actor, make_critic
+
+    spec = Bounded(-1.0, 1.0, shape=(ACT,))
+    loss = TD3Loss(
+        make_actor(spec, OBS, hidden_sizes=hidden), make_critic(spec, OBS, hidden_sizes=hidden),
+        action_spec=spec, loss_function="l2",
+    )
+    updater = SoftUpdate(loss, tau=0.005)
+    opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=lr)
+    opt_pi = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=lr)
+    count = [0]
+
+    def step(batch: TensorDict) -> None:
+        count[0] += 1
+        lq, _ = loss.value_loss(batch)
+        lq.backward()
+        opt_q.step()
+        opt_q.zero_grad()
+        if count[0] % 2 == 0:
+            lpi, _ = loss.actor_loss(batch)
+            lpi.backward()
+            opt_pi.step()
+            opt_pi.zero_grad()
+            updater.step()
+
+    return step
+
+
+# ------------------------------------------------------------- plain eager
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+def plain_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
+    """The textbook eager loop: separate modules, separate critic calls."""
+    actor = _mlp([OBS, *hidden, ACT])
+    q1, q2 = _mlp([OBS + ACT, *hidden, 1]), _mlp([OBS + ACT, *hidden, 1])
+    actor_t, q1_t, q2_t = copy.deepcopy(actor), copy.deepcopy(q1), copy.deepcopy(q2)
+    opt_pi = torch.optim.Adam(actor.parameters(), lr=lr)
+    opt_q = torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=lr)
+    pairs = [(actor_t, actor), (q1_t, q1), (q2_t, q2)]
+    count = [0]
+
+    def step(batch: TensorDict) -> None:
+        count[0] += 1
+        s, a = batch["observation"], batch["action"]
+        s2, r = batch["next", "observation"], batch["next", "reward"]
+        not_done = 1.0 - batch["next", "terminated"].float()
+        with torch.no_grad():
+            noise = (torch.randn_like(a) * 0.2).clamp(-0.5, 0.5)
+            a2 = (torch.tanh(actor_t(s2)) + noise).clamp(-1.0, 1.0)
+            sa2 = torch.cat([s2, a2], -1)
+            y = r + 0.99 * not_done * torch.min(q1_t(sa2), q2_t(sa2))
+        sa = torch.cat([s, a], -1)
+        lq = F.mse_loss(q1(sa), y) + F.mse_loss(q2(sa), y)
+        opt_q.zero_grad()
+        lq.backward()
+        opt_q.step()
+        if count[0] % 2 == 0:
+            lpi = -q1(torch.cat([s, torch.tanh(actor(s))], -1)).mean()
+            opt_pi.zero_grad()
+            lpi.backward()
+            opt_pi.step()
+            with torch.no_grad():
+                for tgt, src in pairs:
+                    for pt, ps in zip(tgt.parameters(), src.parameters()):
+                        pt.mul_(0.995).add_(ps, alpha=0.005)
+
+    return step
+
+
+# ---------------------------------------------------------- GEMM-only floor
+def gemm_floor(hidden: tuple[int, ...], batch: int) -> Callable[[TensorDict], None]:
+    """Only the matrix products of one update (averaged actor cadence): a lower bound."""
+    sizes_q = [OBS + ACT, *hidden, 1]
+    sizes_pi = [OBS, *hidden, ACT]
+    wq = [torch.randn(o, i) for i, o in zip(sizes_q[:-1], sizes_q[1:])]
+    wp = [torch.randn(o, i) for i, o in zip(sizes_pi[:-1], sizes_pi[1:])]
+    xq = [torch.randn(batch, i) for i in sizes_q[:-1]]
+    xp = [torch.randn(batch, i) for i in sizes_pi[:-1]]
+    gq = [torch.randn(batch, o) for o in sizes_q[1:]]
+    gp = [torch.randn(batch, o) for o in sizes_pi[1:]]
+    count = [0]
+
+    def fwd(ws, xs):
+        for w, x in zip(ws, xs):
+            x @ w.t()
+
+    def bwd(ws, xs, gs, weights=True):
+        for w, x, g in zip(ws, xs, gs):
+            g @ w
+            if weights:
+                g.t() @ x
+
+    def step(_: TensorDict) -> None:
+        count[0] += 1
+        fwd(wp, xp)  # target actor
+        fwd(wq, xq), fwd(wq, xq)  # two target critics
+        fwd(wq, xq), fwd(wq, xq)  # two critics
+        bwd(wq, xq, gq), bwd(wq, xq, gq)
+        if count[0] % 2 == 0:
+            fwd(wp, xp), fwd(wq, xq)  # actor, Q1
+            bwd(wq, xq, gq, weights=False), bwd(wp, xp, gp)
+
+    return step
+
+
+def time_updates(step: Callable[[TensorDict], None], batches: list[TensorDict], n: int) -> float:
+    """Median-free single measurement: ms per update over n updates."""
+    t0 = time.perf_counter()
+    for i in range(n):
+        step(batches[i % len(batches)])
+    return (time.perf_counter() - t0) / n * 1e3
+
+
+def main(argv: list[str] | None = None) -> dict[str, float]:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--hidden", type=int, nargs="+", default=[400, 300], help="hidden widths (default 400 300)")
+    p.add_argument("--batch", type=int, default=256, help="batch size (default 256)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument("--updates", type=int, default=100, help="updates per timed block (default 100)")
+    p.add_argument("--repeats", type=int, default=7, help="alternating repeats; medians are reported (default 7)")
+    p.add_argument("--warmup", type=int, default=30, help="untimed updates per implementation first (default 30)")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    hidden = tuple(args.hidden)
+    batches = make_batches(16, args.batch)
+    impls = {
+        "td3_rl": td3_rl_update(hidden, 1e-3),
+        "torchrl TD3Loss+SoftUpdate": torchrl_update(hidden, 1e-3),
+        "plain eager PyTorch": plain_update(hidden, 1e-3),
+        "matrix products only": gemm_floor(hidden, args.batch),
+    }
+    for step in impls.values():
+        time_updates(step, batches, args.warmup)
+    times: dict[str, list[float]] = {k: [] for k in impls}
+    names = list(impls)
+    for r in range(args.repeats):
+        order = names[r % len(names):] + names[: r % len(names)]  # rotate who goes first
+        for name in order:
+            times[name].append(time_updates(impls[name], batches, args.updates))
+    med = {k: statistics.median(v) for k, v in times.items()}
+    print(f"TD3 update, CPU, {args.threads} threads, hidden {hidden}, batch {args.batch}, obs {OBS}, act {ACT}")
+    print(f"{args.repeats} alternating repeats x {args.updates} updates; median ms/update (min-max)")
+    print(f"{'implementation':30s} {'ms/update':>10s} {'range':>15s} {'td3_rl / this':>14s}")
+    for k in names:
+        lo, hi = min(times[k]), max(times[k])
+        print(f"{k:30s} {med[k]:10.2f} {lo:7.2f}-{hi:<7.2f} {med['td3_rl'] / med[k]:14.2f}")
+    return med
+
+
+if __name__ == "__main__":
+    main()
