@@ -14,8 +14,7 @@ Example (a plain loop, no Trainer):
     >>> import torch
     >>> from tensordict import TensorDict
     >>> from torchrl.data import Bounded
-    >>> from torchrl.objectives import SoftUpdate, TD3Loss
-    >>> from td3_rl.networks import make_actor, make_critic
+    >>> from td3_rl import TD3Loss, TargetUpdater, make_actor, make_critic
     >>> spec = Bounded(-1.0, 1.0, shape=(1,))
     >>> loss = TD3Loss(make_actor(spec, 3, hidden_sizes=(8,)),
     ...                make_critic(spec, 3, hidden_sizes=(8,)), action_spec=spec)
@@ -23,7 +22,7 @@ Example (a plain loop, no Trainer):
     ...     loss,
     ...     torch.optim.Adam(loss.qvalue_network_params.values(True, True)),
     ...     torch.optim.Adam(loss.actor_network_params.values(True, True)),
-    ...     SoftUpdate(loss, tau=0.005),
+    ...     TargetUpdater(loss, tau=0.005),
     ...     policy_delay=2,
     ... )
     >>> batch = TensorDict({
