@@ -31,7 +31,7 @@ from torchrl.data.replay_buffers import PrioritizedSampler, RandomSampler
 if TYPE_CHECKING:
     from td3_rl.config import TD3Config
 
-__all__ = ["make_replay_buffer", "prioritized_available", "PRIORITY_KEY"]
+__all__ = ["make_replay_buffer", "prioritized_available", "TorchSeededPrioritizedSampler", "PRIORITY_KEY"]
 
 PRIORITY_KEY = "td_error"
 
@@ -43,6 +43,30 @@ def prioritized_available() -> bool:
     except ImportError:
         return False
     return True
+
+
+class TorchSeededPrioritizedSampler(PrioritizedSampler):
+    """A ``PrioritizedSampler`` whose CPU draws come from torch's global generator.
+
+    Without a generator, torchrl's sampler draws its CPU sampling mass from numpy's
+    global RNG, which ``torch.manual_seed`` does not touch. Handing it
+    ``torch.default_generator`` through ``ReplayBuffer.set_rng`` would not last (the
+    buffer's ``load_state_dict`` swaps in a private copy), so the default is
+    resolved here, at every draw. An explicit generator still wins.
+    """
+
+    _explicit_rng: torch.Generator | None = None
+
+    @property
+    def _rng(self) -> torch.Generator | None:  # type: ignore[override]
+        if self._explicit_rng is not None:
+            return self._explicit_rng
+        # CUDA trees draw with torch.rand on their device: already torch-seeded.
+        return torch.default_generator if self.device.type == "cpu" else None
+
+    @_rng.setter
+    def _rng(self, value: torch.Generator | None) -> None:
+        self._explicit_rng = value
 
 
 def make_replay_buffer(
@@ -116,7 +140,7 @@ def make_replay_buffer(
                 f"does not load against torch {torch.__version__}; install the torch build "
                 "torchrl was compiled for (see the Makefile: torch==2.14.1) or set prioritized=False"
             )
-        sampler = PrioritizedSampler(capacity, alpha=alpha, beta=beta)
+        sampler = TorchSeededPrioritizedSampler(capacity, alpha=alpha, beta=beta)
     else:
         sampler = RandomSampler()
     return TensorDictReplayBuffer(

@@ -144,7 +144,7 @@ class _Schedule:
     def __init__(self, trainer: Trainer, run: TD3Run) -> None:
         self.trainer = trainer
         self.run = run
-        self._new_eval = False
+        self._new_eval = False  # an evaluation not yet logged
 
     @staticmethod
     def _due(now: int, last: int, every: int) -> bool:
@@ -176,12 +176,15 @@ class _Schedule:
         return result
 
     def log(self, batch: TensorDictBase) -> dict[str, Any] | None:
+        """The evaluation just run, for the logger and the progress bar."""
         if not self._new_eval:
             return None
         self._new_eval = False
-        ev = self.run.last_eval
-        self.trainer._log(eval_return_std=ev["std"])  # logged, not shown on the bar
-        return {"eval_return": ev["mean"], "log_pbar": True}
+        return {"eval_return": self.run.last_eval["mean"], "log_pbar": True}
+
+    def log_std(self, batch: TensorDictBase) -> dict[str, Any] | None:
+        """Its std, logged but kept off the bar (registered before :meth:`log`)."""
+        return {"eval_return_std": self.run.last_eval["std"]} if self._new_eval else None
 
     def save(self, now: int) -> Path:
         run = self.run
@@ -434,6 +437,7 @@ def build_trainer(config: TD3Config) -> Trainer:
     trainer.register_op("process_optim_batch", _Sample(replay_buffer, device))
     trainer.register_op("pre_steps_log", _TrainReturn())
     trainer.register_op("post_steps", schedule.after_batch)
+    trainer.register_op("post_steps_log", schedule.log_std)
     trainer.register_op("post_steps_log", schedule.log)
     trainer.register_op("setup", schedule.setup)
     trainer.register_op("shutdown", schedule.shutdown)
