@@ -5,6 +5,8 @@ Subcommands (one configure function and one run function each, registered in
 
 * ``td3-rl train [--task hopper --seed 3 ...]`` - every :class:`~td3_rl.config.TD3Config`
   field is an option, generated from the dataclass (help text, default, choices);
+  ``td3-rl train --run-dir RUN --resume --total-steps 2e6`` continues a run with its
+  saved settings;
 * ``td3-rl eval RUN_DIR [--episodes 10] [--video out.mp4] [--seed S]``;
 * ``td3-rl plot RUN_DIR [RUN_DIR ...] -o curves.png``.
 
@@ -27,6 +29,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import importlib
 import sys
 import typing
 from collections.abc import Callable, Iterator, Sequence
@@ -43,6 +46,7 @@ __all__ = [
     "register_subcommand",
     "add_config_arguments",
     "config_from_args",
+    "resolve_config",
     "check_config",
     "run_recipe",
     "build_parser",
@@ -135,6 +139,22 @@ def config_from_args(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
     return base.replace(**changes)
 
 
+def resolve_config(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
+    """:func:`config_from_args`, except that ``--resume`` of an existing run starts
+    from the run's saved ``config.json``, so only what changes (``--total-steps``)
+    needs giving again.
+
+    Raises:
+        CommandError: the saved config cannot be read.
+    """
+    config = config_from_args(ns, base)
+    saved = config.resolved_run_dir / "config.json"
+    if config.resume and saved.is_file():
+        with user_errors(ValueError, OSError):
+            config = config_from_args(ns, TD3Config.load(saved))
+    return config
+
+
 def check_config(config: TD3Config) -> None:
     """Validate a config and its task before training starts.
 
@@ -151,10 +171,14 @@ def check_config(config: TD3Config) -> None:
 
 def _train_and_report(config: TD3Config) -> dict[str, Any]:
     """Run :func:`td3_rl.train.train` and print where the results went."""
-    from td3_rl.train import train
+    # import_module, not "import td3_rl.train": the package also exports a function named train
+    training = importlib.import_module("td3_rl.train")
 
-    with user_errors(FileNotFoundError):  # e.g. --resume without a checkpoint
-        summary = train(config)
+    # Raised before any work: an occupied run folder, --resume without a run or with
+    # another config (ConfigMismatchError, a ValueError subclass).
+    mismatch = getattr(training, "ConfigMismatchError", FileExistsError)
+    with user_errors(FileNotFoundError, FileExistsError, mismatch):
+        summary = training.train(config)
     final = summary.get("final_eval_mean")
     print(f"{config.task}: final evaluation return {final if final is None else f'{final:.1f}'}; "
           f"run folder {summary.get('run_dir', config.resolved_run_dir)}")
@@ -177,8 +201,8 @@ def run_recipe(config: TD3Config, argv: Sequence[str] | None = None, *, descript
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_config_arguments(parser, config)
-    cfg = config_from_args(parser.parse_args(argv), config)
     try:
+        cfg = resolve_config(parser.parse_args(argv), config)
         check_config(cfg)
         return _train_and_report(cfg)
     except CommandError as err:
@@ -216,7 +240,7 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
 def _run_train(args: argparse.Namespace) -> int:
     with user_errors(FileNotFoundError, ValueError):
         base = TD3Config.load(args.config) if args.config else TD3Config()
-    config = config_from_args(args, base)
+    config = resolve_config(args, base)
     check_config(config)
     _train_and_report(config)
     return 0
@@ -231,14 +255,15 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
 
 
 def _run_eval(args: argparse.Namespace) -> int:
-    from td3_rl.checkpoint import load_policy
+    checkpoint = importlib.import_module("td3_rl.checkpoint")
     from td3_rl.envs import make_env
     from td3_rl.evaluate import evaluate_policy
 
-    with user_errors(FileNotFoundError, ValueError):
+    damaged = getattr(checkpoint, "CheckpointError", ValueError)  # a damaged or foreign checkpoint
+    with user_errors(FileNotFoundError, ValueError, damaged):
         if args.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-        policy, config = load_policy(args.run_dir, device=args.device)
+        policy, config = checkpoint.load_policy(args.run_dir, device=args.device)
         env = make_env(config.task, device=args.device, render=args.video is not None)
     seed = config.seed + 10_000 if args.seed is None else args.seed
     try:

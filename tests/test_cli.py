@@ -185,3 +185,31 @@ def test_recipe_help_lists_every_option(capsys):
     text = " ".join(capsys.readouterr().out.split())  # undo line wrapping
     assert exc.value.code == 0 and text.count("(default: ") >= len(dataclasses.fields(TD3Config))
     assert "TD3 on Ant." in text
+
+
+def test_real_checkpoint_errors_are_one_line(tmp_path, capsys):
+    assert main(["eval", str(tmp_path / "missing")]) == 2
+    assert main(["eval", str(tmp_path)]) == 2
+    first, second = capsys.readouterr().err.strip().splitlines()
+    assert first == f"td3-rl eval: error: run folder {tmp_path / 'missing'} does not exist"
+    assert second.startswith(f"td3-rl eval: error: run folder {tmp_path} holds no checkpoint")
+
+
+def test_train_eval_plot_resume_end_to_end(tmp_path, capsys):
+    run = tmp_path / "ip"
+    tiny = ["--task", "inverted_pendulum", "--init-random-steps", "100", "--eval-every", "100", "--eval-episodes", "1",
+            "--hidden-sizes", "16", "16", "--batch-size", "16", "--frames-per-batch", "20", "--no-progress",
+            "--run-dir", str(run)]
+    assert main(["train", "--total-steps", "200", *tiny]) == 0
+    assert (run / "config.json").is_file() and (run / "evaluations.csv").is_file()
+    assert main(["train", "--total-steps", "200", *tiny]) == 2  # the folder already holds a run
+    assert "already holds a run" in capsys.readouterr().err
+    # --resume starts from the saved config: only the new budget needs giving
+    assert main(["train", "--run-dir", str(run), "--resume", "--total-steps", "300", "--no-progress"]) == 0
+    assert main(["eval", str(run), "--episodes", "1"]) == 0
+    assert main(["plot", str(tmp_path), "-o", str(tmp_path / "c.png")]) == 0
+    out = capsys.readouterr().out
+    assert "inverted_pendulum: " in out and "over 1 episodes" in out
+    from td3_rl.results import load_curve
+
+    assert load_curve(run).steps.tolist() == [100, 200, 300]
