@@ -213,3 +213,15 @@ def test_train_eval_plot_resume_end_to_end(tmp_path, capsys):
     from td3_rl.results import load_curve
 
     assert load_curve(run).steps.tolist() == [100, 200, 300]
+
+
+def test_readme_loop_example_runs_when_shortened():
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    code = readme.split("## Compose the loss")[1].split("```python\n")[1].split("```")[0]
+    line = "total_steps, start_steps, batch_size = 100_000, 1_000, 100"
+    assert line in code
+    scope: dict = {}
+    exec(compile(code.replace(line, "total_steps, start_steps, batch_size = 60, 30, 8"), "README.md", "exec"), scope)
+    assert scope["targets"].num_updates == 15  # steps 30, 32, ..., 58: the delayed cadence
+    assert scope["actor"] is scope["explore"][0]
+    assert next(scope["actor"].parameters()).data_ptr() == next(iter(scope["loss"].actor_network_params.values(True, True))).data_ptr()
