@@ -90,6 +90,7 @@ class TD3Run:
     action_high: torch.Tensor
     obs_dim: int
     resumed_from: str | None = None
+    resume_step: int = -1
     exact_resume: bool = False
     last_eval: dict[str, Any] | None = None
     last_eval_step: int = -1
@@ -208,6 +209,13 @@ class _Schedule:
         return path
 
     def setup(self) -> None:
+        run = self.run
+        if run.resumed_from is not None:
+            # Rows logged after the checkpoint belong to the lost part of the run;
+            # the resumed run logs them again. Dropped only once training starts.
+            _truncate_csv(run.run_dir / "evaluations.csv", run.resume_step, has_header=True)
+            for scalar_file in (run.run_dir / "logs" / "scalars").glob("*.csv"):
+                _truncate_csv(scalar_file, run.resume_step, has_header=False)
         pbar = getattr(self.trainer, "_pbar", None)
         if pbar is not None:  # the Trainer's tqdm counts env steps: say so
             pbar.unit = "step"
@@ -322,11 +330,7 @@ def _restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any]) -> None:
     run.last_eval_step = int(evaluation.get("last_eval_step", -1))
     run.last_eval = evaluation.get("last_eval")
     run.last_checkpoint, run.last_checkpoint_step = payload["path"], int(payload["step"])
-    run.resumed_from = payload["path"]
-    step = int(payload["step"])
-    _truncate_csv(run.run_dir / "evaluations.csv", step, has_header=True)
-    for scalar_file in (run.run_dir / "logs" / "scalars").glob("*.csv"):
-        _truncate_csv(scalar_file, step, has_header=False)
+    run.resumed_from, run.resume_step = payload["path"], int(payload["step"])
     ckpt.set_rng_state(payload["rng"])
 
 
