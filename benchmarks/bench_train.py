@@ -1,0 +1,293 @@
+"""Training-phase throughput (env steps/s) of TD3 loops, side by side.
+
+Protocol (DESIGN.md §8): HalfCheetahBulletEnv-v0, hidden 400-300, batch 256, one
+update per env step, Adam lr 1e-3, CPU, 2 threads. Each implementation runs
+``--random`` uniform-random steps (not timed), then ``--steps`` training steps;
+the rate is measured over the training steps only. Every measurement runs in its
+own subprocess (same threads, fresh memory), implementations alternate, and the
+medians over ``--repeats`` are reported with the ratios.
+
+Implementations:
+
+1. ``td3_rl``: ``td3_rl.train.build_trainer`` as the recipes run it;
+2. ``sb3``: Stable-Baselines3 TD3 with the same settings (``pip install .[bench]``);
+3. ``torchrl``: TorchRL's pieces as its docs assemble them: ``TD3Loss``,
+   ``SoftUpdate``, ``Collector``, ``TensorDictReplayBuffer(LazyTensorStorage)``;
+4. ``plain``: a textbook eager PyTorch TD3 loop on the raw gymnasium env.
+
+Run::
+
+    .venv/bin/python benchmarks/bench_train.py                  # full comparison
+    .venv/bin/python benchmarks/bench_train.py --buffer-sweep   # td3_rl at 10k vs 1M buffer
+    .venv/bin/python benchmarks/bench_train.py --only td3_rl --repeats 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+TASK_ID = "HalfCheetahBulletEnv-v0"
+HIDDEN = (400, 300)
+BATCH = 256
+LR = 1e-3
+IMPLS = ("td3_rl", "sb3", "torchrl", "plain")
+
+
+def _peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+# ---------------------------------------------------------------- td3_rl
+def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
+    from td3_rl import TD3Config
+    from td3_rl.train import build_trainer
+
+    marks: list[tuple[int, float]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = TD3Config(
+            task="halfcheetah", total_steps=random_steps + steps, init_random_steps=random_steps,
+            batch_size=BATCH, hidden_sizes=HIDDEN, lr_actor=LR, lr_critic=LR, buffer_size=buffer,
+            frames_per_batch=frames_per_batch, eval_every=0, eval_episodes=1, checkpoint_every=0,
+            progress=False, run_dir=str(Path(tmp) / "run"), threads=2,
+        )
+        trainer = build_trainer(cfg)
+
+        def mark(batch):  # after collection, before this batch's updates
+            marks.append((int(trainer.collected_frames), time.perf_counter()))
+
+        trainer.register_op("pre_steps_log", mark)
+        trainer.train()
+        trainer.td3.eval_env.close()
+    # marks[k] = frames after batch k; updates of batch k run after marks[k].
+    start = next(i for i, (f, _) in enumerate(marks) if f > random_steps)
+    f0, t0 = marks[start]
+    f1, t1 = marks[-1]
+    return {"steps_per_s": (f1 - f0) / (t1 - t0), "peak_rss_mib": _peak_rss_mib()}
+
+
+# ------------------------------------------------------------------- SB3
+def run_sb3(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
+    import gymnasium as gym
+    import numpy as np
+    import pybullet_envs_gymnasium  # noqa: F401  (registers the tasks)
+    from stable_baselines3 import TD3
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    env = gym.make(TASK_ID)
+    n_act = env.action_space.shape[0]
+    marks: dict[str, float] = {}
+
+    class Mark(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps == random_steps + 1:
+                marks["t0"] = time.perf_counter()
+            return True
+
+    model = TD3(
+        "MlpPolicy", env, learning_rate=LR, buffer_size=buffer, learning_starts=random_steps,
+        batch_size=BATCH, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1,
+        action_noise=NormalActionNoise(np.zeros(n_act), 0.1 * np.ones(n_act)),
+        policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5,
+        policy_kwargs={"net_arch": list(HIDDEN)}, device="cpu", seed=0, verbose=0,
+    )
+    model.learn(total_timesteps=random_steps + steps, callback=Mark())
+    t1 = time.perf_counter()
+    return {"steps_per_s": (steps - 1) / (t1 - marks["t0"]), "peak_rss_mib": _peak_rss_mib()}
+
+
+# --------------------------------------------------------------- torchrl
+def run_torchrl(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
+    import pybullet_envs_gymnasium  # noqa: F401
+    import torch
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.envs import Compose, DoubleToFloat, GymEnv, InitTracker, StepCounter, TransformedEnv
+    from torchrl.modules import MLP, AdditiveGaussianModule, TanhModule
+    from torchrl.objectives import SoftUpdate, TD3Loss
+
+    env = TransformedEnv(GymEnv(TASK_ID), Compose(DoubleToFloat(), StepCounter(), InitTracker()))
+    spec = env.action_spec
+    n_obs, n_act = env.observation_spec["observation"].shape[-1], spec.shape[-1]
+    actor = TensorDictSequential(
+        TensorDictModule(MLP(n_obs, n_act, num_cells=list(HIDDEN)), ["observation"], ["param"]),
+        TanhModule(["param"], ["action"], spec=spec),
+    )
+    critic = TensorDictModule(MLP(n_obs + n_act, 1, num_cells=list(HIDDEN)), ["observation", "action"], ["state_action_value"])
+    policy = TensorDictSequential(actor, AdditiveGaussianModule(spec, sigma_init=0.1, sigma_end=0.1, annealing_num_steps=1))
+    loss = TD3Loss(actor, critic, action_spec=spec, loss_function="l2")
+    loss.make_value_estimator(gamma=0.99)
+    updater = SoftUpdate(loss, tau=0.005)
+    opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=LR)
+    opt_pi = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=LR)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(buffer), batch_size=BATCH)
+    collector = Collector(
+        env, policy, frames_per_batch=frames_per_batch, total_frames=random_steps + steps, init_random_frames=random_steps
+    )
+    n_updates, t0, frames = 0, None, 0
+    for batch in collector:
+        rb.extend(batch.reshape(-1))
+        frames += batch.numel()
+        if frames <= random_steps:
+            continue
+        if t0 is None:
+            t0, f0 = time.perf_counter(), frames - batch.numel()
+        for _ in range(batch.numel()):
+            n_updates += 1
+            lq, _ = loss.value_loss(rb.sample())
+            lq.backward()
+            opt_q.step()
+            opt_q.zero_grad()
+            if n_updates % 2 == 0:
+                lpi, _ = loss.actor_loss(rb.sample())
+                lpi.backward()
+                opt_pi.step()
+                opt_pi.zero_grad()
+                updater.step()
+    t1 = time.perf_counter()
+    collector.shutdown()
+    return {"steps_per_s": (frames - f0) / (t1 - t0), "peak_rss_mib": _peak_rss_mib()}
+
+
+# ----------------------------------------------------------------- plain
+def run_plain(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
+    import gymnasium as gym
+    import pybullet_envs_gymnasium  # noqa: F401
+    import torch
+    import torch.nn.functional as F
+    from torch import nn
+
+    def mlp(sizes):
+        layers = []
+        for i in range(len(sizes) - 1):
+            layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+            if i < len(sizes) - 2:
+                layers.append(nn.ReLU())
+        return nn.Sequential(*layers)
+
+    env = gym.make(TASK_ID)
+    n_obs, n_act = env.observation_space.shape[0], env.action_space.shape[0]
+    actor, q1, q2 = mlp([n_obs, *HIDDEN, n_act]), mlp([n_obs + n_act, *HIDDEN, 1]), mlp([n_obs + n_act, *HIDDEN, 1])
+    actor_t, q1_t, q2_t = copy.deepcopy(actor), copy.deepcopy(q1), copy.deepcopy(q2)
+    opt_pi = torch.optim.Adam(actor.parameters(), lr=LR)
+    opt_q = torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=LR)
+    S, A = torch.zeros(buffer, n_obs), torch.zeros(buffer, n_act)
+    R, S2, ND = torch.zeros(buffer, 1), torch.zeros(buffer, n_obs), torch.zeros(buffer, 1)
+    size = ptr = 0
+    obs, _ = env.reset(seed=0)
+    total = random_steps + steps
+    t0 = None
+    for t in range(total):
+        if t == random_steps:
+            t0 = time.perf_counter()
+        if t < random_steps:
+            a = env.action_space.sample()
+        else:
+            with torch.no_grad():
+                a_t = torch.tanh(actor(torch.as_tensor(obs)))
+                a = (a_t + 0.1 * torch.randn(n_act)).clamp(-1, 1).numpy()
+        obs2, r, term, trunc, _ = env.step(a)
+        S[ptr], A[ptr], R[ptr, 0], S2[ptr], ND[ptr, 0] = torch.as_tensor(obs), torch.as_tensor(a), r, torch.as_tensor(obs2), 1.0 - float(term)
+        ptr, size = (ptr + 1) % buffer, min(size + 1, buffer)
+        obs = obs2
+        if term or trunc:
+            obs, _ = env.reset()
+        if t < random_steps:
+            continue
+        idx = torch.randint(0, size, (BATCH,))
+        s, a_b, r_b, s2, nd = S[idx], A[idx], R[idx], S2[idx], ND[idx]
+        with torch.no_grad():
+            noise = (torch.randn_like(a_b) * 0.2).clamp(-0.5, 0.5)
+            a2 = (torch.tanh(actor_t(s2)) + noise).clamp(-1, 1)
+            y = r_b + 0.99 * nd * torch.min(q1_t(torch.cat([s2, a2], 1)), q2_t(torch.cat([s2, a2], 1)))
+        sa = torch.cat([s, a_b], 1)
+        lq = F.mse_loss(q1(sa), y) + F.mse_loss(q2(sa), y)
+        opt_q.zero_grad()
+        lq.backward()
+        opt_q.step()
+        if (t - random_steps) % 2 == 1:
+            lpi = -q1(torch.cat([s, torch.tanh(actor(s))], 1)).mean()
+            opt_pi.zero_grad()
+            lpi.backward()
+            opt_pi.step()
+            with torch.no_grad():
+                for tgt, src in ((actor_t, actor), (q1_t, q1), (q2_t, q2)):
+                    for pt, ps in zip(tgt.parameters(), src.parameters()):
+                        pt.lerp_(ps, 0.005)
+    t1 = time.perf_counter()
+    return {"steps_per_s": steps / (t1 - t0), "peak_rss_mib": _peak_rss_mib()}
+
+
+RUNNERS = {"td3_rl": run_td3_rl, "sb3": run_sb3, "torchrl": run_torchrl, "plain": run_plain}
+
+
+def _child(args: argparse.Namespace) -> None:
+    import torch
+
+    torch.set_num_threads(2)
+    torch.manual_seed(0)
+    out = RUNNERS[args.child](args.random, args.steps, args.buffer, args.frames_per_batch)
+    print("RESULT " + json.dumps(out), flush=True)
+
+
+def measure(impl: str, args: argparse.Namespace, buffer: int | None = None) -> dict:
+    cmd = [
+        sys.executable, __file__, "--child", impl, "--random", str(args.random), "--steps", str(args.steps),
+        "--buffer", str(buffer or args.buffer), "--frames-per-batch", str(args.frames_per_batch),
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[len("RESULT "):])
+    raise RuntimeError(f"{impl} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--random", type=int, default=1000, help="untimed uniform-random warm-up steps (default 1000)")
+    p.add_argument("--steps", type=int, default=2000, help="timed training steps per measurement (default 2000)")
+    p.add_argument("--buffer", type=int, default=1_000_000, help="replay capacity (default 1M)")
+    p.add_argument("--frames-per-batch", type=int, default=50, help="collection batch of the TorchRL-based loops (default 50)")
+    p.add_argument("--repeats", type=int, default=3, help="alternating repeats; medians reported (default 3)")
+    p.add_argument("--only", nargs="+", choices=IMPLS, default=list(IMPLS), help="implementations to run")
+    p.add_argument("--buffer-sweep", action="store_true", help="td3_rl at buffer 10k vs 1M instead")
+    p.add_argument("--child", choices=IMPLS, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        return _child(args)
+
+    if args.buffer_sweep:
+        variants = [("td3_rl", 10_000), ("td3_rl", 1_000_000)]
+    else:
+        variants = [(impl, args.buffer) for impl in args.only]
+    results: dict[tuple[str, int], list[dict]] = {v: [] for v in variants}
+    for r in range(args.repeats):
+        order = variants[r % len(variants):] + variants[: r % len(variants)]
+        for impl, buf in order:
+            res = measure(impl, args, buf)
+            results[(impl, buf)].append(res)
+            print(f"  repeat {r + 1}: {impl:8s} buffer {buf:>9,d}: {res['steps_per_s']:7.1f} steps/s, peak RSS {res['peak_rss_mib']:.0f} MiB", flush=True)
+    med = {v: statistics.median(x["steps_per_s"] for x in rs) for v, rs in results.items()}
+    rss = {v: max(x["peak_rss_mib"] for x in rs) for v, rs in results.items()}
+    print()
+    print(f"{TASK_ID}, hidden {HIDDEN}, batch {BATCH}, UTD 1, CPU, 2 threads; "
+          f"{args.random} random + {args.steps} timed steps; median of {args.repeats}")
+    print(f"| implementation | buffer | env steps/s | peak RSS (MiB) | td3_rl / this |")
+    print(f"|---|---:|---:|---:|---:|")
+    ours = med.get(("td3_rl", args.buffer)) or next(iter(med.values()))
+    for (impl, buf), v in med.items():
+        print(f"| {impl} | {buf:,d} | {v:.1f} | {rss[(impl, buf)]:.0f} | {ours / v:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
