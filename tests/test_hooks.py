@@ -230,3 +230,13 @@ def test_no_priority_update_for_uniform_buffer():
     sample = rb.sample()
     _real_hook(loss, replay_buffer=rb).step(sample)
     assert "td_error" not in sample.keys()
+
+
+def test_docs_examples_run():
+    """docs/hook.md's examples (torchrl is imported above, so its INFO lines stay out)."""
+    import doctest
+    from pathlib import Path
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "hook.md"
+    result = doctest.testfile(str(doc), module_relative=False, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    assert result.failed == 0

@@ -202,3 +202,16 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
     assert [p.name for p in ck.list_checkpoints(tmp_path)] == ["step_000000100.pt", "step_000000200.pt"]
     good = ck.load_latest(tmp_path)
     assert all(torch.isfinite(v).all() for v in good["loss"].values() if v.is_floating_point())
+
+
+def test_docs_trainer_md(tmp_path):
+    """docs/trainer.md's example runs and its table lists every config field."""
+    import dataclasses
+    import doctest
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "trainer.md"
+    result = doctest.testfile(str(doc), module_relative=False, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    assert result.failed == 0
+    text = doc.read_text()
+    missing = [f.name for f in dataclasses.fields(TD3Config) if f"| `{f.name}` |" not in text]
+    assert not missing, f"docs/trainer.md lacks {missing}"
