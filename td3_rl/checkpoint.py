@@ -32,6 +32,7 @@ Example:
 
 from __future__ import annotations
 
+import copy
 import os
 import random
 import re
@@ -60,6 +61,8 @@ __all__ = [
     "set_rng_state",
     "env_state",
     "restore_env_state",
+    "buffer_state",
+    "load_buffer_state",
 ]
 
 FORMAT = "td3_rl.checkpoint"
@@ -289,6 +292,47 @@ def restore_env_state(env: EnvBase, state: dict[str, Any] | None, carrier: Tenso
     return True
 
 
+# --------------------------------------------------------------------------- replay buffer
+_TREES = ("_sum_tree", "_min_tree")
+
+
+def buffer_state(buffer: Any) -> dict[str, Any]:
+    """``buffer.state_dict()`` in a form ``weights_only`` loading accepts.
+
+    A PrioritizedSampler's segment trees are C++ objects holding numpy arrays;
+    they are stored as a tensor of their leaf values instead.
+    """
+    state = buffer.state_dict()
+    sampler = state.get("_sampler")
+    if isinstance(sampler, dict) and any(k in sampler for k in _TREES):
+        sampler = dict(sampler)
+        capacity = int(buffer.sampler._max_capacity)
+        index = torch.arange(capacity)
+        for key in _TREES:
+            if key in sampler and not isinstance(sampler[key], torch.Tensor):
+                sampler[key] = {"__leaf_values__": torch.as_tensor(sampler[key][index]).clone()}
+        state = {**state, "_sampler": sampler}
+    return state
+
+
+def load_buffer_state(buffer: Any, state: dict[str, Any]) -> None:
+    """Load :func:`buffer_state` output into a buffer built like the saved one."""
+    sampler = state.get("_sampler")
+    if isinstance(sampler, dict) and any(isinstance(sampler.get(k), dict) for k in _TREES):
+        sampler = dict(sampler)
+        index = None
+        for key in _TREES:
+            saved = sampler.get(key)
+            if isinstance(saved, dict) and "__leaf_values__" in saved:
+                values = saved["__leaf_values__"]
+                tree = copy.deepcopy(getattr(buffer.sampler, key))  # a fresh tree of the right kind
+                index = torch.arange(values.numel())
+                tree[index] = values
+                sampler[key] = tree
+        state = {**state, "_sampler": sampler}
+    buffer.load_state_dict(state)
+
+
 # --------------------------------------------------------------------------- payload
 def make_payload(
     *,
@@ -336,7 +380,7 @@ def make_payload(
             "action_high": action_high.detach().cpu(),
             "obs_dim": int(obs_dim),
         },
-        "replay_buffer": None if replay_buffer is None else replay_buffer.state_dict(),
+        "replay_buffer": None if replay_buffer is None else buffer_state(replay_buffer),
         "env": env,
         "rng": rng_state(),
     }

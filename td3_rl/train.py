@@ -19,7 +19,7 @@ Example (a few hundred steps of Pendulum; a real run uses a recipe):
     >>> from td3_rl.config import TD3Config
     >>> cfg = TD3Config(task="Pendulum-v1", total_steps=200, init_random_steps=100,
     ...                 hidden_sizes=(32, 32), batch_size=32, eval_every=0,
-    ...                 eval_episodes=1, progress=False, run_dir=tempfile.mkdtemp())
+    ...                 eval_episodes=1, progress=False, threads=1, run_dir=tempfile.mkdtemp())
     >>> summary = train(cfg)
     >>> summary["steps"], sorted(summary)
     (200, ['final_eval_mean', 'final_eval_std', 'run_dir', 'steps'])
@@ -319,7 +319,7 @@ def _restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any]) -> None:
         trainer.collected_frames = int(counters.get("collected_frames", payload["step"]))
         trainer._optim_count = int(counters.get("optim_count", run.hook.num_updates))
         if payload.get("replay_buffer") is not None:
-            run.replay_buffer.load_state_dict(payload["replay_buffer"])
+            ckpt.load_buffer_state(run.replay_buffer, payload["replay_buffer"])
     except (KeyError, RuntimeError, ValueError, TypeError) as err:
         raise ckpt.CheckpointError(f"checkpoint {payload.get('path')} does not fit this run: {err}") from err
     carrier = getattr(run.collector, "_carrier", None)
@@ -463,18 +463,22 @@ def train(config: TD3Config) -> dict[str, Any]:
         NonFiniteLossError: a loss became NaN/inf; the run stopped, the checkpoints
             already written are kept (the message names the last good one).
     """
-    trainer = build_trainer(config)
-    run: TD3Run = trainer.td3
+    threads = torch.get_num_threads()  # config.threads is for this run only
     try:
-        trainer.train()
-    except NonFiniteLossError as err:
-        last = run.last_checkpoint or "none (no checkpoint was written yet)"
-        raise NonFiniteLossError(
-            f"{err}. Training stopped at env step {trainer.collected_frames}; "
-            f"the last good checkpoint is {last}"
-        ) from err
+        trainer = build_trainer(config)
+        run: TD3Run = trainer.td3
+        try:
+            trainer.train()
+        except NonFiniteLossError as err:
+            last = run.last_checkpoint or "none (no checkpoint was written yet)"
+            raise NonFiniteLossError(
+                f"{err}. Training stopped at env step {trainer.collected_frames}; "
+                f"the last good checkpoint is {last}"
+            ) from err
+        finally:
+            run.eval_env.close()
     finally:
-        run.eval_env.close()
+        torch.set_num_threads(threads)
     ev = run.last_eval or {"mean": float("nan"), "std": float("nan")}
     return {
         "final_eval_mean": float(ev["mean"]),

@@ -122,6 +122,20 @@ def test_resume_continues_exactly(tmp_path, full_run):
     assert {s: evals[s] for s in (150, 300, 400)} == {int(r["step"]): r for r in _evals(full_run[0])}
 
 
+def test_prioritized_memmap_run_resumes_exactly(tmp_path):
+    per = dict(prioritized=True, buffer_storage="memmap", total_steps=300, eval_every=0, checkpoint_every=0)
+    whole = tmp_path / "whole"
+    train(_cfg(whole, **per))
+    assert list((whole / "replay").rglob("*.memmap"))
+    parts = tmp_path / "parts"
+    train(_cfg(parts, **{**per, "total_steps": 200}))
+    resumed = build_trainer(_cfg(parts, resume=True, **per))
+    sampler = resumed.td3.replay_buffer.sampler
+    assert len(resumed.td3.replay_buffer) == 200 and sampler._sum_tree.query(0, 200) > 0
+    resumed.train()
+    assert _same_params(_params(parts), _params(whole))
+
+
 def test_config_errors_touch_nothing(tmp_path):
     run_dir = tmp_path / "run"
     with pytest.raises(ValueError, match="tau"):
