@@ -206,8 +206,8 @@ class DelayedUpdateHook(OptimizationStepper):
             "last_actor_loss": None if self._last_actor_loss is None else float(self._last_actor_loss),
             "critic_optimizer": self.critic_optimizer.state_dict(),
             "actor_optimizer": self.actor_optimizer.state_dict(),
-            # SoftUpdate's state_dict is an nn.Module's (empty here): keep only ours.
-            "target_updater": updater_sd() if callable(updater_sd) and not isinstance(self.target_updater, torch.nn.Module) else {},
+            # The updater's own bookkeeping; the targets live in the loss's state_dict.
+            "target_updater": updater_sd() if callable(updater_sd) else {},
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:

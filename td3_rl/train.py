@@ -468,7 +468,8 @@ def train(config: TD3Config) -> dict[str, Any]:
         trainer = build_trainer(config)
         run: TD3Run = trainer.td3
         try:
-            trainer.train()
+            if trainer.collected_frames < trainer.total_frames:  # a resumed run may be done
+                trainer.train()
         except NonFiniteLossError as err:
             last = run.last_checkpoint or "none (no checkpoint was written yet)"
             raise NonFiniteLossError(

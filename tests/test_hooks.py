@@ -210,6 +210,28 @@ def test_targets_move_only_on_actor_steps():
     assert hook.target_updater.num_updates == 1
 
 
+def test_plain_torchrl_loss_and_soft_update():
+    """The hook drives TorchRL's own TD3Loss and SoftUpdate just as well."""
+    from torchrl.objectives import SoftUpdate
+    from torchrl.objectives import TD3Loss as TorchRLTD3Loss
+
+    loss = TorchRLTD3Loss(make_actor(SPEC, 3, hidden_sizes=(16,)), make_critic(SPEC, 3, hidden_sizes=(16,)), action_spec=SPEC)
+    hook = DelayedUpdateHook(
+        loss,
+        torch.optim.Adam(list(loss.qvalue_network_params.values(True, True))),
+        torch.optim.Adam(list(loss.actor_network_params.values(True, True))),
+        SoftUpdate(loss, tau=0.5),
+        policy_delay=2,
+    )
+    batch = _batch()
+    target = loss.target_actor_network_params.detach().clone()
+    hook.step(batch)
+    assert (loss.target_actor_network_params == target).all()
+    hook.step(batch)
+    assert not (loss.target_actor_network_params == target).all()
+    hook.load_state_dict(hook.state_dict())  # SoftUpdate's own state round-trips too
+
+
 def test_priorities_follow_td_error():
     loss = _real_loss()
     rb = make_replay_buffer(capacity=64, batch_size=16, prioritized=True, device="cpu")

@@ -173,6 +173,8 @@ def test_existing_run_and_mismatched_resume(tmp_path, full_run):
     # total_steps may change on resume: already done at 400, nothing more to do.
     more = build_trainer(_cfg(run_dir, resume=True, total_steps=450))
     assert more.collected_frames == 400
+    done = train(_cfg(run_dir, resume=True))  # already at total_steps: nothing to run
+    assert done["steps"] == 400 and done["final_eval_mean"] == pytest.approx(float(_evals(run_dir)[-1]["mean_return"]))
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path, full_run):
