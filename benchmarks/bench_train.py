@@ -9,7 +9,7 @@ medians over ``--repeats`` are reported with the ratios.
 
 Implementations:
 
-1. ``td3_rl``: ``td3_rl.train.build_trainer`` as the recipes run it;
+1. ``td3_rl``: ``td3_rl.training.build_trainer`` as the recipes run it;
 2. ``sb3``: Stable-Baselines3 TD3 with the same settings (``pip install .[bench]``);
 3. ``torchrl``: TorchRL's pieces as its docs assemble them: ``TD3Loss``,
    ``SoftUpdate``, ``Collector``, ``TensorDictReplayBuffer(LazyTensorStorage)``;
@@ -49,7 +49,7 @@ def _peak_rss_mib() -> float:
 # ---------------------------------------------------------------- td3_rl
 def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
     from td3_rl import TD3Config
-    from td3_rl.train import build_trainer
+    from td3_rl.training import build_trainer
 
     marks: list[tuple[int, float]] = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -22,8 +22,8 @@ _EXPORTS = {
     "TargetUpdater": "td3_rl.target",
     "DelayedUpdateHook": "td3_rl.hooks",
     "TD3Config": "td3_rl.config",
-    "train": "td3_rl.train",
-    "build_trainer": "td3_rl.train",
+    "train": "td3_rl.training",
+    "build_trainer": "td3_rl.training",
     "make_env": "td3_rl.envs",
     "TASKS": "td3_rl.envs",
 }

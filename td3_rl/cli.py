@@ -171,8 +171,7 @@ def check_config(config: TD3Config) -> None:
 
 def _train_and_report(config: TD3Config) -> dict[str, Any]:
     """Run :func:`td3_rl.train.train` and print where the results went."""
-    # import_module, not "import td3_rl.train": the package also exports a function named train
-    training = importlib.import_module("td3_rl.train")
+    training = importlib.import_module("td3_rl.training")
 
     # Raised before any work: an occupied run folder, --resume without a run or with
     # another config (ConfigMismatchError, a ValueError subclass).

@@ -98,7 +98,9 @@ class TransitionCollector:
         self.frames = 0
         self.episodes = 0
         self._seed = seed
-        low, high = action_bounds(env.action_spec)
+        # The actor may live on an accelerator; the env speaks numpy on the CPU.
+        self._device = next((p.device for p in actor.parameters()), torch.device("cpu"))
+        low, high = (b.to(self._device) for b in action_bounds(env.action_spec))
         self._low, self._high = low, high
         self._noise_std = (high - low) / 2 * self.exploration_noise
         self._obs: np.ndarray | None = None
@@ -131,14 +133,33 @@ class TransitionCollector:
         except Exception:  # noqa: BLE001 - closing twice is harmless
             pass
 
-    def state_dict(self) -> dict[str, int]:
-        """Frame and episode counters (the env's physics state is not saved)."""
-        return {"frames": self.frames, "episodes": self.episodes}
+    def state_dict(self) -> dict[str, Any]:
+        """Counters and the pending episode (current observation, return, length).
 
-    def load_state_dict(self, state: dict[str, int]) -> None:
-        """Restore counters; collection resumes with a fresh episode."""
+        The env's own state is not in here: with a pure-Python env, restoring it too
+        (see :mod:`td3_rl.checkpoint`) continues the same episode exactly; otherwise
+        call :meth:`reset` after loading to start a fresh episode.
+        """
+        return {
+            "frames": self.frames,
+            "episodes": self.episodes,
+            "obs": None if self._obs is None else torch.from_numpy(self._obs.copy()),
+            "ep_return": self._ep_return,
+            "ep_len": self._ep_len,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` output (the env is not re-seeded afterwards)."""
         self.frames = int(state["frames"])
         self.episodes = int(state.get("episodes", 0))
+        obs = state.get("obs")
+        self._obs = None if obs is None else np.asarray(obs, dtype=np.float32).copy()
+        self._ep_return = float(state.get("ep_return", 0.0))
+        self._ep_len = int(state.get("ep_len", 0))
+        self._seed = None
+
+    def reset(self) -> None:
+        """Drop the pending episode: the next step starts with an env reset."""
         self._obs = None
 
     def __iter__(self) -> Iterator[TensorDict]:
@@ -156,7 +177,7 @@ class TransitionCollector:
         self._ep_return, self._ep_len = 0.0, 0
 
     def _policy(self, obs: np.ndarray) -> np.ndarray:
-        x = torch.from_numpy(obs)
+        x = torch.from_numpy(obs).to(self._device)
         with torch.no_grad():
             if self._actor_fn is not None:
                 a = self._actor_fn(x)
@@ -165,10 +186,11 @@ class TransitionCollector:
             mode = exploration_type()
             if self.exploration_noise > 0 and (mode is None or mode == ExplorationType.RANDOM):
                 a = torch.clamp(torch.addcmul(a, torch.randn_like(a), self._noise_std), self._low, self._high)
-        return a.numpy()
+        return a.cpu().numpy()
 
     def _random_action(self) -> np.ndarray:
-        return (self._low + (self._high - self._low) * torch.rand(self._act_dim)).numpy()
+        low, high = self._low.cpu(), self._high.cpu()
+        return (low + (high - low) * torch.rand(self._act_dim)).numpy()
 
     def collect(self, n: int) -> TensorDict:
         """Step the env ``n`` times and return the transitions as a ``[n]`` TensorDict."""

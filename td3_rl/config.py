@@ -84,6 +84,7 @@ class TD3Config:
     # --- compute -----------------------------------------------------------
     device: str = _f("cpu", "Torch device for the networks and updates (cpu, cuda, cuda:1, ...).")
     threads: int = _f(0, "torch.set_num_threads for the run (0 = leave torch's default).")
+    collector: str = _f("lean", "Collector: 'lean' (td3_rl.collector.TransitionCollector, gymnasium envs, fastest) or 'torchrl' (torchrl.collectors.Collector).", choices=("lean", "torchrl"))
     compile: bool = _f(False, "torch.compile the update (faster after a warm-up where it measures faster).")
 
     # ------------------------------------------------------------------------
@@ -118,6 +119,7 @@ class TD3Config:
         need(self.eval_episodes >= 1, f"eval_episodes must be >= 1, got {self.eval_episodes}")
         need(self.logger in ("csv", "tensorboard", "wandb"), f"logger must be csv, tensorboard or wandb, got {self.logger!r}")
         need(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
+        need(self.collector in ("lean", "torchrl"), f"collector must be 'lean' or 'torchrl', got {self.collector!r}")
         need(self.threads >= 0, f"threads must be >= 0, got {self.threads}")
 
     @property

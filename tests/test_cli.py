@@ -23,14 +23,14 @@ RECIPES = sorted((Path(__file__).parents[1] / "recipes").glob("td3_*.py"))
 
 @pytest.fixture
 def fake_train(monkeypatch):
-    """Replace td3_rl.train with a module whose train() records the config it gets."""
+    """Replace td3_rl.training with a module whose train() records the config it gets."""
     calls: list[TD3Config] = []
 
     def train(config: TD3Config) -> dict:
         calls.append(config)
         return {"final_eval_mean": 12.5, "run_dir": str(config.resolved_run_dir)}
 
-    monkeypatch.setitem(sys.modules, "td3_rl.train", types.SimpleNamespace(train=train))
+    monkeypatch.setitem(sys.modules, "td3_rl.training", types.SimpleNamespace(train=train))
     return calls
 
 

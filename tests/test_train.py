@@ -15,7 +15,7 @@ from torchrl.trainers import Trainer
 import td3_rl.checkpoint as ck
 from td3_rl.config import TD3Config
 from td3_rl.hooks import DelayedUpdateHook, NonFiniteLossError
-from td3_rl.train import ConfigMismatchError, build_trainer, train
+from td3_rl.training import ConfigMismatchError, build_trainer, train
 
 # 400 steps: 100 random, then 6 batches of 50 updates; Pendulum episodes are 200 steps.
 BASE = dict(
@@ -152,7 +152,7 @@ def test_config_errors_touch_nothing(tmp_path):
 
 
 def test_logger_package_missing(tmp_path, monkeypatch):
-    import td3_rl.train as tr
+    import td3_rl.training as tr
 
     real = tr.importlib.util.find_spec
     monkeypatch.setattr(tr.importlib.util, "find_spec", lambda name: None if name == "wandb" else real(name))

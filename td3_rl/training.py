@@ -48,6 +48,7 @@ from torchrl.record.loggers import Logger
 from torchrl.trainers import Trainer
 
 from td3_rl import checkpoint as ckpt
+from td3_rl.collector import TransitionCollector
 from td3_rl.config import TD3Config
 from td3_rl.envs import make_env, resolve_env_id
 from td3_rl.evaluate import evaluate_policy
@@ -55,6 +56,7 @@ from td3_rl.exploration import AdditiveGaussianExploration
 from td3_rl.hooks import DelayedUpdateHook, NonFiniteLossError
 from td3_rl.loss import TD3Loss
 from td3_rl.networks import action_bounds, make_actor, make_critic
+from td3_rl.optim import make_optimizers
 from td3_rl.replay import make_replay_buffer
 from td3_rl.target import TargetUpdater
 
@@ -84,7 +86,7 @@ class TD3Run:
     updater: TargetUpdater
     hook: DelayedUpdateHook
     replay_buffer: Any
-    collector: Collector
+    collector: Collector | TransitionCollector
     logger: Logger | None
     action_low: torch.Tensor
     action_high: torch.Tensor
@@ -334,6 +336,29 @@ def _restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any]) -> None:
     ckpt.set_rng_state(payload["rng"])
 
 
+def _make_collector(cfg: TD3Config, env: EnvBase, actor: TensorDictModule, policy: TensorDictModule, device: torch.device):
+    """The lean collector by default (gymnasium envs); TorchRL's Collector on request."""
+    if cfg.collector == "lean":
+        # Same behaviour as the Collector below, a fraction of its per-step cost
+        # (benchmarks/bench_train.py): exact random phase, live actor weights.
+        return TransitionCollector(
+            env, actor, frames_per_batch=cfg.frames_per_batch, total_frames=-1,
+            init_random_frames=cfg.init_random_steps, exploration_noise=cfg.exploration_noise, seed=cfg.seed,
+        )
+    # TorchRL counts the random phase in whole batches: round up.
+    init_random = math.ceil(cfg.init_random_steps / cfg.frames_per_batch) * cfg.frames_per_batch
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=cfg.frames_per_batch,
+        total_frames=-1,  # the Trainer stops at total_steps
+        init_random_frames=init_random or None,
+        policy_device=device,
+        env_device="cpu",
+        storing_device="cpu",
+    )
+
+
 # --------------------------------------------------------------------------- API
 def build_trainer(config: TD3Config) -> Trainer:
     """Build the whole TD3 run as a ``torchrl.trainers.Trainer`` (nothing runs yet).
@@ -395,24 +420,12 @@ def build_trainer(config: TD3Config) -> Trainer:
     ).to(device)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
     updater = TargetUpdater(loss, tau=cfg.tau)
-    critic_opt = torch.optim.Adam(list(loss.qvalue_network_params.values(True, True)), lr=cfg.lr_critic)
-    actor_opt = torch.optim.Adam(list(loss.actor_network_params.values(True, True)), lr=cfg.lr_actor)
+    critic_opt, actor_opt = make_optimizers(loss, lr_critic=cfg.lr_critic, lr_actor=cfg.lr_actor)
     hook = DelayedUpdateHook(loss, critic_opt, actor_opt, updater, policy_delay=cfg.policy_delay)
 
     policy = TensorDictSequential(actor, AdditiveGaussianExploration(spec, sigma=cfg.exploration_noise).to(device))
     replay_buffer = make_replay_buffer(cfg)
-    # The collector's random phase is counted in whole batches: round up.
-    init_random = math.ceil(cfg.init_random_steps / cfg.frames_per_batch) * cfg.frames_per_batch
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=cfg.frames_per_batch,
-        total_frames=-1,  # the Trainer stops at total_steps
-        init_random_frames=init_random or None,
-        policy_device=device,
-        env_device="cpu",
-        storing_device="cpu",
-    )
+    collector = _make_collector(cfg, env, actor, policy, device)
     logger = _make_logger(cfg, run_dir)
 
     trainer = Trainer(
