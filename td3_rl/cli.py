@@ -176,7 +176,12 @@ def _train_and_report(config: TD3Config) -> dict[str, Any]:
     # Raised before any work: an occupied run folder, --resume without a run or with
     # another config (ConfigMismatchError, a ValueError subclass).
     mismatch = getattr(training, "ConfigMismatchError", FileExistsError)
-    with user_errors(FileNotFoundError, FileExistsError, mismatch):
+    from td3_rl.checkpoint import CheckpointError
+    from td3_rl.hooks import NonFiniteLossError
+
+    # NaN losses and damaged checkpoints keep what was saved; a missing logger
+    # package (tensorboard, wandb) fails before any work.
+    with user_errors(FileNotFoundError, FileExistsError, mismatch, NonFiniteLossError, CheckpointError, ImportError):
         summary = training.train(config)
     final = summary.get("final_eval_mean")
     print(f"{config.task}: final evaluation return {final if final is None else f'{final:.1f}'}; "
@@ -206,6 +211,8 @@ def run_recipe(config: TD3Config, argv: Sequence[str] | None = None, *, descript
         return _train_and_report(cfg)
     except CommandError as err:
         parser.exit(2, f"{parser.prog}: error: {err}\n")
+    except KeyboardInterrupt as err:  # td3_rl.training.TrainingInterrupted says where it saved
+        parser.exit(130, f"{parser.prog}: {err or 'interrupted'}\n")
 
 
 # --------------------------------------------------------------------------
@@ -323,6 +330,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CommandError as err:
         print(f"{parser.prog} {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as err:  # training saved a checkpoint first (TrainingInterrupted)
+        print(f"{parser.prog} {args.command}: {err or 'interrupted'}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

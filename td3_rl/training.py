@@ -60,12 +60,16 @@ from td3_rl.optim import make_optimizers
 from td3_rl.replay import make_replay_buffer
 from td3_rl.target import TargetUpdater
 
-__all__ = ["TD3Run", "build_trainer", "train", "ConfigMismatchError", "EVAL_SEED_OFFSET"]
+__all__ = ["TD3Run", "build_trainer", "train", "ConfigMismatchError", "TrainingInterrupted", "EVAL_SEED_OFFSET"]
 
 EVAL_SEED_OFFSET = 10_000
 # Fields a resumed run may change; anything else must match the saved run.
 RESUMABLE_FIELDS = ("resume", "total_steps", "progress", "run_dir")
 EVAL_COLUMNS = ("step", "mean_return", "std_return")
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Training was interrupted (Ctrl-C) after writing a checkpoint of the current step."""
 
 
 class ConfigMismatchError(ValueError):
@@ -475,6 +479,8 @@ def train(config: TD3Config) -> dict[str, Any]:
     Raises:
         NonFiniteLossError: a loss became NaN/inf; the run stopped, the checkpoints
             already written are kept (the message names the last good one).
+        TrainingInterrupted: Ctrl-C (KeyboardInterrupt); a checkpoint of the current
+            step was written first, so ``resume=True`` continues the run.
     """
     threads = torch.get_num_threads()  # config.threads is for this run only
     try:
@@ -489,6 +495,13 @@ def train(config: TD3Config) -> dict[str, Any]:
                 f"{err}. Training stopped at env step {trainer.collected_frames}; "
                 f"the last good checkpoint is {last}"
             ) from err
+        except KeyboardInterrupt:
+            now = int(trainer.collected_frames)
+            path = _Schedule(trainer, run).save(now)
+            raise TrainingInterrupted(
+                f"interrupted at env step {now}; checkpoint {path} written; "
+                f"continue with resume=True (td3-rl train --run-dir {run.run_dir} --resume)"
+            ) from None
         finally:
             run.eval_env.close()
     finally:
