@@ -264,6 +264,7 @@ class TD3Loss(LossModule):
             create_target_params=delay_qvalue,
             compare_against=compare,
         )
+        self._make_critic_params_leaves()
         device = next(iter(self.actor_network_params.values(True, True))).device
         self.register_buffer("max_action", high.to(device))
         self.register_buffer("min_action", low.to(device))
@@ -274,6 +275,21 @@ class TD3Loss(LossModule):
         self._qvalue_program = MLPProgram.from_module(self.qvalue_network) if fast_path else None
         if gamma is not None:
             self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+
+    def _make_critic_params_leaves(self) -> None:
+        """Stacking a single critic yields views of its parameters, not leaves: make them leaves.
+
+        With ``num_qvalue_nets=1``, ``TensorDict.from_modules`` returns ``unsqueeze``
+        views that an optimizer refuses; N >= 2 already gives fresh stacked Parameters.
+        """
+        params = self.qvalue_network_params
+        if all(t.is_leaf or not t.requires_grad for t in params.values(True, True)):
+            return
+        leaves = params.apply(
+            lambda t: nn.Parameter(t.detach().clone()) if t.requires_grad else t.detach().clone(),
+            filter_empty=False,
+        )
+        self.qvalue_network_params = TensorDictParams(leaves, no_convert=True)
 
     # ------------------------------------------------------------------ keys
     def _forward_value_estimator_keys(self, **kwargs) -> None:

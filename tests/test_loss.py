@@ -271,7 +271,13 @@ def test_single_critic_is_ddpg_style_target():
     batch = make_batch(low, high)
     lq, meta = loss.value_loss(batch)
     assert meta["td_error"].shape == (1, B)
+    params = [t for t in loss.qvalue_network_params.values(True, True) if t.requires_grad]
+    assert params and all(t.is_leaf for t in params)  # an optimizer accepts them
+    opt = torch.optim.Adam(params, lr=1e-2)
+    before = [t.detach().clone() for t in params]
     lq.backward()
+    opt.step()
+    assert all(not torch.equal(a, b) for a, b in zip(before, params))
 
 
 @pytest.mark.parametrize(
