@@ -335,5 +335,47 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
+# --------------------------------------------------------------------------
+# Sweeps and tables (issue 6): td3_rl.sweep, imported on use
+# --------------------------------------------------------------------------
+def _configure_sweep(p: argparse.ArgumentParser) -> None:
+    importlib.import_module("td3_rl.sweep").add_sweep_arguments(p)
+
+
+def _run_sweep(args: argparse.Namespace) -> int:
+    sweep = importlib.import_module("td3_rl.sweep")
+    with user_errors(sweep.SweepError):
+        return sweep.run_sweep_command(args)
+
+
+def _configure_table(p: argparse.ArgumentParser) -> None:
+    p.add_argument("paths", nargs="+", type=Path, metavar="SWEEP_OR_RUN_DIR",
+                   help="Sweep folders, run folders, or folders holding them.")
+    p.add_argument("--last", type=_int, default=10, metavar="N",
+                   help="Evaluations per seed averaged for the last-N column (default: 10, the paper's Table 2).")
+    p.add_argument("--group-by", default="sweep", metavar="FIELD",
+                   help="One row per sweep folder ('sweep', the default; runs outside a sweep by task) "
+                        "or per value of a config field (e.g. task, which pools ablations of a task).")
+    p.add_argument("--digits", type=_int, default=1, metavar="N", help="Decimals (default: 1).")
+
+
+def _run_table(args: argparse.Namespace) -> int:
+    from td3_rl.results import markdown_table, summarize
+
+    sweep = importlib.import_module("td3_rl.sweep")
+    with user_errors(FileNotFoundError, ValueError):
+        if args.last < 1:
+            raise ValueError(f"--last must be >= 1, got {args.last}")
+        rows = summarize(args.paths, key=sweep.group_key(args.group_by), last=args.last)
+    print(markdown_table(rows, sweep.table_columns(args.last, args.group_by), digits=args.digits))
+    return 0
+
+
+register_subcommand("sweep", "Run seeds of one task in parallel processes into a sweep folder (resumable).",
+                    _configure_sweep, _run_sweep)
+register_subcommand("table", "Markdown table of sweeps or runs: the paper's max average return and last-10 return.",
+                    _configure_table, _run_table)
+
+
 if __name__ == "__main__":
     sys.exit(main())

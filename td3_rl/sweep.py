@@ -1,0 +1,666 @@
+"""Seed sweeps: one task, several seeds, parallel processes, resumable.
+
+``td3-rl sweep --task hopper --seeds 0 1 2 [--workers 2] [--ablation no_cdq] [train options]``
+runs every seed as its own ``python -m td3_rl.cli train`` process, ``--workers``
+at a time, into one sweep folder::
+
+    runs/sweeps/<task>[-<ablation>]/
+        sweep.json          task, ablation, seeds, the options given, the shared config
+        seed<k>/            an ordinary run folder (config.json, evaluations.csv,
+            stdout.log      checkpoints/, logs/) plus the child's output
+
+Re-running the same command continues where the sweep stopped: a run whose
+newest checkpoint reached ``total_steps`` is skipped, a run with an older
+checkpoint is resumed (``train --resume``), a run that never wrote a checkpoint
+starts again in a cleared folder. Another task, ablation or setting in the same
+sweep folder is refused; a larger ``--total-steps`` extends every run, and more
+seeds join the sweep. :func:`run_jobs` is the process pool, also used by
+``benchmarks/bench_returns.py``.
+
+Example:
+    >>> sweep = Sweep("hopper", [0, 1], ablation="no_cdq", overrides={"total_steps": 2000})
+    >>> sweep.sweep_dir.as_posix(), sweep.run_dir(1).as_posix()
+    ('runs/sweeps/hopper-no_cdq', 'runs/sweeps/hopper-no_cdq/seed1')
+    >>> cfg = sweep.config(1, threads=1)
+    >>> cfg.num_critics, cfg.init_random_steps, cfg.total_steps, cfg.seed
+    (1, 1000, 2000, 1)
+    >>> config_to_args(cfg)[:6]
+    ['--task', 'hopper', '--seed', '1', '--total-steps', '2000']
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from td3_rl.config import TD3Config
+from td3_rl.envs import TASKS
+
+__all__ = [
+    "ABLATIONS",
+    "SweepError",
+    "Job",
+    "Sweep",
+    "base_config",
+    "config_to_args",
+    "cpu_count",
+    "checkpoint_step",
+    "run_progress",
+    "clear_run_dir",
+    "run_jobs",
+    "sweep_lock",
+    "group_key",
+    "table_columns",
+    "add_sweep_arguments",
+    "run_sweep_command",
+]
+
+# The paper's ablations (Fujimoto et al., 2018, Table 2) as plain config values.
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "none": {},
+    "no_cdq": {"num_critics": 1},  # one critic: no clipped double-Q
+    "no_delay": {"policy_delay": 1},  # actor and targets move every critic step
+    "no_smoothing": {"policy_noise": 0.0},  # no target policy smoothing
+    "ddpg_style": {"num_critics": 1, "policy_delay": 1, "policy_noise": 0.0},
+}
+SWEEP_FILE = "sweep.json"
+LOG_FILE = "stdout.log"
+# Fields that do not make runs different experiments: per seed, per machine, or the budget.
+NOT_IDENTITY = ("seed", "run_dir", "resume", "progress", "threads", "total_steps")
+# Options of `td3-rl train` that a sweep sets itself.
+_SWEEP_OWNED = ("seed", "run_dir", "resume")
+
+
+class SweepError(Exception):
+    """A user mistake in a sweep (bad options, a sweep folder of another experiment)."""
+
+
+# --------------------------------------------------------------------------- configs
+def base_config(task: str) -> TD3Config:
+    """The recipe settings of a task: the paper's defaults, the task's random start steps.
+
+    Example:
+        >>> base_config("halfcheetah").init_random_steps, base_config("walker2d").init_random_steps
+        (10000, 1000)
+    """
+    default = TD3Config()
+    steps = TASKS[task].init_random_steps if task in TASKS else default.init_random_steps
+    return default.replace(task=task, init_random_steps=steps)
+
+
+def _arg(value: Any) -> list[str]:
+    if isinstance(value, tuple):
+        return [str(v) for v in value]
+    return [repr(value) if isinstance(value, float) else str(value)]
+
+
+def config_to_args(config: TD3Config) -> list[str]:
+    """``td3-rl train`` options that rebuild ``config``: the task, the seed, then every
+    field that differs from :class:`TD3Config`'s defaults.
+
+    Example:
+        >>> import argparse
+        >>> from td3_rl.cli import add_config_arguments, config_from_args
+        >>> cfg = TD3Config(task="ant", seed=2, tau=0.01, hidden_sizes=(64, 64), progress=False)
+        >>> config_to_args(cfg)
+        ['--task', 'ant', '--seed', '2', '--hidden-sizes', '64', '64', '--tau', '0.01', '--no-progress']
+        >>> parser = argparse.ArgumentParser()
+        >>> add_config_arguments(parser, TD3Config())
+        >>> config_from_args(parser.parse_args(config_to_args(cfg)), TD3Config()) == cfg
+        True
+    """
+    default = TD3Config()
+    args = ["--task", config.task, "--seed", str(config.seed)]
+    for f in fields(TD3Config):
+        value = getattr(config, f.name)
+        if f.name in ("task", "seed") or value == getattr(default, f.name):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(value, bool):
+            args.append(flag if value else "--no-" + flag[2:])
+        else:
+            args += [flag, *_arg(value)]
+    return args
+
+
+def cpu_count() -> int:
+    """CPUs this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+# --------------------------------------------------------------------------- run folders
+def checkpoint_step(run_dir: str | Path) -> int | None:
+    """Step of a run's newest checkpoint (from its file name), ``None`` without one.
+
+    Reads the names ``td3_rl.checkpoint`` writes (``checkpoints/step_<N>.pt``)
+    without importing torch, so the sweep's parent process stays light.
+
+    Example:
+        >>> import tempfile
+        >>> run = Path(tempfile.mkdtemp())
+        >>> checkpoint_step(run) is None
+        True
+        >>> (run / "checkpoints").mkdir()
+        >>> for name in ("step_000000300.pt", "step_000001200.pt", ".step_000001500.pt.tmp-1"):
+        ...     _ = (run / "checkpoints" / name).write_bytes(b"")
+        >>> checkpoint_step(run)
+        1200
+    """
+    steps = []
+    for p in (Path(run_dir) / "checkpoints").glob("step_*.pt"):
+        with contextlib.suppress(ValueError):
+            steps.append(int(p.stem[len("step_"):]))
+    return max(steps) if steps else None
+
+
+def _last_line(path: Path) -> str | None:
+    """The last non-empty line of a text file, read from its end."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 512))
+            lines = f.read().decode(errors="replace").strip().splitlines()
+    except OSError:
+        return None
+    return lines[-1] if lines else None
+
+
+def run_progress(run_dir: str | Path) -> tuple[int | None, int | None, float | None]:
+    """``(step, last_eval_step, last_eval_return)`` of a run that may still be writing.
+
+    The step is the newest one found in ``evaluations.csv`` and the CSV logger's
+    ``logs/scalars/*.csv`` (written every batch once updates start).
+
+    Example:
+        >>> import tempfile
+        >>> run = Path(tempfile.mkdtemp())
+        >>> run_progress(run)
+        (None, None, None)
+        >>> _ = (run / "evaluations.csv").write_text("step,mean_return,std_return\\n300,-512.5,3.0\\n")
+        >>> (run / "logs" / "scalars").mkdir(parents=True)
+        >>> _ = (run / "logs" / "scalars" / "loss_actor.csv").write_text("350,1.5\\n400,1.25\\n")
+        >>> run_progress(run)
+        (400, 300, -512.5)
+    """
+    run_dir = Path(run_dir)
+    step = eval_step = eval_return = None
+    line = _last_line(run_dir / "evaluations.csv")
+    if line and not line.startswith("step"):
+        with contextlib.suppress(ValueError, IndexError):
+            cells = line.split(",")
+            eval_step, eval_return = int(float(cells[0])), float(cells[1])
+            step = eval_step
+    for scalars in (run_dir / "logs" / "scalars").glob("*.csv"):
+        line = _last_line(scalars)
+        with contextlib.suppress(ValueError, TypeError, AttributeError):
+            step = max(step or 0, int(float(line.split(",", 1)[0])))
+    return step, eval_step, eval_return
+
+
+def clear_run_dir(run_dir: str | Path, keep: Sequence[str] = (LOG_FILE,)) -> None:
+    """Empty a run folder except ``keep`` (a run restarted from scratch needs an empty folder)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return
+    for p in run_dir.iterdir():
+        if p.name in keep:
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------- the pool
+@dataclass
+class Job:
+    """One run of a pool: a command writing into a run folder.
+
+    Attributes:
+        name: how progress lines name it (``"seed 1"``).
+        run_dir: its run folder; the command's output goes to ``run_dir/stdout.log``.
+        total_steps: the budget, for progress lines.
+        argv: the command; ``None`` when there is nothing to do (finished).
+        status: what the pool prints when it starts (``"starting"``, ``"resuming from step 300"``).
+        finished: whether the run is complete (checked after the command exits).
+        before: run just before the command starts (clear a stale folder, write settings).
+        env: extra environment variables of the command.
+    """
+
+    name: str
+    run_dir: Path
+    total_steps: int
+    argv: list[str] | None
+    status: str
+    finished: Callable[[], bool]
+    before: Callable[[], None] | None = None
+    env: dict[str, str] = field(default_factory=dict)
+
+
+def _child_setup() -> None:  # pragma: no cover (runs in the child, before exec)
+    """Make SIGINT reach the child as Ctrl-C (it saves a checkpoint), also when the pool
+    was started with SIGINT ignored (``cmd &`` in a script); on Linux send it SIGINT
+    when the pool dies, even by SIGKILL."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGINT)  # 1 = PR_SET_PDEATHSIG
+
+
+def _start(job: Job) -> tuple[subprocess.Popen, Any]:
+    if job.before is not None:
+        job.before()
+    job.run_dir.mkdir(parents=True, exist_ok=True)
+    log = open(job.run_dir / LOG_FILE, "a")
+    log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(job.argv or [])}\n")
+    log.flush()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", **job.env}
+    proc = subprocess.Popen(
+        job.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+        start_new_session=True,  # Ctrl-C reaches the pool only; it stops the children itself
+        preexec_fn=_child_setup,
+    )
+    return proc, log
+
+
+def _progress_line(job: Job) -> str:
+    step, _, eval_return = run_progress(job.run_dir)
+    text = f"{job.name}: {step or 0}/{job.total_steps} steps"
+    return text + (f", last eval {eval_return:.1f}" if eval_return is not None else ", no eval yet")
+
+
+def _log_tail(path: Path, lines: int = 3) -> str:
+    try:
+        tail = path.read_text(errors="replace").strip().splitlines()[-lines:]
+    except OSError:
+        return ""
+    return "\n".join("    " + line for line in tail)
+
+
+def _stop(running: dict[subprocess.Popen, tuple[Job, Any, float]], grace_s: float = 60.0) -> None:
+    for proc in running:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, signal.SIGINT)  # td3-rl train saves a checkpoint, then exits
+    deadline = time.monotonic() + grace_s
+    for proc, (_, log, _) in running.items():
+        try:
+            proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        log.close()
+
+
+class _Terminated(Exception):
+    """SIGTERM to the pool: stop the children like Ctrl-C does."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise _Terminated()
+
+
+def run_jobs(
+    jobs: Sequence[Job],
+    workers: int,
+    *,
+    progress_every: float = 30.0,
+    poll_s: float = 0.2,
+    out: Callable[[str], None] = print,
+) -> dict[str, int | None]:
+    """Run the jobs' commands, ``workers`` at a time; print progress lines.
+
+    Finished jobs (``argv`` is ``None``) are only reported. Every ``progress_every``
+    seconds a line per running job gives its step and last evaluation. On Ctrl-C
+    or SIGTERM the running commands get SIGINT (SIGKILL 60 s later: time to
+    save a checkpoint) and ``KeyboardInterrupt`` propagates; re-running picks up
+    from their last checkpoints. A failed command does not stop the others.
+
+    Returns:
+        Job name -> exit code (``None``: skipped as finished; ``0`` with an
+        unfinished run counts as a failure, code 1).
+
+    Example:
+        >>> import tempfile
+        >>> run = Path(tempfile.mkdtemp())
+        >>> job = Job("demo", run, 1, [sys.executable, "-c", "print('hi')"], "starting",
+        ...           finished=lambda: True)
+        >>> run_jobs([job, Job("done", run, 1, None, "finished", lambda: True)], 2, out=lambda s: None)
+        {'done': None, 'demo': 0}
+        >>> (run / "stdout.log").read_text().splitlines()[-1]
+        'hi'
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    codes: dict[str, int | None] = {}
+    pending = []
+    for job in jobs:
+        out(f"{job.name}: {job.status}")
+        if job.argv is None:
+            codes[job.name] = None
+        else:
+            pending.append(job)
+    running: dict[subprocess.Popen, tuple[Job, Any, float]] = {}
+    old_handler = None
+    with contextlib.suppress(ValueError):  # only the main thread may set handlers
+        old_handler = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        last_report = time.monotonic()
+        while pending or running:
+            while pending and len(running) < workers:
+                job = pending.pop(0)
+                proc, log = _start(job)
+                running[proc] = (job, log, time.monotonic())
+            time.sleep(poll_s)
+            for proc in [p for p in running if p.poll() is not None]:
+                job, log, started = running.pop(proc)
+                log.close()
+                code = proc.returncode
+                if code == 0 and not job.finished():
+                    code = 1
+                codes[job.name] = code
+                took = f"{time.monotonic() - started:.0f} s"
+                if code == 0:
+                    out(f"{_progress_line(job)} - done ({took})")
+                else:
+                    why = f"exit {code}" if proc.returncode else f"exited before step {job.total_steps}"
+                    out(f"{job.name}: FAILED ({why}) after {took}; "
+                        f"see {job.run_dir / LOG_FILE}:\n{_log_tail(job.run_dir / LOG_FILE)}")
+            if running and time.monotonic() - last_report >= progress_every:
+                last_report = time.monotonic()
+                for job, _, _ in running.values():
+                    out(_progress_line(job))
+    except (KeyboardInterrupt, _Terminated):
+        out(f"interrupted: stopping {len(running)} run(s) (each saves a checkpoint)")
+        _stop(running)
+        raise KeyboardInterrupt("interrupted; run the same command again to resume") from None
+    except BaseException:  # a bug or a closed stdout: leave no run behind
+        _stop(running)
+        raise
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGTERM, old_handler)
+    return codes
+
+
+@contextlib.contextmanager
+def sweep_lock(folder: str | Path) -> Iterator[None]:
+    """Hold ``<folder>/.lock`` so that two sweeps never run in one folder at once.
+
+    Raises:
+        SweepError: another process holds the lock.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover (Windows: no lock)
+        yield
+        return
+    with open(folder / ".lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise SweepError(f"another sweep is running in {folder} (it holds {folder / '.lock'})") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+# --------------------------------------------------------------------------- sweeps
+@dataclass
+class Sweep:
+    """The seeds of one task and one setting, each in ``<sweep_dir>/seed<k>``.
+
+    Attributes:
+        task: a task name or gymnasium id.
+        seeds: the seeds.
+        ablation: a key of :data:`ABLATIONS`.
+        overrides: config fields set on top of :func:`base_config` (not ``seed``,
+            ``run_dir``, ``resume``).
+        sweep_dir: the sweep folder; default ``runs/sweeps/<task>`` or
+            ``runs/sweeps/<task>-<ablation>``.
+    """
+
+    task: str
+    seeds: list[int]
+    ablation: str = "none"
+    overrides: dict[str, Any] = field(default_factory=dict)
+    sweep_dir: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.ablation not in ABLATIONS:
+            raise SweepError(f"unknown ablation {self.ablation!r}: use one of {', '.join(ABLATIONS)}")
+        if not self.seeds:
+            raise SweepError("give at least one seed")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise SweepError(f"seeds repeat: {self.seeds}")
+        owned = sorted(set(self.overrides) & set(_SWEEP_OWNED))
+        if owned:
+            raise SweepError(f"a sweep sets {', '.join(owned)} itself (use --seeds and --sweep-dir; "
+                             "re-running a sweep resumes it)")
+        for key, value in ABLATIONS[self.ablation].items():
+            if key in self.overrides and self.overrides[key] != value:
+                raise SweepError(f"--ablation {self.ablation} sets {key}={value!r}, "
+                                 f"but {key}={self.overrides[key]!r} was given")
+        name = self.task if self.ablation == "none" else f"{self.task}-{self.ablation}"
+        self.sweep_dir = Path(self.sweep_dir) if self.sweep_dir else Path("runs") / "sweeps" / name
+        try:
+            self.template.validate()
+        except ValueError as err:
+            raise SweepError(str(err)) from err
+
+    @property
+    def template(self) -> TD3Config:
+        """The config every seed shares (its own seed and run folder aside)."""
+        return base_config(self.task).replace(**self.overrides, **ABLATIONS[self.ablation])
+
+    def run_dir(self, seed: int) -> Path:
+        """``<sweep_dir>/seed<seed>``."""
+        return self.sweep_dir / f"seed{seed}"
+
+    def config(self, seed: int, threads: int) -> TD3Config:
+        """The config of one seed's fresh run (``threads`` unless the options set it)."""
+        cfg = self.template.replace(seed=seed, run_dir=str(self.run_dir(seed)), progress=False)
+        return cfg if "threads" in self.overrides else cfg.replace(threads=threads)
+
+    def identity(self) -> dict[str, Any]:
+        """The shared config without the fields that may change between invocations."""
+        return {k: v for k, v in self.template.to_dict().items() if k not in NOT_IDENTITY}
+
+    def record(self) -> None:
+        """Check ``sweep.json`` against this sweep, then write it (seeds joined).
+
+        Raises:
+            SweepError: the folder holds a sweep of another task, ablation or config.
+        """
+        path = self.sweep_dir / SWEEP_FILE
+        seeds = list(self.seeds)
+        if path.is_file():
+            try:
+                saved = json.loads(path.read_text())
+                saved_task, saved_ablation, saved_config = saved["task"], saved["ablation"], saved["config"]
+            except (ValueError, KeyError, TypeError) as err:
+                raise SweepError(f"{path} is not a sweep file ({err}); move it away or use another --sweep-dir") from err
+            diffs = [f"task: saved {saved_task!r}, given {self.task!r}"] if saved_task != self.task else []
+            if saved_ablation != self.ablation:
+                diffs.append(f"ablation: saved {saved_ablation!r}, given {self.ablation!r}")
+            mine = self.identity()
+            diffs += [f"{k}: saved {saved_config.get(k)!r}, given {mine.get(k)!r}"
+                      for k in sorted(set(mine) | set(saved_config)) if saved_config.get(k) != mine.get(k)]
+            if diffs:
+                raise SweepError(f"sweep folder {self.sweep_dir} holds another experiment ("
+                                 + "; ".join(diffs) + "); use the same options or another --sweep-dir")
+            seeds = list(saved.get("seeds", [])) + [s for s in seeds if s not in saved.get("seeds", [])]
+        self.sweep_dir.mkdir(parents=True, exist_ok=True)
+        _write_json(path, {
+            "task": self.task, "ablation": self.ablation, "seeds": seeds,
+            "overrides": {k: list(v) if isinstance(v, tuple) else v for k, v in self.overrides.items()},
+            "total_steps": self.template.total_steps, "config": self.identity(),
+        })
+
+    def jobs(self, threads: int) -> list[Job]:
+        """One :class:`Job` per seed, from the state of its run folder (see the module doc)."""
+        total = self.template.total_steps
+        train = [sys.executable, "-m", "td3_rl.cli", "train"]
+        jobs = []
+        for seed in self.seeds:
+            run_dir = self.run_dir(seed)
+            step = checkpoint_step(run_dir)
+            finished = (lambda d=run_dir: (checkpoint_step(d) or 0) >= total)
+            if step is not None and step >= total:
+                argv, status, before, job_threads = None, f"finished ({step}/{total} steps), skipped", None, threads
+            elif step is not None:
+                argv = train + ["--run-dir", str(run_dir), "--resume", "--total-steps", str(total), "--no-progress"]
+                status, before = f"resuming from step {step} of {total}", None
+                job_threads = _saved_threads(run_dir) or threads  # a resumed run keeps its config
+            else:
+                cfg = self.config(seed, threads)
+                argv, job_threads = train + config_to_args(cfg), cfg.threads or threads
+                stale = run_dir.is_dir() and any(p.name != LOG_FILE for p in run_dir.iterdir())
+                status = "restarting (it stopped before its first checkpoint)" if stale else "starting"
+                before = (lambda d=run_dir: clear_run_dir(d)) if stale else None
+            n = str(job_threads)
+            jobs.append(Job(f"seed {seed}", run_dir, total, argv, status, finished, before,
+                            env={"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n}))
+        return jobs
+
+
+def _saved_threads(run_dir: Path) -> int | None:
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        return int(json.loads((run_dir / "config.json").read_text())["threads"]) or None
+    return None
+
+
+# --------------------------------------------------------------------------- tables
+def _sweep_label(curve: Any) -> str:
+    """The sweep folder's name for runs inside a sweep, else the task."""
+    for folder in (curve.run_dir.parent, curve.run_dir):
+        if (folder / SWEEP_FILE).is_file():
+            return folder.name
+    return curve.task
+
+
+def group_key(name: str) -> str | Callable[[Any], str]:
+    """A ``results.summarize`` key: ``"sweep"`` groups by sweep folder, anything else is a config field.
+
+    Example:
+        >>> group_key("task"), callable(group_key("sweep"))
+        ('task', True)
+    """
+    return _sweep_label if name == "sweep" else name
+
+
+def table_columns(last: int = 10, group: str = "task") -> list[tuple[str, str | tuple[str, str]]]:
+    """``results.markdown_table`` columns of ``td3-rl table``.
+
+    Example:
+        >>> [h for h, _ in table_columns(5, "sweep")]
+        ['sweep', 'seeds', 'steps', 'max avg return (Table 1)', 'step of max', 'last-5 avg return']
+    """
+    return [
+        (group, "task"),
+        ("seeds", "runs"),
+        ("steps", "steps"),
+        ("max avg return (Table 1)", ("max_mean", "max_std")),
+        ("step of max", "max_step"),
+        (f"last-{last} avg return", ("last_mean", "last_std")),
+    ]
+
+
+# --------------------------------------------------------------------------- command
+def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``td3-rl sweep``: its own, then every train option."""
+    from td3_rl.cli import _int, add_config_arguments
+
+    parser.description = (
+        "Run several seeds of one task as parallel processes into one sweep folder; "
+        "re-run the same command to resume. Defaults are the task's recipe settings "
+        "(init_random_steps 1e4 for halfcheetah, ant, humanoid, 1e3 otherwise)."
+    )
+    parser.add_argument("--seeds", type=_int, nargs="+", required=True, metavar="N", help="Seeds to run.")
+    parser.add_argument("--workers", type=_int, metavar="N",
+                        help="Runs at a time (default: min(number of seeds, CPUs)).")
+    parser.add_argument("--sweep-dir", type=Path, metavar="DIR",
+                        help="Sweep folder (default: runs/sweeps/<task>, or runs/sweeps/<task>-<ablation>).")
+    parser.add_argument("--ablation", choices=tuple(ABLATIONS), default="none",
+                        help="The paper's ablations: no_cdq (num_critics=1), no_delay (policy_delay=1), "
+                             "no_smoothing (policy_noise=0), ddpg_style (all three). Default: none.")
+    parser.add_argument("--progress-every", type=float, default=30.0, metavar="SECONDS",
+                        help="Seconds between progress lines (default: 30).")
+    add_config_arguments(parser, TD3Config())
+    for action in parser._actions:
+        if action.dest in _SWEEP_OWNED + ("progress",):  # set by the sweep: hidden, refused
+            action.help = argparse.SUPPRESS
+        elif action.dest == "task":
+            action.required = True
+            action.help = action.help.split(" (default:")[0] + " (required)"
+
+
+def run_sweep_command(args: argparse.Namespace) -> int:
+    """Run ``td3-rl sweep``: check and record the sweep, run its jobs, print its table.
+
+    Returns:
+        0 when every run finished, 1 otherwise.
+
+    Raises:
+        SweepError: a user mistake (nothing was started).
+    """
+    from td3_rl.cli import config_from_args
+    from td3_rl.envs import resolve_env_id
+
+    given = config_from_args(args, TD3Config())
+    names = {f.name for f in fields(TD3Config)}
+    overrides = {k: getattr(given, k) for k in names - {"task", "progress"} if hasattr(args, k)}
+    try:
+        resolve_env_id(args.task)
+    except ValueError as err:
+        raise SweepError(str(err)) from err
+    sweep = Sweep(args.task, list(args.seeds), ablation=args.ablation, overrides=overrides, sweep_dir=args.sweep_dir)
+    workers = args.workers or min(len(sweep.seeds), cpu_count())
+    if workers < 1:
+        raise SweepError(f"--workers must be >= 1, got {workers}")
+    threads = max(1, cpu_count() // workers)
+    with sweep_lock(sweep.sweep_dir):
+        sweep.record()
+        print(f"sweep {sweep.sweep_dir}: {args.task}, ablation {sweep.ablation}, seeds {sweep.seeds}, "
+              f"{workers} at a time, {threads} thread(s) each")
+        codes = run_jobs(sweep.jobs(threads), workers, progress_every=args.progress_every)
+    _print_table(sweep.sweep_dir)
+    failed = [name for name, code in codes.items() if code not in (None, 0)]
+    if failed:
+        print(f"{len(failed)} run(s) failed: {', '.join(failed)}; fix and re-run the same command to resume")
+    return 1 if failed else 0
+
+
+def _print_table(folder: Path, last: int = 10) -> None:
+    from td3_rl.results import markdown_table, summarize
+
+    try:
+        rows = summarize([folder], key=_sweep_label, last=last)
+    except (FileNotFoundError, ValueError):
+        return  # nothing evaluated yet
+    print(markdown_table(rows, table_columns(last, "sweep")))
+
