@@ -25,8 +25,11 @@ setup: $(STAMP)
 train: $(STAMP)
 	$(PY) recipes/td3_halfcheetah.py $(ARGS)
 
+# A few minutes: learning curve, checkpoint, video and plot in runs/demo (replaced each time).
 demo: $(STAMP)
-	$(PY) recipes/td3_inverted_pendulum.py --total-steps 5000 --init-random-steps 1000 --eval-every 2500 --eval-episodes 3 --run-dir runs/demo $(ARGS)
+	rm -rf runs/demo
+	$(PY) recipes/td3_inverted_pendulum.py --total-steps 6000 --eval-every 2000 --eval-episodes 5 --video --run-dir runs/demo $(ARGS)
+	$(VENV)/bin/td3-rl plot runs/demo -o runs/demo/curves.png
 
 test: $(STAMP)
 	$(PY) -m pytest $(ARGS)
