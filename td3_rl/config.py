@@ -85,7 +85,6 @@ class TD3Config:
     device: str = _f("cpu", "Torch device for the networks and updates (cpu, cuda, cuda:1, ...).")
     threads: int = _f(0, "torch.set_num_threads for the run (0 = leave torch's default).")
     collector: str = _f("lean", "Collector: 'lean' (td3_rl.collector.TransitionCollector, gymnasium envs, fastest) or 'torchrl' (torchrl.collectors.Collector).", choices=("lean", "torchrl"))
-    compile: bool = _f(False, "torch.compile the update (faster after a warm-up where it measures faster).")
 
     # ------------------------------------------------------------------------
     def validate(self) -> None:

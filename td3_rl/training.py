@@ -32,7 +32,6 @@ import dataclasses
 import importlib.util
 import math
 import random
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -400,8 +399,6 @@ def build_trainer(config: TD3Config) -> Trainer:
     run_dir, payload = _prepare_run_dir(cfg)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
-    if cfg.compile:
-        warnings.warn("compile=True is not implemented yet; training runs eagerly", stacklevel=2)
     device = torch.device(cfg.device)
     _seed_everything(cfg.seed)
 
