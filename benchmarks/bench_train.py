@@ -67,11 +67,14 @@ def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int
         trainer.register_op("pre_steps_log", mark)
         trainer.train()
         trainer.td3.eval_env.close()
+        # What the full-capacity storage reserves (RSS grows only as it fills).
+        storage = trainer.td3.replay_buffer.storage._storage
+        buffer_mib = storage.bytes() / 2**20
     # marks[k] = frames after batch k; updates of batch k run after marks[k].
     start = next(i for i, (f, _) in enumerate(marks) if f > random_steps)
     f0, t0 = marks[start]
     f1, t1 = marks[-1]
-    return {"steps_per_s": (f1 - f0) / (t1 - t0), "peak_rss_mib": _peak_rss_mib()}
+    return {"steps_per_s": (f1 - f0) / (t1 - t0), "peak_rss_mib": _peak_rss_mib(), "buffer_mib": buffer_mib}
 
 
 # ------------------------------------------------------------------- SB3
@@ -276,7 +279,8 @@ def main(argv: list[str] | None = None) -> None:
         for impl, buf in order:
             res = measure(impl, args, buf)
             results[(impl, buf)].append(res)
-            print(f"  repeat {r + 1}: {impl:8s} buffer {buf:>9,d}: {res['steps_per_s']:7.1f} steps/s, peak RSS {res['peak_rss_mib']:.0f} MiB", flush=True)
+            extra = f", storage {res['buffer_mib']:.0f} MiB" if "buffer_mib" in res else ""
+            print(f"  repeat {r + 1}: {impl:8s} buffer {buf:>9,d}: {res['steps_per_s']:7.1f} steps/s, peak RSS {res['peak_rss_mib']:.0f} MiB{extra}", flush=True)
     med = {v: statistics.median(x["steps_per_s"] for x in rs) for v, rs in results.items()}
     rss = {v: max(x["peak_rss_mib"] for x in rs) for v, rs in results.items()}
     print()
