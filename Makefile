@@ -37,7 +37,9 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,bench]"
 	$(PY) benchmarks/bench_update.py
+	$(PY) benchmarks/bench_collect.py
 	$(PY) benchmarks/bench_train.py
+	$(PY) benchmarks/bench_train.py --buffer-sweep
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
