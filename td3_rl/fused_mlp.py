@@ -34,7 +34,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from td3_rl.networks import MLP, ScaleToBounds, _Actor
+from td3_rl.networks import MLP, ScaleToBounds, _Actor, ensemble_linear
 
 __all__ = ["MLPProgram"]
 
@@ -152,18 +152,7 @@ class MLPProgram:
         h = x
         for op in self.ops:
             if op.kind == "linear":
-                w, b = next(it), next(it)
-                n, out_f, in_f = w.shape
-                if h.dim() == 2:
-                    if b is None:
-                        flat = h @ w.reshape(n * out_f, in_f).t()
-                    else:
-                        flat = torch.addmm(b.reshape(-1), h, w.reshape(n * out_f, in_f).t())
-                    h = flat.view(h.shape[0], n, out_f).transpose(0, 1)
-                elif b is None:
-                    h = torch.bmm(h, w.transpose(1, 2))
-                else:
-                    h = torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))
+                h = ensemble_linear(h, next(it), next(it))
             elif op.kind == "act":
                 h = op.fn(h)
             else:

@@ -171,6 +171,27 @@ def make_critic(
     )
 
 
+def ensemble_linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+    """One linear layer of ``N`` stacked networks: ``[B, in]`` (shared) or ``[N, B, in]`` -> ``[N, B, out]``.
+
+    Args:
+        h: the layer input, shared by all members (2-D) or one per member (3-D).
+        w: ``[N, out, in]`` (``nn.Linear`` layout, stacked).
+        b: ``[N, out]`` or None.
+
+    On a shared input this is one wide GEMM over the members' concatenated weights;
+    otherwise a batched GEMM.
+    """
+    n, out_f, in_f = w.shape
+    if h.dim() == 2:
+        wide = w.reshape(n * out_f, in_f).t()
+        flat = h @ wide if b is None else torch.addmm(b.reshape(-1), h, wide)
+        return flat.view(h.shape[0], n, out_f).transpose(0, 1)
+    if b is None:
+        return torch.bmm(h, w.transpose(1, 2))
+    return torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))
+
+
 def ensemble_mlp(
     x: torch.Tensor,
     weights: Sequence[torch.Tensor],
@@ -186,20 +207,10 @@ def ensemble_mlp(
 
     Returns:
         ``[N, B, out]``.
-
-    The first layer on a shared input is one wide GEMM over the concatenated
-    weights; the rest are batched GEMMs.
     """
-    n = weights[0].shape[0]
-    w0, b0 = weights[0], biases[0]
-    if x.dim() == 2:
-        out0 = w0.shape[1]
-        h = torch.addmm(b0.reshape(-1), x, w0.reshape(n * out0, -1).t())
-        h = h.view(x.shape[0], n, out0).transpose(0, 1)
-    else:
-        h = torch.baddbmm(b0.unsqueeze(1), x, w0.transpose(1, 2))
+    h = ensemble_linear(x, weights[0], biases[0])
     for w, b in zip(weights[1:], biases[1:]):
-        h = torch.baddbmm(b.unsqueeze(1), activation(h), w.transpose(1, 2))
+        h = ensemble_linear(activation(h), w, b)
     return h
 
 
