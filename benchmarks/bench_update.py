@@ -63,6 +63,21 @@ def td3_rl_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], 
     return hook.step
 
 
+def td3_rl_bf16_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
+    """td3_rl's update under CPU bf16 autocast (matrix products in bf16, fp32 weights).
+
+    A speed probe only: no td3_rl option runs this, because whether it learns as
+    well as fp32 has not been measured (the speed issue's condition).
+    """
+    step = td3_rl_update(hidden, lr)
+
+    def bf16_step(batch: TensorDict) -> None:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            step(batch)
+
+    return bf16_step
+
+
 # ----------------------------------------------------------------- torchrl
 def torchrl_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
     from torchrl.objectives import SoftUpdate, TD3Loss
@@ -195,6 +210,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--updates", type=int, default=100, help="updates per timed block (default 100)")
     p.add_argument("--repeats", type=int, default=7, help="alternating repeats; medians are reported (default 7)")
     p.add_argument("--warmup", type=int, default=30, help="untimed updates per implementation first (default 30)")
+    p.add_argument("--bf16", action="store_true", help="also time td3_rl under bf16 autocast (a speed probe, not an option)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -206,6 +222,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "plain eager PyTorch": plain_update(hidden, 1e-3),
         "matrix products only": gemm_floor(hidden, args.batch),
     }
+    if args.bf16:
+        impls["td3_rl bf16 autocast (probe)"] = td3_rl_bf16_update(hidden, 1e-3)
     for step in impls.values():
         time_updates(step, batches, args.warmup)
     times: dict[str, list[float]] = {k: [] for k in impls}
