@@ -232,6 +232,7 @@ def test_plain_torchrl_loss_and_soft_update():
     hook.load_state_dict(hook.state_dict())  # SoftUpdate's own state round-trips too
 
 
+@pytest.mark.needs_per
 def test_priorities_follow_td_error():
     loss = _real_loss()
     rb = make_replay_buffer(capacity=64, batch_size=16, prioritized=True, device="cpu")

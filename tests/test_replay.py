@@ -55,7 +55,7 @@ def test_memmap_scratch_dir_override(tmp_path):
     assert list((tmp_path / "scratch").rglob("*.memmap"))
 
 
-@pytest.mark.parametrize("prioritized", [False, True])
+@pytest.mark.parametrize("prioritized", [False, pytest.param(True, marks=pytest.mark.needs_per)])
 def test_sampling_is_reproducible_under_manual_seed(prioritized):
     rb = make_replay_buffer(capacity=100, batch_size=16, prioritized=prioritized)
     rb.extend(_data())
@@ -68,6 +68,7 @@ def test_sampling_is_reproducible_under_manual_seed(prioritized):
     assert not all(torch.equal(a, b) for a, b in zip(first, [rb.sample()["index"] for _ in range(3)]))
 
 
+@pytest.mark.needs_per
 def test_prioritized_uses_td_error():
     rb = make_replay_buffer(capacity=100, batch_size=64, prioritized=True, alpha=1.0, beta=0.4)
     assert isinstance(rb.sampler, PrioritizedSampler)
@@ -93,6 +94,7 @@ def test_prioritized_unavailable_is_a_clear_error(monkeypatch):
     make_replay_buffer(capacity=10, batch_size=2, prioritized=False)  # uniform still works
 
 
+@pytest.mark.skipif(not torch.__version__.startswith("2.14."), reason="only the pinned torch (Makefile) promises the extension")
 def test_extension_is_available_with_the_pinned_torch():
     assert replay.prioritized_available()
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded, LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
@@ -44,6 +46,7 @@ class _TrainerView:
         return self.loss_module(batch) if method is None else getattr(self.loss_module, method)(batch)
 
 
+@pytest.mark.needs_per
 def test_torchrl_stepper_softupdate_and_prioritized_buffer_drive_our_loss():
     loss, data = _loss_and_data()
     rb = TensorDictReplayBuffer(

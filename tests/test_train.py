@@ -122,6 +122,7 @@ def test_resume_continues_exactly(tmp_path, full_run):
     assert {s: evals[s] for s in (150, 300, 400)} == {int(r["step"]): r for r in _evals(full_run[0])}
 
 
+@pytest.mark.needs_per
 def test_prioritized_memmap_run_resumes_exactly(tmp_path):
     per = dict(prioritized=True, buffer_storage="memmap", total_steps=300, eval_every=0, checkpoint_every=0)
     whole = tmp_path / "whole"
