@@ -55,14 +55,13 @@ import numpy as np
 
 from td3_rl.cli import _int
 from td3_rl.results import Curve, aggregate, load_curves, markdown_table, summarize
-from td3_rl.sweep import (
-    Job, Sweep, SweepError, base_config, clear_run_dir, cpu_count, run_jobs, sweep_lock,
-)
+from td3_rl.pool import Job, run_jobs
+from td3_rl.sweep import Sweep, SweepError, base_config, clear_run_dir, cpu_count, sweep_lock
 
 # The paper's values, both sides (not options: changing them is another benchmark).
 FIXED = {"gamma": 0.99, "tau": 0.005, "policy_noise": 0.2, "noise_clip": 0.5, "policy_delay": 2,
          "exploration_noise": 0.1, "num_critics": 2}
-EVAL_SEED_OFFSET = 10_000  # as td3_rl.train
+EVAL_SEED_OFFSET = 10_000  # as td3_rl.training
 LIBRARIES = ("ours", "sb3")
 LABELS = {"ours": "td3_rl", "sb3": "SB3"}
 # config.json fields of an SB3 run that may differ between invocations

@@ -18,7 +18,8 @@ import pytest
 import td3_rl
 from td3_rl.cli import add_config_arguments, config_from_args, main
 from td3_rl.config import TD3Config
-from td3_rl.sweep import ABLATIONS, Job, Sweep, config_to_args, run_jobs
+from td3_rl.pool import Job, run_jobs
+from td3_rl.sweep import ABLATIONS, Sweep, config_to_args
 
 # 600 steps of Pendulum: 200 random, 400 updates; checkpoints and evaluations at 300 and 600.
 TINY = ("--task Pendulum-v1 --total-steps 600 --init-random-steps 200 --hidden-sizes 32 32 --batch-size 32 "
