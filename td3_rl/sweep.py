@@ -42,7 +42,7 @@ from typing import Any
 
 from td3_rl.config import TD3Config
 from td3_rl.envs import TASKS
-from td3_rl.pool import LOG_FILE, Job, checkpoint_step, run_jobs, run_progress
+from td3_rl.pool import LOG_FILE, Job, checkpoint_step, run_jobs
 
 __all__ = [
     "ABLATIONS",
