@@ -51,14 +51,22 @@ def make_batches(n: int, batch: int, seed: int = 0) -> list[TensorDict]:
 
 
 # ------------------------------------------------------------------ td3_rl
-def td3_rl_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
+def td3_rl_update(hidden: tuple[int, ...], lr: float, *, adam: str = "fused", compile_losses: bool = False) -> Callable[[TensorDict], None]:
+    """td3_rl's update as the trainer runs it; ``adam="foreach"`` or ``compile_losses`` are probes."""
     from td3_rl import TD3Loss, TargetUpdater, make_actor, make_critic
     from td3_rl.hooks import DelayedUpdateHook
     from td3_rl.optim import make_optimizers
 
     spec = Bounded(-1.0, 1.0, shape=(ACT,))
     loss = TD3Loss(make_actor(spec, OBS, hidden_sizes=hidden), make_critic(spec, OBS, hidden_sizes=hidden), action_spec=spec)
-    opt_q, opt_pi = make_optimizers(loss, lr_critic=lr, lr_actor=lr)
+    if adam == "fused":
+        opt_q, opt_pi = make_optimizers(loss, lr_critic=lr, lr_actor=lr)
+    else:
+        opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=lr, foreach=True)
+        opt_pi = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=lr, foreach=True)
+    if compile_losses:
+        loss.value_loss = torch.compile(loss.value_loss, dynamic=False)
+        loss.actor_loss = torch.compile(loss.actor_loss, dynamic=False)
     hook = DelayedUpdateHook(loss, opt_q, opt_pi, TargetUpdater(loss, tau=0.005), policy_delay=2)
     return hook.step
 
@@ -211,6 +219,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--repeats", type=int, default=7, help="alternating repeats; medians are reported (default 7)")
     p.add_argument("--warmup", type=int, default=30, help="untimed updates per implementation first (default 30)")
     p.add_argument("--bf16", action="store_true", help="also time td3_rl under bf16 autocast (a speed probe, not an option)")
+    p.add_argument("--probes", action="store_true",
+                   help="also time td3_rl with foreach Adam and with torch.compile'd losses (choices we measured and rejected)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -224,6 +234,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     }
     if args.bf16:
         impls["td3_rl bf16 autocast (probe)"] = td3_rl_bf16_update(hidden, 1e-3)
+    if args.probes:
+        impls["td3_rl, foreach Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="foreach")
+        impls["td3_rl, compiled losses (probe)"] = td3_rl_update(hidden, 1e-3, compile_losses=True)
     for step in impls.values():
         time_updates(step, batches, args.warmup)
     times: dict[str, list[float]] = {k: [] for k in impls}
@@ -235,10 +248,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"TD3 update, CPU, {args.threads} threads, hidden {hidden}, batch {args.batch}, obs {OBS}, act {ACT}")
     print(f"{args.repeats} alternating repeats x {args.updates} updates; median ms/update (min-max)")
-    print(f"{'implementation':30s} {'ms/update':>10s} {'range':>15s} {'td3_rl / this':>14s}")
+    print(f"{'implementation':34s} {'ms/update':>10s} {'range':>15s} {'td3_rl / this':>14s}")
     for k in names:
         lo, hi = min(times[k]), max(times[k])
-        print(f"{k:30s} {med[k]:10.2f} {lo:7.2f}-{hi:<7.2f} {med['td3_rl'] / med[k]:14.2f}")
+        print(f"{k:34s} {med[k]:10.2f} {lo:7.2f}-{hi:<7.2f} {med['td3_rl'] / med[k]:14.2f}")
     return med
 
 
