@@ -376,8 +376,12 @@ class TD3Loss(LossModule):
             and self.qvalue_network.out_keys == [self.tensor_keys.state_action_value]
         )
 
+    @staticmethod
+    def _under(prefix: tuple, key: NestedKey) -> tuple:
+        return prefix + ((key,) if isinstance(key, str) else tuple(key))
+
     def _actor_input(self, tensordict: TensorDictBase, prefix: tuple = ()) -> torch.Tensor:
-        xs = [tensordict.get(prefix + (k,) if isinstance(k, str) else prefix + tuple(k)) for k in self.actor_network.in_keys]
+        xs = [tensordict.get(self._under(prefix, k)) for k in self.actor_network.in_keys]
         x = xs[0] if len(xs) == 1 else torch.cat(xs, -1)
         return x.reshape(-1, x.shape[-1])
 
@@ -387,7 +391,7 @@ class TD3Loss(LossModule):
             if k == self.tensor_keys.action:
                 xs.append(action)
             else:
-                t = tensordict.get(prefix + (k,) if isinstance(k, str) else prefix + tuple(k))
+                t = tensordict.get(self._under(prefix, k))
                 xs.append(t.reshape(-1, t.shape[-1]))
         return xs[0] if len(xs) == 1 else torch.cat(xs, -1)
 
@@ -418,9 +422,10 @@ class TD3Loss(LossModule):
         act = tensordict.get(self.tensor_keys.action)
         # Drawn first, with the action's shape, so a seeded run is reproducible.
         eps = torch.randn(act.reshape(-1, act.shape[-1]).shape, dtype=self.action_scale.dtype, device=act.device)
+        fast = self._fast()
         with torch.no_grad():
             noise = (eps * self.policy_noise).clamp_(-self.noise_clip, self.noise_clip).mul_(self.action_scale)
-            if self._fast():
+            if fast:
                 next_action = self._actor_program.run(
                     self._actor_input(tensordict, ("next",)),
                     self._actor_program.tensors(self.target_actor_network_params),
@@ -428,7 +433,7 @@ class TD3Loss(LossModule):
             else:
                 next_action = self._generic_actor(self.target_actor_network_params, tensordict.get("next"))
             next_action = torch.clamp(next_action + noise, self.min_action, self.max_action)
-            if self._fast():
+            if fast:
                 q_next = self._qvalue_program.run_ensemble(
                     self._critic_input(tensordict, next_action, ("next",)),
                     self._qvalue_program.tensors(self.target_qvalue_network_params),
