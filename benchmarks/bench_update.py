@@ -51,19 +51,20 @@ def make_batches(n: int, batch: int, seed: int = 0) -> list[TensorDict]:
 
 
 # ------------------------------------------------------------------ td3_rl
-def td3_rl_update(hidden: tuple[int, ...], lr: float, *, adam: str = "fused", compile_losses: bool = False) -> Callable[[TensorDict], None]:
-    """td3_rl's update as the trainer runs it; ``adam="foreach"`` or ``compile_losses`` are probes."""
+def td3_rl_update(hidden: tuple[int, ...], lr: float, *, adam: str = "lean", compile_losses: bool = False) -> Callable[[TensorDict], None]:
+    """td3_rl's update as the trainer runs it; ``adam="fused"|"foreach"`` (stock Adam) or ``compile_losses`` are probes."""
     from td3_rl import TD3Loss, TargetUpdater, make_actor, make_critic
     from td3_rl.hooks import DelayedUpdateHook
     from td3_rl.optim import make_optimizers
 
     spec = Bounded(-1.0, 1.0, shape=(ACT,))
     loss = TD3Loss(make_actor(spec, OBS, hidden_sizes=hidden), make_critic(spec, OBS, hidden_sizes=hidden), action_spec=spec)
-    if adam == "fused":
+    if adam == "lean":
         opt_q, opt_pi = make_optimizers(loss, lr_critic=lr, lr_actor=lr)
-    else:
-        opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=lr, foreach=True)
-        opt_pi = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=lr, foreach=True)
+    else:  # stock torch.optim.Adam, "fused" or "foreach"
+        kw = {adam: True}
+        opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=lr, **kw)
+        opt_pi = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=lr, **kw)
     if compile_losses:
         loss.value_loss = torch.compile(loss.value_loss, dynamic=False)
         loss.actor_loss = torch.compile(loss.actor_loss, dynamic=False)
@@ -220,7 +221,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--warmup", type=int, default=30, help="untimed updates per implementation first (default 30)")
     p.add_argument("--bf16", action="store_true", help="also time td3_rl under bf16 autocast (a speed probe, not an option)")
     p.add_argument("--probes", action="store_true",
-                   help="also time td3_rl with foreach Adam and with torch.compile'd losses (choices we measured and rejected)")
+                   help="also time td3_rl with stock fused / foreach Adam and with torch.compile'd losses (the alternatives)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -235,6 +236,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     if args.bf16:
         impls["td3_rl bf16 autocast (probe)"] = td3_rl_bf16_update(hidden, 1e-3)
     if args.probes:
+        impls["td3_rl, stock fused Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="fused")
         impls["td3_rl, foreach Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="foreach")
         impls["td3_rl, compiled losses (probe)"] = td3_rl_update(hidden, 1e-3, compile_losses=True)
     for step in impls.values():

@@ -187,9 +187,44 @@ def ensemble_linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) ->
         wide = w.reshape(n * out_f, in_f).t()
         flat = h @ wide if b is None else torch.addmm(b.reshape(-1), h, wide)
         return flat.view(h.shape[0], n, out_f).transpose(0, 1)
+    if torch.is_grad_enabled() and (h.requires_grad or w.requires_grad or (b is not None and b.requires_grad)):
+        return _BatchedLinear.apply(h, w, b)
+    return _batched_linear(h, w, b)
+
+
+def _batched_linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
     if b is None:
         return torch.bmm(h, w.transpose(1, 2))
     return torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))
+
+
+class _BatchedLinear(torch.autograd.Function):
+    """``h @ wᵀ + b`` over a stack of layers, with the weight gradient made in ``w``'s own layout.
+
+    Autograd's bmm backward yields ``∂L/∂wᵀ = hᵀ g`` and transposes it, which costs a
+    strided copy of every weight gradient when it is accumulated (≈ 5% of a TD3
+    update); ``gᵀ h`` gives the ``[N, out, in]`` gradient directly.
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+        return _batched_linear(h, w, b)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        h, w, _ = inputs
+        ctx.save_for_backward(h, w)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        h, w = ctx.saved_tensors
+        need_h, need_w, need_b = ctx.needs_input_grad
+        grad_h = torch.bmm(g, w) if need_h else None
+        grad_w = torch.bmm(g.transpose(1, 2), h) if need_w else None
+        grad_b = g.sum(1) if need_b else None
+        return grad_h, grad_w, grad_b
 
 
 def ensemble_mlp(

@@ -1,5 +1,12 @@
 """The two Adam optimizers of TD3, built the way that measures fastest here.
 
+:class:`LeanAdam` is ``torch.optim.Adam(fused=True)`` with a shorter way to its
+kernel: stock Adam regroups every tensor by device and dtype and re-reads the
+optimizer state on each ``step()``, Python work that costs as much as the fused
+kernel itself at TD3's sizes. LeanAdam keeps those lists and calls the same
+kernel, so its numbers are bit-identical to stock fused Adam, and it *is* an
+Adam: ``state_dict``, ``load_state_dict``, schedulers and hooks work unchanged.
+
 Example:
     >>> import torch
     >>> from torchrl.data import Bounded
@@ -14,10 +21,102 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
+from typing import Any
+
 import torch
 from torch import nn
 
-__all__ = ["make_optimizers"]
+__all__ = ["LeanAdam", "make_optimizers"]
+
+
+class LeanAdam(torch.optim.Adam):
+    """Fused Adam whose ``step()`` goes straight to ``torch._fused_adam_``.
+
+    The short path runs when every parameter has a gradient, all tensors share one
+    device and dtype, and the group uses none of amsgrad, maximize, capturable,
+    differentiable, decoupled weight decay, a tensor learning rate or a closure;
+    otherwise (and on the first step, which creates the state) it is stock
+    ``torch.optim.Adam.step``. Step hooks run either way (``Optimizer`` wraps ``step``).
+
+    Example:
+        >>> import torch
+        >>> def train(opt_cls, **kw):
+        ...     w = torch.nn.Parameter(torch.arange(3.0))
+        ...     opt = opt_cls([w], lr=0.1, **kw)
+        ...     for _ in range(5):
+        ...         opt.zero_grad(); (w * w).sum().backward(); opt.step()
+        ...     return w.detach()
+        >>> torch.equal(train(LeanAdam), train(torch.optim.Adam, fused=True))
+        True
+    """
+
+    def __init__(self, params: Iterable[Any], lr: float = 1e-3, **kwargs: Any) -> None:
+        kwargs.setdefault("fused", True)
+        super().__init__(params, lr=lr, **kwargs)
+        self._lists: list[tuple[list, list, list, list]] | None = None
+
+    # State tensors are replaced by these: the cached lists must be rebuilt.
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._lists = None
+        super().load_state_dict(state_dict)
+
+    def add_param_group(self, param_group: dict[str, Any]) -> None:
+        self._lists = None
+        super().add_param_group(param_group)
+
+    def _short_path_ok(self) -> bool:
+        for g in self.param_groups:
+            if (not g.get("fused") or g["amsgrad"] or g["maximize"] or g["capturable"] or g["differentiable"]
+                    or g.get("decoupled_weight_decay", False) or isinstance(g["lr"], torch.Tensor)
+                    or isinstance(g["betas"][0], torch.Tensor) or isinstance(g["betas"][1], torch.Tensor)):
+                return False
+        return True
+
+    def _build_lists(self) -> list[tuple[list, list, list, list]] | None:
+        out = []
+        for g in self.param_groups:
+            params = list(g["params"])
+            if not params:
+                continue
+            if len({(p.device, p.dtype) for p in params}) != 1:
+                return None
+            states = [self.state.get(p) for p in params]
+            if any(not s for s in states):
+                return None  # state not created yet: the stock step creates it
+            out.append((params, [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states],
+                        [s["step"] for s in states]))
+        return out
+
+    def _stock_step(self, closure: Callable[[], float] | None = None) -> float | None:
+        # Adam.step unwrapped: our own step is already wrapped with the hooks.
+        stock = getattr(torch.optim.Adam.step, "__wrapped__", torch.optim.Adam.step)
+        return stock(self, closure)
+
+    @torch.no_grad()
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
+        if closure is not None or not self._short_path_ok():
+            self._lists = None
+            return self._stock_step(closure)
+        if self._lists is None:
+            self._lists = self._build_lists()
+            if self._lists is None:
+                return self._stock_step()
+        for g, (params, exp_avgs, exp_avg_sqs, steps) in zip(
+            [g for g in self.param_groups if g["params"]], self._lists
+        ):
+            grads = [p.grad for p in params]
+            if any(x is None for x in grads):
+                self._lists = None
+                return self._stock_step()
+            beta1, beta2 = g["betas"]
+            torch._foreach_add_(steps, 1)
+            torch._fused_adam_(
+                params, grads, exp_avgs, exp_avg_sqs, [], steps,
+                lr=g["lr"], beta1=beta1, beta2=beta2, weight_decay=g["weight_decay"], eps=g["eps"],
+                amsgrad=False, maximize=False, grad_scale=None, found_inf=None,
+            )
+        return None
 
 
 def _trainable(params) -> list[torch.Tensor]:
@@ -33,10 +132,12 @@ def make_optimizers(
         loss: a TD3Loss (or any TorchRL loss with ``qvalue_network_params`` and
             ``actor_network_params``).
         lr_critic, lr_actor: learning rates.
-        fused: use PyTorch's fused Adam kernel; default: on (it is the fastest
-            variant measured by ``benchmarks/bench_update.py --adam``).
+        fused: ``True`` (default): :class:`LeanAdam`, the fused kernel on its short
+            path (fastest in ``benchmarks/bench_update.py``); ``False``: stock
+            ``torch.optim.Adam``.
     """
     fused = True if fused is None else fused
-    critic = torch.optim.Adam(_trainable(loss.qvalue_network_params), lr=lr_critic, fused=fused)
-    actor = torch.optim.Adam(_trainable(loss.actor_network_params), lr=lr_actor, fused=fused)
+    cls = LeanAdam if fused else torch.optim.Adam
+    critic = cls(_trainable(loss.qvalue_network_params), lr=lr_critic)
+    actor = cls(_trainable(loss.actor_network_params), lr=lr_actor)
     return critic, actor

@@ -1,0 +1,65 @@
+"""LeanAdam: the same numbers as stock fused Adam on its short path and on every fallback."""
+
+import copy
+
+import pytest
+import torch
+
+from td3_rl.optim import LeanAdam
+
+
+def _pair(**kw):
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(5, 7), torch.nn.ReLU(), torch.nn.Linear(7, 1))
+    ref = copy.deepcopy(net)
+    return net, LeanAdam(net.parameters(), lr=1e-2, **kw), ref, torch.optim.Adam(ref.parameters(), lr=1e-2, fused=True, **kw)
+
+
+def _step(net, opt, x):
+    opt.zero_grad()
+    net(x).pow(2).mean().backward()
+    opt.step()
+
+
+@pytest.mark.parametrize("kw", [{}, {"weight_decay": 0.01}, {"betas": (0.5, 0.9), "eps": 1e-6}])
+def test_bit_identical_to_fused_adam_with_scheduler_and_reload(kw):
+    net, opt, ref, ref_opt = _pair(**kw)
+    sched, ref_sched = (torch.optim.lr_scheduler.StepLR(o, 3, 0.5) for o in (opt, ref_opt))
+    for i in range(9):
+        x = torch.randn(16, 5)
+        _step(net, opt, x), _step(ref, ref_opt, x)
+        sched.step(), ref_sched.step()
+        if i == 4:  # a reload swaps the state tensors: the cached lists must follow
+            opt.load_state_dict(copy.deepcopy(opt.state_dict()))
+    assert all(torch.equal(a, b) for a, b in zip(net.parameters(), ref.parameters()))
+    assert opt.state_dict()["state"][0]["step"] == ref_opt.state_dict()["state"][0]["step"] == 9
+    assert opt.param_groups[0]["lr"] == ref_opt.param_groups[0]["lr"]
+
+
+def test_falls_back_when_a_gradient_is_missing_and_when_hooked():
+    net, opt, ref, ref_opt = _pair()
+    calls = []
+    for i in range(6):
+        x = torch.randn(16, 5)
+        if i == 2:  # the last layer gets no gradient on this step
+            for n, o in ((net, opt), (ref, ref_opt)):
+                o.zero_grad()
+                n[0](x).pow(2).mean().backward()
+                o.step()
+            continue
+        if i == 4:
+            opt.register_step_post_hook(lambda *a: calls.append(1))
+        _step(net, opt, x), _step(ref, ref_opt, x)
+    assert all(torch.equal(a, b) for a, b in zip(net.parameters(), ref.parameters()))
+    assert calls == [1, 1]  # a hook runs once per step
+
+
+def test_closure_and_amsgrad_use_the_stock_step():
+    net, opt, ref, ref_opt = _pair(amsgrad=True)
+    x = torch.randn(16, 5)
+    for _ in range(3):
+        _step(net, opt, x), _step(ref, ref_opt, x)
+    assert all(torch.equal(a, b) for a, b in zip(net.parameters(), ref.parameters()))
+    opt.zero_grad()
+    loss = opt.step(lambda: net(x).pow(2).mean().backward() or 1.5)
+    assert loss == 1.5
