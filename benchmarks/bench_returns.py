@@ -15,9 +15,10 @@ each evaluation (one seeded reset, then one plain reset per episode: what
 | γ, τ, σ, c, d, exploration | 0.99, 0.005, 0.2, 0.5, 2, N(0, 0.1) (fixed) |
 | updates | 1 per env step (SB3: ``train_freq=1, gradient_steps=1``) |
 
-What stays different: td3_rl is its recipe (50 env steps, then 50 updates;
-updates start with the last random batch), SB3 updates after every step once
-``learning_starts`` steps are collected.
+What may stay different: td3_rl runs its recipe's cadence (``--frames-per-batch``,
+default 50: 50 env steps, then 50 updates; updates start with the last random
+batch), SB3 updates after every step once ``learning_starts`` steps are
+collected. ``--frames-per-batch 1`` gives td3_rl SB3's cadence too.
 
 Outputs under ``--out`` (default ``runs/bench_returns/<task>``)::
 
@@ -84,6 +85,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=_int, default=100)
     p.add_argument("--init-random-steps", type=_int, metavar="N", help="Default: the task's recipe value.")
     p.add_argument("--buffer-size", type=_int, default=1_000_000)
+    p.add_argument("--frames-per-batch", type=_int, metavar="N",
+                   help="td3_rl only: env steps between rounds of updates (default: the recipe's, 50; 1 = SB3's cadence).")
     p.add_argument("--eval-every", type=_int, default=5_000)
     p.add_argument("--eval-episodes", type=_int, default=10)
     p.add_argument("--checkpoint-every", type=_int, default=50_000, help="td3_rl checkpoints (resume points).")
@@ -114,6 +117,8 @@ def ours_sweep(args: argparse.Namespace) -> Sweep:
     lr, hidden = s.pop("lr"), tuple(s.pop("hidden_sizes"))
     overrides = {**s, "hidden_sizes": hidden, "lr_actor": lr, "lr_critic": lr,
                  "total_steps": args.steps, "checkpoint_every": args.checkpoint_every}
+    if args.frames_per_batch is not None:
+        overrides["frames_per_batch"] = args.frames_per_batch
     return Sweep(args.task, list(args.seeds), overrides=overrides, sweep_dir=args.out / "ours")
 
 

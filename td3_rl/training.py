@@ -32,6 +32,7 @@ import dataclasses
 import importlib.util
 import math
 import random
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -325,6 +326,13 @@ def _restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any]) -> None:
         trainer._optim_count = int(counters.get("optim_count", run.hook.num_updates))
         if payload.get("replay_buffer") is not None:
             ckpt.load_buffer_state(run.replay_buffer, payload["replay_buffer"])
+        elif int(payload["step"]) > 0:
+            warnings.warn(
+                f"{payload.get('path')} holds no replay buffer (it was written with save_buffer=False): "
+                "training resumes from an empty buffer, so the first updates see only new transitions; "
+                "pass save_buffer=True (--save-buffer) for an exact resume",
+                stacklevel=3,
+            )
     except (KeyError, RuntimeError, ValueError, TypeError) as err:
         raise ckpt.CheckpointError(f"checkpoint {payload.get('path')} does not fit this run: {err}") from err
     carrier = getattr(run.collector, "_carrier", None)

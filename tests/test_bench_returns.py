@@ -95,3 +95,12 @@ def test_rerun_skips_finished_runs_and_a_larger_budget_extends_them(out):
     assert "| Pendulum-v1 | 1/1 | 600/900 |" in stdout  # the table shows what each side has
     code, _, stderr = _run(out, "--steps", "900", "--hidden", "64")
     assert code == 2 and "hidden_sizes: saved [32, 32], given [64]" in stderr
+
+
+def test_frames_per_batch_reaches_the_td3_rl_side_only(tmp_path):
+    default = bench.ours_sweep(bench.parse_args(["--task", "halfcheetah", "--out", str(tmp_path)]))
+    sb3_cadence = bench.ours_sweep(bench.parse_args(["--task", "halfcheetah", "--frames-per-batch", "1",
+                                                     "--out", str(tmp_path)]))
+    assert default.template.frames_per_batch == 50  # the recipe's
+    assert sb3_cadence.template.frames_per_batch == 1
+    assert "frames_per_batch" not in bench.shared_settings(bench.parse_args(["--frames-per-batch", "1"]))

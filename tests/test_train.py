@@ -232,3 +232,9 @@ def test_docs_trainer_md(tmp_path):
     text = doc.read_text()
     missing = [f.name for f in dataclasses.fields(TD3Config) if f"| `{f.name}` |" not in text]
     assert not missing, f"docs/trainer.md lacks {missing}"
+
+
+def test_resume_without_a_saved_buffer_warns(tmp_path):
+    train(_cfg(tmp_path, total_steps=300, eval_every=0, save_buffer=False))
+    with pytest.warns(UserWarning, match="holds no replay buffer"):
+        train(_cfg(tmp_path, total_steps=400, eval_every=0, save_buffer=False, resume=True))
