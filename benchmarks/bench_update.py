@@ -51,14 +51,16 @@ def make_batches(n: int, batch: int, seed: int = 0) -> list[TensorDict]:
 
 
 # ------------------------------------------------------------------ td3_rl
-def td3_rl_update(hidden: tuple[int, ...], lr: float, *, adam: str = "lean", compile_losses: bool = False) -> Callable[[TensorDict], None]:
+def td3_rl_update(hidden: tuple[int, ...], lr: float, *, adam: str = "lean", compile_losses: bool = False,
+                  matmul_dtype: torch.dtype | None = None) -> Callable[[TensorDict], None]:
     """td3_rl's update as the trainer runs it; ``adam="fused"|"foreach"`` (stock Adam) or ``compile_losses`` are probes."""
     from td3_rl import TD3Loss, TargetUpdater, make_actor, make_critic
     from td3_rl.hooks import DelayedUpdateHook
     from td3_rl.optim import make_optimizers
 
     spec = Bounded(-1.0, 1.0, shape=(ACT,))
-    loss = TD3Loss(make_actor(spec, OBS, hidden_sizes=hidden), make_critic(spec, OBS, hidden_sizes=hidden), action_spec=spec)
+    loss = TD3Loss(make_actor(spec, OBS, hidden_sizes=hidden), make_critic(spec, OBS, hidden_sizes=hidden),
+                   action_spec=spec, matmul_dtype=matmul_dtype)
     if adam == "lean":
         opt_q, opt_pi = make_optimizers(loss, lr_critic=lr, lr_actor=lr)
     else:  # stock torch.optim.Adam, "fused" or "foreach"
@@ -73,18 +75,12 @@ def td3_rl_update(hidden: tuple[int, ...], lr: float, *, adam: str = "lean", com
 
 
 def td3_rl_bf16_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
-    """td3_rl's update under CPU bf16 autocast (matrix products in bf16, fp32 weights).
+    """td3_rl with ``TD3Loss(matmul_dtype=torch.bfloat16)`` (config ``matmul_dtype='bfloat16'``).
 
-    A speed probe only: no td3_rl option runs this, because whether it learns as
-    well as fp32 has not been measured (the speed issue's condition).
+    bf16 hidden-layer matrix products on fp32 master weights; output layers, target
+    and losses in fp32. Not a fp32 figure: the issue's fp32 targets compare the row above.
     """
-    step = td3_rl_update(hidden, lr)
-
-    def bf16_step(batch: TensorDict) -> None:
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            step(batch)
-
-    return bf16_step
+    return td3_rl_update(hidden, lr, matmul_dtype=torch.bfloat16)
 
 
 # ----------------------------------------------------------------- torchrl
@@ -219,7 +215,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--updates", type=int, default=100, help="updates per timed block (default 100)")
     p.add_argument("--repeats", type=int, default=7, help="alternating repeats; medians are reported (default 7)")
     p.add_argument("--warmup", type=int, default=30, help="untimed updates per implementation first (default 30)")
-    p.add_argument("--bf16", action="store_true", help="also time td3_rl under bf16 autocast (a speed probe, not an option)")
+    p.add_argument("--bf16", action="store_true", help="also time td3_rl with bf16 hidden-layer matrix products (matmul_dtype=bfloat16)")
     p.add_argument("--probes", action="store_true",
                    help="also time td3_rl with stock fused / foreach Adam and with torch.compile'd losses (the alternatives)")
     args = p.parse_args(argv)
@@ -234,7 +230,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "matrix products only": gemm_floor(hidden, args.batch),
     }
     if args.bf16:
-        impls["td3_rl bf16 autocast (probe)"] = td3_rl_bf16_update(hidden, 1e-3)
+        impls["td3_rl, matmul_dtype=bfloat16"] = td3_rl_bf16_update(hidden, 1e-3)
     if args.probes:
         impls["td3_rl, stock fused Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="fused")
         impls["td3_rl, foreach Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="foreach")

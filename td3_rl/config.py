@@ -84,6 +84,7 @@ class TD3Config:
     # --- compute -----------------------------------------------------------
     device: str = _f("cpu", "Torch device for the networks and updates (cpu, cuda, cuda:1, ...).")
     threads: int = _f(0, "torch.set_num_threads for the run (0 = leave torch's default).")
+    matmul_dtype: str = _f("float32", "Dtype of the hidden layers' matrix products in the updates: 'float32', or 'bfloat16' (AMX CPUs, GPUs; fp32 master weights, output layers, targets and losses; see docs/benchmarks.md for its speed and docs/results.md for its learning).", choices=("float32", "bfloat16"))
     collector: str = _f("lean", "Collector: 'lean' (td3_rl.collector.TransitionCollector, gymnasium envs, fastest) or 'torchrl' (torchrl.collectors.Collector).", choices=("lean", "torchrl"))
 
     # ------------------------------------------------------------------------
@@ -119,6 +120,7 @@ class TD3Config:
         need(self.logger in ("csv", "tensorboard", "wandb"), f"logger must be csv, tensorboard or wandb, got {self.logger!r}")
         need(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         need(self.collector in ("lean", "torchrl"), f"collector must be 'lean' or 'torchrl', got {self.collector!r}")
+        need(self.matmul_dtype in ("float32", "bfloat16"), f"matmul_dtype must be 'float32' or 'bfloat16', got {self.matmul_dtype!r}")
         need(self.threads >= 0, f"threads must be >= 0, got {self.threads}")
 
     @property

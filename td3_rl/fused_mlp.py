@@ -127,35 +127,53 @@ class MLPProgram:
             out = [None if t is None else t.detach() for t in out]
         return out
 
-    def run(self, x: torch.Tensor, tensors: Sequence[torch.Tensor | None]) -> torch.Tensor:
-        """One network: ``x`` is ``[B, in]``, tensors unstacked. Returns ``[B, out]``."""
+    def _last_linear(self) -> int:
+        return max(i for i, op in enumerate(self.ops) if op.kind == "linear")
+
+    def _evaluate(self, x, tensors, linear, dtype, squash) -> torch.Tensor:
+        """Shared body of :meth:`run` / :meth:`run_ensemble`.
+
+        With ``dtype`` (e.g. ``torch.bfloat16``) every linear layer but the last runs
+        in that dtype on casts of the fp32 parameters (autograd takes the gradients
+        back to fp32); the output layer and what follows stay fp32.
+        """
         it = iter(tensors)
+        last = self._last_linear() if dtype is not None else -1
         h = x
-        for op in self.ops:
+        for i, op in enumerate(self.ops):
             if op.kind == "linear":
                 w, b = next(it), next(it)
-                h = F.linear(h, w, b)
+                if dtype is None:
+                    pass
+                elif i == last:
+                    h = h.to(w.dtype)
+                else:
+                    h, w = h.to(dtype), w.to(dtype)
+                    b = None if b is None else b.to(dtype)
+                h = linear(h, w, b)
             elif op.kind == "act":
                 h = op.fn(h)
             else:
                 loc, scale = next(it), next(it)
-                h = torch.addcmul(loc, torch.tanh(h), scale)
+                h = squash(loc, torch.tanh(h), scale)
         return h
 
-    def run_ensemble(self, x: torch.Tensor, tensors: Sequence[torch.Tensor | None]) -> torch.Tensor:
+    def run(self, x: torch.Tensor, tensors: Sequence[torch.Tensor | None],
+            dtype: torch.dtype | None = None) -> torch.Tensor:
+        """One network: ``x`` is ``[B, in]``, tensors unstacked. Returns ``[B, out]``.
+
+        ``dtype``: run the hidden layers' matrix products in this dtype (see :meth:`_evaluate`).
+        """
+        return self._evaluate(x, tensors, F.linear, dtype, torch.addcmul)
+
+    def run_ensemble(self, x: torch.Tensor, tensors: Sequence[torch.Tensor | None],
+                     dtype: torch.dtype | None = None) -> torch.Tensor:
         """``N`` networks with stacked tensors (leading dim N) on a shared ``[B, in]`` input.
 
         Returns ``[N, B, out]``. The first linear layer is one ``[B, in] x [in, N*out]``
         GEMM; later layers are batched GEMMs.
         """
-        it = iter(tensors)
-        h = x
-        for op in self.ops:
-            if op.kind == "linear":
-                h = ensemble_linear(h, next(it), next(it))
-            elif op.kind == "act":
-                h = op.fn(h)
-            else:
-                loc, scale = next(it), next(it)
-                h = torch.addcmul(loc.unsqueeze(-2), torch.tanh(h), scale.unsqueeze(-2))
-        return h
+        return self._evaluate(
+            x, tensors, ensemble_linear, dtype,
+            lambda loc, t, scale: torch.addcmul(loc.unsqueeze(-2), t, scale.unsqueeze(-2)),
+        )

@@ -133,11 +133,18 @@ class TD3Loss(LossModule):
         use_prioritized_weights: ``"auto"`` (default) weights the critic loss by
             ``priority_weight`` when the batch carries it; ``False`` never does.
         fast_path: use the fused MLP path when the networks allow it (default True).
+        matmul_dtype: ``None``/``torch.float32`` (default): everything in fp32.
+            ``torch.bfloat16``: the hidden layers' matrix products run in bf16 (the
+            AMX units of recent x86 CPUs, tensor cores on GPUs) on casts of the fp32
+            parameters, which stay the optimizer's master weights; every network's
+            output layer, the target ``y`` and the losses stay fp32. Needs the fast
+            path. Measured in docs/benchmarks.md and docs/results.md.
 
     Raises:
         ValueError: on missing or contradictory bounds, ``noise_clip < 0``,
             ``policy_noise < 0``, ``num_qvalue_nets < 1``, an unknown loss function,
-            or an actor that does not write the action key.
+            or an actor that does not write the action key; a ``matmul_dtype`` other
+            than fp32/bf16/fp16, or one without the fast path.
     """
 
     @dataclass
@@ -204,6 +211,7 @@ class TD3Loss(LossModule):
         deactivate_vmap: bool = False,
         use_prioritized_weights: str | bool = "auto",
         fast_path: bool = True,
+        matmul_dtype: torch.dtype | None = None,
     ) -> None:
         if not isinstance(num_qvalue_nets, int) or num_qvalue_nets < 1:
             raise ValueError(f"num_qvalue_nets must be an int >= 1, got {num_qvalue_nets!r}")
@@ -273,6 +281,15 @@ class TD3Loss(LossModule):
         self._use_fast_path = fast_path
         self._actor_program = MLPProgram.from_module(self.actor_network) if fast_path else None
         self._qvalue_program = MLPProgram.from_module(self.qvalue_network) if fast_path else None
+        if matmul_dtype not in (None, torch.float32, torch.bfloat16, torch.float16):
+            raise ValueError(f"matmul_dtype must be None, torch.float32, torch.bfloat16 or torch.float16, got {matmul_dtype!r}")
+        self._matmul_dtype = None if matmul_dtype in (None, torch.float32) else matmul_dtype
+        if self._matmul_dtype is not None and (self._actor_program is None or self._qvalue_program is None):
+            raise ValueError(
+                f"matmul_dtype={matmul_dtype} needs the fast path: plain MLP actor and critic "
+                "(td3_rl.make_actor / make_critic, torchrl.modules.MLP or nn.Sequential of Linear layers) "
+                "and fast_path=True"
+            )
         if gamma is not None:
             self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
 
@@ -367,14 +384,25 @@ class TD3Loss(LossModule):
         return self.value_estimator.value_estimate(td).reshape(reward.shape[:-1])
 
     # ------------------------------------------------------------ networks
+    @property
+    def matmul_dtype(self) -> torch.dtype:
+        """The dtype of the hidden layers' matrix products (``torch.float32`` unless set)."""
+        return torch.float32 if self._matmul_dtype is None else self._matmul_dtype
+
     def _fast(self) -> bool:
-        return (
+        fast = (
             self._actor_program is not None
             and self._qvalue_program is not None
             and self.actor_network.out_keys == [self.tensor_keys.action]
             and self.tensor_keys.action in self.qvalue_network.in_keys
             and self.qvalue_network.out_keys == [self.tensor_keys.state_action_value]
         )
+        if not fast and self._matmul_dtype is not None:
+            raise RuntimeError(
+                f"matmul_dtype={self._matmul_dtype} needs the fast path, which these keys rule out "
+                "(the actor must write only the action key and the critic only the value key)"
+            )
+        return fast
 
     @staticmethod
     def _under(prefix: tuple, key: NestedKey) -> tuple:
@@ -428,7 +456,7 @@ class TD3Loss(LossModule):
             if fast:
                 next_action = self._actor_program.run(
                     self._actor_input(tensordict, ("next",)),
-                    self._actor_program.tensors(self.target_actor_network_params),
+                    self._actor_program.tensors(self.target_actor_network_params), dtype=self._matmul_dtype,
                 )
             else:
                 next_action = self._generic_actor(self.target_actor_network_params, tensordict.get("next"))
@@ -436,7 +464,7 @@ class TD3Loss(LossModule):
             if fast:
                 q_next = self._qvalue_program.run_ensemble(
                     self._critic_input(tensordict, next_action, ("next",)),
-                    self._qvalue_program.tensors(self.target_qvalue_network_params),
+                    self._qvalue_program.tensors(self.target_qvalue_network_params), dtype=self._matmul_dtype,
                 )
             else:
                 q_next = self._generic_critics(self.target_qvalue_network_params, tensordict.get("next"), next_action)
@@ -459,7 +487,8 @@ class TD3Loss(LossModule):
         act = act.reshape(-1, act.shape[-1])
         if self._fast():
             q = self._qvalue_program.run_ensemble(
-                self._critic_input(tensordict, act), self._qvalue_program.tensors(self.qvalue_network_params)
+                self._critic_input(tensordict, act), self._qvalue_program.tensors(self.qvalue_network_params),
+                dtype=self._matmul_dtype,
             )
         else:
             q = self._generic_critics(self.qvalue_network_params, tensordict, act)
@@ -488,13 +517,15 @@ class TD3Loss(LossModule):
         weights = self._maybe_get_priority_weight(tensordict)
         if self._fast():
             action = self._actor_program.run(
-                self._actor_input(tensordict), self._actor_program.tensors(self.actor_network_params)
+                self._actor_input(tensordict), self._actor_program.tensors(self.actor_network_params),
+                dtype=self._matmul_dtype,
             )
             # A detached *copy* of Q1: the critic optimizer may step before this
             # graph is backpropagated without invalidating it.
             q1_tensors = [None if t is None else t[:1].clone() for t in
                           self._qvalue_program.tensors(self.qvalue_network_params, detach=True)]
-            q1 = self._qvalue_program.run_ensemble(self._critic_input(tensordict, action), q1_tensors)[0]
+            q1 = self._qvalue_program.run_ensemble(self._critic_input(tensordict, action), q1_tensors,
+                                                   dtype=self._matmul_dtype)[0]
         else:
             action = self._generic_actor(self.actor_network_params, tensordict)
             q1 = self._generic_critics(self.qvalue_network_params[:1].detach().clone(), tensordict, action)[0]

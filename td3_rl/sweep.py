@@ -259,6 +259,8 @@ class Sweep:
             if saved_ablation != self.ablation:
                 diffs.append(f"ablation: saved {saved_ablation!r}, given {self.ablation!r}")
             mine = self.identity()
+            # A field added to TD3Config after the sweep was written holds its default there.
+            saved_config = {**{k: v for k, v in TD3Config().to_dict().items() if k in mine}, **saved_config}
             diffs += [f"{k}: saved {saved_config.get(k)!r}, given {mine.get(k)!r}"
                       for k in sorted(set(mine) | set(saved_config)) if saved_config.get(k) != mine.get(k)]
             if diffs:

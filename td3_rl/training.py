@@ -422,6 +422,7 @@ def build_trainer(config: TD3Config) -> Trainer:
         actor,
         critic,
         action_spec=spec,
+        matmul_dtype=getattr(torch, cfg.matmul_dtype),
         num_qvalue_nets=cfg.num_critics,
         policy_noise=cfg.policy_noise,
         noise_clip=cfg.noise_clip,

@@ -343,3 +343,39 @@ def test_runs_under_torch_compile_with_same_numbers():
         inductor_config.fallback_random = old
     for g, e in zip(got, eager):
         torch.testing.assert_close(g, e, atol=1e-5, rtol=1e-5)
+
+
+def test_bf16_matmuls_stay_close_to_fp32_with_fp32_outputs_and_grads():
+    low, high = BOUNDS["asymmetric"]
+    ref = build(low, high)
+    half = TD3Loss(ref.actor_network, ref.qvalue_network, bounds=(low, high), matmul_dtype=torch.bfloat16)
+    half.load_state_dict(ref.state_dict())
+    assert half.matmul_dtype is torch.bfloat16 and ref.matmul_dtype is torch.float32
+    batch = make_batch(low, high)
+    out = {}
+    for name, loss in (("fp32", ref), ("bf16", half)):
+        torch.manual_seed(3)
+        lq, meta = loss.value_loss(batch)
+        lpi, _ = loss.actor_loss(batch)
+        (lq + lpi).backward()
+        assert lq.dtype == lpi.dtype == meta["pred_value"].dtype == meta["target_value"].dtype == torch.float32
+        grads = [p.grad for p in loss.parameters() if p.grad is not None]
+        assert grads and all(g.dtype == torch.float32 for g in grads)
+        out[name] = (lq.detach(), lpi.detach(), meta["target_value"], grads)
+    (q32, pi32, y32, g32), (q16, pi16, y16, g16) = out["fp32"], out["bf16"]
+    torch.testing.assert_close(q16, q32, rtol=3e-2, atol=1e-2)
+    torch.testing.assert_close(pi16, pi32, rtol=3e-2, atol=1e-2)
+    torch.testing.assert_close(y16, y32, rtol=3e-2, atol=3e-2)
+    for a, b in zip(g16, g32):  # bf16 keeps ~3 significant digits: gradients agree in direction
+        assert torch.nn.functional.cosine_similarity(a.flatten(), b.flatten(), dim=0) > 0.99
+
+
+def test_bf16_needs_the_fast_path_and_a_float_dtype():
+    low, high = BOUNDS["unit"]
+    spec = Bounded(low=low, high=high)
+    nets = lambda: (make_actor(spec, OBS, hidden_sizes=(4,)), make_critic(spec, OBS, hidden_sizes=(4,)))  # noqa: E731
+    with pytest.raises(ValueError, match="needs the fast path"):
+        TD3Loss(*nets(), action_spec=spec, matmul_dtype=torch.bfloat16, fast_path=False)
+    with pytest.raises(ValueError, match="matmul_dtype must be"):
+        TD3Loss(*nets(), action_spec=spec, matmul_dtype=torch.int8)
+    assert TD3Loss(*nets(), action_spec=spec, matmul_dtype=torch.float32).matmul_dtype is torch.float32

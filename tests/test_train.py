@@ -238,3 +238,13 @@ def test_resume_without_a_saved_buffer_warns(tmp_path):
     train(_cfg(tmp_path, total_steps=300, eval_every=0, save_buffer=False))
     with pytest.warns(UserWarning, match="holds no replay buffer"):
         train(_cfg(tmp_path, total_steps=400, eval_every=0, save_buffer=False, resume=True))
+
+
+def test_bf16_matmuls_run_end_to_end(tmp_path):
+    trainer = build_trainer(_cfg(tmp_path, total_steps=300, eval_every=0, matmul_dtype="bfloat16"))
+    run = trainer.td3
+    assert run.loss.matmul_dtype is torch.bfloat16
+    trainer.train()
+    assert run.hook.num_updates > 0
+    assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in run.loss.parameters())
+    assert TD3Config.load(tmp_path / "config.json").matmul_dtype == "bfloat16"
