@@ -136,6 +136,16 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+def _last_eval_step(path: Path) -> int:
+    """The step of the last row of an evaluations.csv (0 when there is none)."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError:
+        return 0
+    return int(rows[-1]["step"]) if rows else 0
+
+
 def _sb3_done(run_dir: Path) -> int:
     """Env steps of the run's last completed ``learn`` (0: none)."""
     state = _read_json(run_dir / "state.json") or {}
@@ -275,9 +285,13 @@ def run_sb3(run_dir: Path) -> None:
         )
 
     class Evaluate(BaseCallback):
-        """Evaluate once every update of steps <= t is done (rollout start, training end)."""
+        """Evaluate once every update of steps <= t is done (rollout start, training end).
 
-        last = done
+        ``last`` is the last *evaluated* step: a run stopped on an evaluation step
+        before evaluating gets that evaluation first thing when it continues.
+        """
+
+        last = _last_eval_step(evals)
 
         def evaluate(self) -> None:
             t = self.model.num_timesteps

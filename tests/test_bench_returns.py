@@ -104,3 +104,22 @@ def test_frames_per_batch_reaches_the_td3_rl_side_only(tmp_path):
     assert default.template.frames_per_batch == 50  # the recipe's
     assert sb3_cadence.template.frames_per_batch == 1
     assert "frames_per_batch" not in bench.shared_settings(bench.parse_args(["--frames-per-batch", "1"]))
+
+
+def test_a_run_stopped_before_its_due_evaluation_gets_it_on_continuing(out, tmp_path):
+    import shutil
+
+    src, _ = out
+    copy = tmp_path / "bench"
+    shutil.copytree(src, copy)
+    run = copy / "sb3" / "seed0"
+    step = json.loads((run / "state.json").read_text())["step"]
+    rows = _rows(run)
+    assert rows[-1]["step"] == str(step)
+    with open(run / "evaluations.csv", "w", newline="") as f:  # stopped on step `step`, not yet evaluated
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows[:-1])
+    code, stdout, stderr = _run(copy, "--steps", str(step + 300), "--only", "sb3")
+    assert code == 0, stdout + stderr
+    assert [r["step"] for r in _rows(run)][-2:] == [str(step), str(step + 300)]
