@@ -13,13 +13,15 @@ Implementations:
 2. ``sb3``: Stable-Baselines3 TD3 with the same settings (``pip install .[bench]``);
 3. ``torchrl``: TorchRL's pieces as its docs assemble them: ``TD3Loss``,
    ``SoftUpdate``, ``Collector``, ``TensorDictReplayBuffer(LazyTensorStorage)``;
-4. ``plain``: a textbook eager PyTorch TD3 loop on the raw gymnasium env.
+4. ``plain``: a textbook eager PyTorch TD3 loop on the raw gymnasium env;
+5. ``td3_rl_bf16`` (only with ``--only``): 1. with ``matmul_dtype='bfloat16'``.
 
 Run::
 
     .venv/bin/python benchmarks/bench_train.py                  # full comparison
     .venv/bin/python benchmarks/bench_train.py --buffer-sweep   # td3_rl at 10k vs 1M buffer
     .venv/bin/python benchmarks/bench_train.py --only td3_rl --repeats 1
+    .venv/bin/python benchmarks/bench_train.py --only td3_rl td3_rl_bf16 sb3
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ TASK_ID = "HalfCheetahBulletEnv-v0"
 HIDDEN = (400, 300)
 BATCH = 256
 LR = 1e-3
-IMPLS = ("td3_rl", "sb3", "torchrl", "plain")
+IMPLS = ("td3_rl", "sb3", "torchrl", "plain", "td3_rl_bf16")
+DEFAULT_IMPLS = IMPLS[:4]  # td3_rl_bf16 on request (--only): not an fp32 figure
 
 
 def _peak_rss_mib() -> float:
@@ -47,7 +50,7 @@ def _peak_rss_mib() -> float:
 
 
 # ---------------------------------------------------------------- td3_rl
-def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
+def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int, matmul_dtype: str = "float32") -> dict:
     from td3_rl import TD3Config
     from td3_rl.training import build_trainer
 
@@ -57,7 +60,7 @@ def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int
             task="halfcheetah", total_steps=random_steps + steps, init_random_steps=random_steps,
             batch_size=BATCH, hidden_sizes=HIDDEN, lr_actor=LR, lr_critic=LR, buffer_size=buffer,
             frames_per_batch=frames_per_batch, eval_every=0, eval_episodes=1, checkpoint_every=0,
-            progress=False, run_dir=str(Path(tmp) / "run"), threads=2,
+            progress=False, run_dir=str(Path(tmp) / "run"), threads=2, matmul_dtype=matmul_dtype,
         )
         trainer = build_trainer(cfg)
 
@@ -231,7 +234,13 @@ def run_plain(random_steps: int, steps: int, buffer: int, frames_per_batch: int)
     return {"steps_per_s": steps / (t1 - t0), "peak_rss_mib": _peak_rss_mib()}
 
 
-RUNNERS = {"td3_rl": run_td3_rl, "sb3": run_sb3, "torchrl": run_torchrl, "plain": run_plain}
+def run_td3_rl_bf16(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
+    """td3_rl with ``matmul_dtype='bfloat16'`` (bf16 hidden-layer matmuls, fp32 master weights)."""
+    return run_td3_rl(random_steps, steps, buffer, frames_per_batch, matmul_dtype="bfloat16")
+
+
+RUNNERS = {"td3_rl": run_td3_rl, "sb3": run_sb3, "torchrl": run_torchrl, "plain": run_plain,
+           "td3_rl_bf16": run_td3_rl_bf16}
 
 
 def _child(args: argparse.Namespace) -> None:
@@ -262,7 +271,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--buffer", type=int, default=1_000_000, help="replay capacity (default 1M)")
     p.add_argument("--frames-per-batch", type=int, default=50, help="collection batch of the TorchRL-based loops (default 50)")
     p.add_argument("--repeats", type=int, default=3, help="alternating repeats; medians reported (default 3)")
-    p.add_argument("--only", nargs="+", choices=IMPLS, default=list(IMPLS), help="implementations to run")
+    p.add_argument("--only", nargs="+", choices=IMPLS, default=list(DEFAULT_IMPLS),
+                   help="implementations to run (default: the four fp32 ones; add td3_rl_bf16 for config matmul_dtype='bfloat16')")
     p.add_argument("--buffer-sweep", action="store_true", help="td3_rl at buffer 10k vs 1M instead")
     p.add_argument("--child", choices=IMPLS, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -280,7 +290,7 @@ def main(argv: list[str] | None = None) -> None:
             res = measure(impl, args, buf)
             results[(impl, buf)].append(res)
             extra = f", storage {res['buffer_mib']:.0f} MiB" if "buffer_mib" in res else ""
-            print(f"  repeat {r + 1}: {impl:8s} buffer {buf:>9,d}: {res['steps_per_s']:7.1f} steps/s, peak RSS {res['peak_rss_mib']:.0f} MiB{extra}", flush=True)
+            print(f"  repeat {r + 1}: {impl:11s} buffer {buf:>9,d}: {res['steps_per_s']:7.1f} steps/s, peak RSS {res['peak_rss_mib']:.0f} MiB{extra}", flush=True)
     med = {v: statistics.median(x["steps_per_s"] for x in rs) for v, rs in results.items()}
     rss = {v: max(x["peak_rss_mib"] for x in rs) for v, rs in results.items()}
     print()

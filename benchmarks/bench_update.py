@@ -83,6 +83,29 @@ def td3_rl_bf16_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDi
     return td3_rl_update(hidden, lr, matmul_dtype=torch.bfloat16)
 
 
+def td3_rl_autograd_bmm_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
+    """Probe: td3_rl with autograd's own bmm backward instead of ``networks._BatchedLinear``.
+
+    Autograd makes each stacked weight gradient as ``(hᵀ g)ᵀ``, a transposed layout
+    that costs a strided copy when it is accumulated; ``_BatchedLinear`` makes it as ``gᵀ h``.
+    """
+    import td3_rl.networks as nets
+
+    class AutogradBmm:
+        apply = staticmethod(nets._batched_linear)
+
+    step = td3_rl_update(hidden, lr)
+
+    def probe(batch: TensorDict) -> None:
+        kept, nets._BatchedLinear = nets._BatchedLinear, AutogradBmm
+        try:
+            step(batch)
+        finally:
+            nets._BatchedLinear = kept
+
+    return probe
+
+
 # ----------------------------------------------------------------- torchrl
 def torchrl_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
     from torchrl.objectives import SoftUpdate, TD3Loss
@@ -217,7 +240,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--warmup", type=int, default=30, help="untimed updates per implementation first (default 30)")
     p.add_argument("--bf16", action="store_true", help="also time td3_rl with bf16 hidden-layer matrix products (matmul_dtype=bfloat16)")
     p.add_argument("--probes", action="store_true",
-                   help="also time td3_rl with stock fused / foreach Adam and with torch.compile'd losses (the alternatives)")
+                   help="also time td3_rl with autograd's bmm backward, stock fused / foreach Adam, and torch.compile'd losses (the alternatives)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -232,6 +255,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     if args.bf16:
         impls["td3_rl, matmul_dtype=bfloat16"] = td3_rl_bf16_update(hidden, 1e-3)
     if args.probes:
+        impls["td3_rl, autograd bmm backward (probe)"] = td3_rl_autograd_bmm_update(hidden, 1e-3)
         impls["td3_rl, stock fused Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="fused")
         impls["td3_rl, foreach Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="foreach")
         impls["td3_rl, compiled losses (probe)"] = td3_rl_update(hidden, 1e-3, compile_losses=True)
@@ -246,10 +270,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"TD3 update, CPU, {args.threads} threads, hidden {hidden}, batch {args.batch}, obs {OBS}, act {ACT}")
     print(f"{args.repeats} alternating repeats x {args.updates} updates; median ms/update (min-max)")
-    print(f"{'implementation':34s} {'ms/update':>10s} {'range':>15s} {'td3_rl / this':>14s}")
+    print(f"{'implementation':40s} {'ms/update':>10s} {'range':>15s} {'td3_rl / this':>14s}")
     for k in names:
         lo, hi = min(times[k]), max(times[k])
-        print(f"{k:34s} {med[k]:10.2f} {lo:7.2f}-{hi:<7.2f} {med['td3_rl'] / med[k]:14.2f}")
+        print(f"{k:40s} {med[k]:10.2f} {lo:7.2f}-{hi:<7.2f} {med['td3_rl'] / med[k]:14.2f}")
     return med
 
 

@@ -1,0 +1,58 @@
+"""The benchmark scripts run, and their probes time the same math as td3_rl."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import io
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).parents[1] / "benchmarks"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+bench_update = _load("bench_update")
+
+
+def test_bench_update_prints_every_row_and_the_ratios():
+    threads = torch.get_num_threads()
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out):
+            med = bench_update.main("--hidden 16 16 --batch 8 --updates 2 --repeats 1 --warmup 1 --threads 1 --bf16".split())
+    finally:
+        torch.set_num_threads(threads)
+    assert set(med) == {"td3_rl", "torchrl TD3Loss+SoftUpdate", "plain eager PyTorch", "matrix products only",
+                        "td3_rl, matmul_dtype=bfloat16"}
+    assert all(v > 0 for v in med.values())
+    assert "td3_rl / this" in out.getvalue()
+
+
+def test_batched_linear_matches_autograd_bmm_with_contiguous_weight_grads():
+    """What the autograd-bmm probe swaps out: the same gradients, in the weights' own layout."""
+    from td3_rl.networks import _batched_linear, ensemble_linear
+
+    torch.manual_seed(0)
+    h = torch.randn(3, 8, 5, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(3, 4, 5, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(3, 4, dtype=torch.float64, requires_grad=True)
+    g = torch.randn(3, 8, 4, dtype=torch.float64)
+    grads = []
+    for fn in (ensemble_linear, _batched_linear):
+        out = fn(h, w, b)
+        grads.append(torch.autograd.grad(out, (h, w, b), g))
+        if fn is ensemble_linear:
+            assert out.grad_fn.name().endswith("_BatchedLinearBackward")
+    for mine, ref in zip(*grads):
+        torch.testing.assert_close(mine, ref)
+    assert grads[0][1].is_contiguous()
+    assert torch.autograd.gradcheck(ensemble_linear, (h, w, b))
+    assert torch.autograd.gradcheck(lambda h, w: ensemble_linear(h, w, None), (h, w))
