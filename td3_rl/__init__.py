@@ -20,6 +20,8 @@ _EXPORTS = {
     "soft_update_": "td3_rl.target",
     "hard_update_": "td3_rl.target",
     "TargetUpdater": "td3_rl.target",
+    "LeanAdam": "td3_rl.optim",
+    "make_optimizers": "td3_rl.optim",
     "DelayedUpdateHook": "td3_rl.hooks",
     "TD3Config": "td3_rl.config",
     "train": "td3_rl.training",
