@@ -134,7 +134,14 @@ def load_curves(
 
     Runs without any evaluation yet are left out. Groups keep first-seen order.
     """
-    group_of = key if callable(key) else (lambda c: c.task if key == "task" else str(c.config.get(key)))
+    if callable(key):
+        group_of = key
+    else:
+        from td3_rl.config import TD3Config
+
+        # A run written before a config field existed ran with that field's default.
+        default = TD3Config().to_dict().get(key)
+        group_of = lambda c: c.task if key == "task" else str(c.config.get(key, default))  # noqa: E731
     groups: dict[str, list[Curve]] = {}
     for run in find_runs(run_dirs):
         curve = load_curve(run)

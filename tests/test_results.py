@@ -65,6 +65,13 @@ def test_grouping_by_task_and_by_other_fields(runs):
     assert {k: len(v) for k, v in by_seed.items()} == {"0": 2, "1": 2, "2": 1}
 
 
+def test_grouping_by_a_field_older_runs_lack_uses_its_default(tmp_path):
+    make_run(tmp_path, "halfcheetah", 0, [1.0, 2.0])  # written before matmul_dtype existed
+    make_run(tmp_path / "new", "halfcheetah", 0, [1.0, 2.0], matmul_dtype="bfloat16")
+    groups = load_curves([tmp_path], key="matmul_dtype")
+    assert {k: len(v) for k, v in groups.items()} == {"float32": 1, "bfloat16": 1}
+
+
 def test_metrics_match_an_independent_computation(runs):
     _, hop, _ = runs
     curves = [load_curve(r) for r in hop]
