@@ -379,3 +379,13 @@ def test_bf16_needs_the_fast_path_and_a_float_dtype():
     with pytest.raises(ValueError, match="matmul_dtype must be"):
         TD3Loss(*nets(), action_spec=spec, matmul_dtype=torch.int8)
     assert TD3Loss(*nets(), action_spec=spec, matmul_dtype=torch.float32).matmul_dtype is torch.float32
+
+
+def test_bf16_with_keys_that_rule_out_the_fast_path_is_a_clear_error():
+    low, high = BOUNDS["unit"]
+    spec = Bounded(low=low, high=high)
+    loss = TD3Loss(make_actor(spec, OBS, hidden_sizes=(4,)), make_critic(spec, OBS, hidden_sizes=(4,)),
+                   action_spec=spec, matmul_dtype=torch.bfloat16)
+    loss.set_keys(state_action_value="q")  # the critic still writes "state_action_value"
+    with pytest.raises(RuntimeError, match="needs the fast path"):
+        loss.value_loss(make_batch(low, high))
