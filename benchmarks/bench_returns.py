@@ -136,16 +136,6 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def _last_eval_step(path: Path) -> int:
-    """The step of the last row of an evaluations.csv (0 when there is none)."""
-    try:
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
-    except OSError:
-        return 0
-    return int(rows[-1]["step"]) if rows else 0
-
-
 def _sb3_done(run_dir: Path) -> int:
     """Env steps of the run's last completed ``learn`` (0: none)."""
     state = _read_json(run_dir / "state.json") or {}
@@ -232,15 +222,16 @@ def _append_row(path: Path, row: dict[str, float]) -> None:
         writer.writerow(row)
 
 
-def _truncate_rows(path: Path, max_step: int) -> None:
-    """Drop evaluations after ``max_step`` (logged by an attempt that did not finish)."""
+def _truncate_rows(path: Path, max_step: int) -> list[dict[str, str]]:
+    """Drop evaluations after ``max_step`` (logged by an attempt that did not finish); return the rest."""
     if not path.is_file():
-        return
+        return []
     with open(path, newline="") as f:
         rows = [r for r in csv.DictReader(f) if int(float(r["step"])) <= max_step]
     path.unlink()
     for row in rows:
         _append_row(path, row)
+    return rows
 
 
 def run_sb3(run_dir: Path) -> None:
@@ -261,7 +252,7 @@ def run_sb3(run_dir: Path) -> None:
     eval_env = gym.make(env_id, disable_env_checker=True)
     evals = run_dir / "evaluations.csv"
     done = _sb3_done(run_dir)
-    _truncate_rows(evals, done)
+    kept = _truncate_rows(evals, done)
     n_act = env.action_space.shape[0]
     # SB3 adds this noise to actions in [-1, 1] (before unscaling): units of the half-range, as td3_rl.
     noise = NormalActionNoise(np.zeros(n_act), c["exploration_noise"] * np.ones(n_act))
@@ -291,7 +282,7 @@ def run_sb3(run_dir: Path) -> None:
         before evaluating gets that evaluation first thing when it continues.
         """
 
-        last = _last_eval_step(evals)
+        last = int(float(kept[-1]["step"])) if kept else 0
 
         def evaluate(self) -> None:
             t = self.model.num_timesteps

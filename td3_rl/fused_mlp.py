@@ -143,11 +143,9 @@ class MLPProgram:
         for i, op in enumerate(self.ops):
             if op.kind == "linear":
                 w, b = next(it), next(it)
-                if dtype is None:
-                    pass
-                elif i == last:
-                    h = h.to(w.dtype)
-                else:
+                if i == last:
+                    h = h.to(w.dtype)  # the output layer runs in the parameters' dtype
+                elif dtype is not None:
                     h, w = h.to(dtype), w.to(dtype)
                     b = None if b is None else b.to(dtype)
                 h = linear(h, w, b)
