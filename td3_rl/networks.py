@@ -188,6 +188,8 @@ def ensemble_linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) ->
         flat = h @ wide if b is None else torch.addmm(b.reshape(-1), h, wide)
         return flat.view(h.shape[0], n, out_f).transpose(0, 1)
     if torch.is_grad_enabled() and (h.requires_grad or w.requires_grad or (b is not None and b.requires_grad)):
+        if torch._C._are_functorch_transforms_active():
+            return _BatchedLinearVmap.apply(h, w, b)
         return _BatchedLinear.apply(h, w, b)
     return _batched_linear(h, w, b)
 
@@ -198,13 +200,38 @@ def _batched_linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) ->
     return torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))
 
 
+def _batched_linear_grads(ctx, g: torch.Tensor):
+    h, w = ctx.saved_tensors
+    need_h, need_w, need_b = ctx.needs_input_grad
+    grad_h = torch.bmm(g, w) if need_h else None
+    grad_w = torch.bmm(g.transpose(1, 2), h) if need_w else None
+    grad_b = g.sum(1) if need_b else None
+    return grad_h, grad_w, grad_b
+
+
 class _BatchedLinear(torch.autograd.Function):
     """``h @ wᵀ + b`` over a stack of layers, with the weight gradient made in ``w``'s own layout.
 
     Autograd's bmm backward yields ``∂L/∂wᵀ = hᵀ g`` and transposes it, which costs a
     strided copy of every weight gradient when it is accumulated (≈ 5% of a TD3
     update); ``gᵀ h`` gives the ``[N, out, in]`` gradient directly.
+
+    The ``forward(ctx, ...)`` form on purpose: with a separate ``setup_context``,
+    ``Function.apply`` binds the arguments through ``inspect.signature`` on every
+    call (≈ 30 µs here, more than the layer's own dispatch). That form is kept in
+    :class:`_BatchedLinearVmap` for calls under ``torch.vmap``, which needs it.
     """
+
+    @staticmethod
+    def forward(ctx, h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+        ctx.save_for_backward(h, w)
+        return _batched_linear(h, w, b)
+
+    backward = staticmethod(_batched_linear_grads)
+
+
+class _BatchedLinearVmap(torch.autograd.Function):
+    """:class:`_BatchedLinear` in the form ``torch.vmap`` accepts (``setup_context``)."""
 
     generate_vmap_rule = True
 
@@ -217,14 +244,7 @@ class _BatchedLinear(torch.autograd.Function):
         h, w, _ = inputs
         ctx.save_for_backward(h, w)
 
-    @staticmethod
-    def backward(ctx, g: torch.Tensor):
-        h, w = ctx.saved_tensors
-        need_h, need_w, need_b = ctx.needs_input_grad
-        grad_h = torch.bmm(g, w) if need_h else None
-        grad_w = torch.bmm(g.transpose(1, 2), h) if need_w else None
-        grad_b = g.sum(1) if need_b else None
-        return grad_h, grad_w, grad_b
+    backward = staticmethod(_batched_linear_grads)
 
 
 def ensemble_mlp(

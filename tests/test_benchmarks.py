@@ -56,3 +56,18 @@ def test_batched_linear_matches_autograd_bmm_with_contiguous_weight_grads():
     assert grads[0][1].is_contiguous()
     assert torch.autograd.gradcheck(ensemble_linear, (h, w, b))
     assert torch.autograd.gradcheck(lambda h, w: ensemble_linear(h, w, None), (h, w))
+
+
+def test_batched_linear_under_vmap_uses_the_vmap_capable_function():
+    """``torch.vmap`` needs the ``setup_context`` form; outside vmap the cheaper form runs."""
+    from td3_rl.networks import _batched_linear, ensemble_linear
+
+    torch.manual_seed(0)
+    h = torch.randn(2, 3, 8, 5, dtype=torch.float64)
+    w = torch.randn(3, 4, 5, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(3, 4, dtype=torch.float64, requires_grad=True)
+    out = torch.vmap(ensemble_linear, (0, None, None))(h, w, b)
+    ref = torch.stack([_batched_linear(h[i], w, b) for i in range(2)])
+    torch.testing.assert_close(out, ref)
+    g = torch.randn_like(out)
+    torch.testing.assert_close(torch.autograd.grad(out, (w, b), g), torch.autograd.grad(ref, (w, b), g))
