@@ -135,6 +135,19 @@ class TD3Config:
         return d
 
     @classmethod
+    def fill_defaults(cls, data: dict[str, Any]) -> dict[str, Any]:
+        """``data`` with every field it lacks set to its default (JSON form, as :meth:`to_dict`).
+
+        A run or sweep written before a field existed ran with that field's default,
+        so this is how old ``config.json`` / ``sweep.json`` files are compared and grouped.
+
+        Example:
+            >>> TD3Config.fill_defaults({"tau": 0.01})["matmul_dtype"]
+            'float32'
+        """
+        return {**cls().to_dict(), **data}
+
+    @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TD3Config":
         """Build a config from :meth:`to_dict` output; unknown keys are an error."""
         names = {f.name for f in dataclasses.fields(cls)}

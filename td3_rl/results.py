@@ -139,9 +139,7 @@ def load_curves(
     else:
         from td3_rl.config import TD3Config
 
-        # A run written before a config field existed ran with that field's default.
-        default = TD3Config().to_dict().get(key)
-        group_of = lambda c: c.task if key == "task" else str(c.config.get(key, default))  # noqa: E731
+        group_of = lambda c: c.task if key == "task" else str(TD3Config.fill_defaults(c.config).get(key))  # noqa: E731
     groups: dict[str, list[Curve]] = {}
     for run in find_runs(run_dirs):
         curve = load_curve(run)

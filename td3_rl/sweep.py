@@ -260,7 +260,7 @@ class Sweep:
                 diffs.append(f"ablation: saved {saved_ablation!r}, given {self.ablation!r}")
             mine = self.identity()
             # A field added to TD3Config after the sweep was written holds its default there.
-            saved_config = {**{k: v for k, v in TD3Config().to_dict().items() if k in mine}, **saved_config}
+            saved_config = {k: v for k, v in TD3Config.fill_defaults(saved_config).items() if k in mine or k in saved_config}
             diffs += [f"{k}: saved {saved_config.get(k)!r}, given {mine.get(k)!r}"
                       for k in sorted(set(mine) | set(saved_config)) if saved_config.get(k) != mine.get(k)]
             if diffs:
