@@ -139,3 +139,58 @@ def test_update_matches_stable_baselines3_step_for_step():
     assert hook.num_actor_updates == UPDATES // 2 and model._n_updates == UPDATES
     # The comparison covered updates that moved the networks.
     assert (loss.actor_network_params["module", "0", "0", "weight"] - start["module", "0", "0", "weight"]).abs().max() > 1e-4
+
+
+def test_collected_transitions_match_stable_baselines3():
+    """The data side: the same env seed and actions give SB3's replay rows, flags included.
+
+    Hopper under random actions falls within tens of steps (termination) and a 12-step
+    time limit cuts the episodes that do not (truncation), so both end kinds and the
+    auto-resets between episodes are covered. SB3 stores the true last observation of
+    an episode from ``infos["terminal_observation"]``; ours must store it too.
+    """
+    from stable_baselines3 import TD3
+
+    from td3_rl.collector import TransitionCollector
+    from td3_rl.envs import make_env, register_pybullet, resolve_env_id
+
+    steps, limit, seed = 400, 12, 3
+    actions = np.random.default_rng(0).uniform(-1, 1, (steps, 3)).astype(np.float32)
+
+    env = make_env("hopper", seed=seed, max_episode_steps=limit)
+    actor = make_actor(env.action_spec, env.observation_spec, hidden_sizes=(8,))
+    collector = TransitionCollector(env, actor, frames_per_batch=steps, total_frames=steps,
+                                    init_random_frames=steps, exploration_noise=0.1, seed=seed)
+    queue = iter(actions)
+    collector._random_action = lambda: next(queue)  # the warm-up draw, replaced by our sequence
+    ours = collector.collect(steps)
+    collector.shutdown()
+
+    register_pybullet()
+    sb3_env = gym.make(resolve_env_id("hopper"), max_episode_steps=limit)
+    # PyBullet's first reset loads the robot and leaves the potential behind the first
+    # step's reward term; make_env's seeding already reset our env once, so reset SB3's once.
+    sb3_env.reset(seed=seed)
+    model = TD3("MlpPolicy", sb3_env, learning_starts=steps + 1, buffer_size=steps, action_noise=None,
+                policy_kwargs={"net_arch": [8]}, device="cpu", seed=seed)
+    queue_sb3 = iter(actions)
+    model.action_space.sample = lambda: next(queue_sb3)
+    model.learn(total_timesteps=steps)
+    rb = model.replay_buffer
+    sb3_env.close()
+
+    terminated = rb.dones[:steps, 0] * (1 - rb.timeouts[:steps, 0])
+    n_term, n_trunc = int(terminated.sum()), int(rb.timeouts[:steps, 0].sum())
+    assert n_term >= 3 and n_trunc >= 3, (n_term, n_trunc)  # both kinds of episode end were covered
+    # SB3 steps the env with its [-1, 1] action mapped back to the bounds; that round
+    # trip moves an action by an ulp, and the simulation follows to ~1e-5.
+    np.testing.assert_allclose(ours["action"].numpy(), rb.actions[:steps, 0], rtol=0, atol=1e-6)
+    close = {"rtol": 0, "atol": 1e-4}
+    np.testing.assert_allclose(ours["observation"].numpy(), rb.observations[:steps, 0], **close)
+    np.testing.assert_allclose(ours["next", "observation"].numpy(), rb.next_observations[:steps, 0], **close)
+    np.testing.assert_allclose(ours["next", "reward"].numpy()[:, 0], rb.rewards[:steps, 0], **close)
+    np.testing.assert_array_equal(ours["next", "terminated"].numpy()[:, 0], terminated.astype(bool))
+    # SB3 records a time-out only where the episode did not also terminate; either way
+    # such a step is not bootstrapped, and so it is not by our loss (terminated is set).
+    ours_timeout = ours["next", "truncated"] & ~ours["next", "terminated"]
+    np.testing.assert_array_equal(ours_timeout.numpy()[:, 0], rb.timeouts[:steps, 0].astype(bool))
