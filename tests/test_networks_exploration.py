@@ -17,12 +17,18 @@ def test_actor_respects_asymmetric_bounds_and_default_sizes():
     actor = make_actor(spec, 5)
     widths = [m.out_features for m in actor.module.modules() if isinstance(m, torch.nn.Linear)]
     assert widths == [400, 300, 2]
-    with torch.no_grad():
-        for p in actor.parameters():
-            p.mul_(100)  # saturate tanh
-    a = actor(TensorDict({"observation": torch.randn(256, 5)}, [256]))["action"]
+    obs = TensorDict({"observation": torch.randn(256, 5, generator=torch.Generator().manual_seed(0))}, [256])
+    a = actor(obs)["action"]
     assert (a >= spec.space.low).all() and (a <= spec.space.high).all()
-    assert a[:, 1].max() > 2.9 and a[:, 0].min() < -1.9
+    # Saturate tanh both ways: the actions land on the bounds, per dimension.
+    out = [m for m in actor.module.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        out.weight.zero_()
+        out.bias.copy_(torch.tensor([-50.0, 50.0]))
+    torch.testing.assert_close(actor(obs)["action"], torch.tensor([-2.0, 3.0]).expand(256, 2))
+    with torch.no_grad():
+        out.bias.copy_(torch.tensor([50.0, -50.0]))
+    torch.testing.assert_close(actor(obs)["action"], torch.tensor([1.0, 0.0]).expand(256, 2))
 
 
 def test_builders_accept_specs():
