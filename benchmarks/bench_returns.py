@@ -18,7 +18,10 @@ each evaluation (one seeded reset, then one plain reset per episode: what
 What may stay different: td3_rl runs its recipe's cadence (``--frames-per-batch``,
 default 50: 50 env steps, then 50 updates; updates start with the last random
 batch), SB3 updates after every step once ``learning_starts`` steps are
-collected. ``--frames-per-batch 1`` gives td3_rl SB3's cadence too.
+collected. ``--frames-per-batch 1`` gives td3_rl SB3's cadence too. And SB3 adds
+its exploration noise to the warm-up's uniform actions as well (then clips them);
+td3_rl's warm-up actions are uniform, as in the paper. The update itself and the
+stored transitions are SB3's exactly (``tests/test_sb3_parity.py``).
 
 Outputs under ``--out`` (default ``runs/bench_returns/<task>``)::
 
