@@ -14,7 +14,9 @@ Implementations:
 3. ``torchrl``: TorchRL's pieces as its docs assemble them: ``TD3Loss``,
    ``SoftUpdate``, ``Collector``, ``TensorDictReplayBuffer(LazyTensorStorage)``;
 4. ``plain``: a textbook eager PyTorch TD3 loop on the raw gymnasium env;
-5. ``td3_rl_bf16`` (only with ``--only``): 1. with ``matmul_dtype='bfloat16'``.
+5. ``td3_rl_bf16`` (only with ``--only``): 1. with ``matmul_dtype='bfloat16'``;
+6. ``td3_rl_compile`` (only with ``--only``): 1. with ``TD3Loss.compile_losses()``
+   (the compilation, at the first updates, is not in the timed steps).
 
 Run::
 
@@ -22,6 +24,7 @@ Run::
     .venv/bin/python benchmarks/bench_train.py --buffer-sweep   # td3_rl at 10k vs 1M buffer
     .venv/bin/python benchmarks/bench_train.py --only td3_rl --repeats 1
     .venv/bin/python benchmarks/bench_train.py --only td3_rl td3_rl_bf16 sb3
+    .venv/bin/python benchmarks/bench_train.py --only td3_rl td3_rl_compile
 """
 
 from __future__ import annotations
@@ -41,8 +44,8 @@ TASK_ID = "HalfCheetahBulletEnv-v0"
 HIDDEN = (400, 300)
 BATCH = 256
 LR = 1e-3
-IMPLS = ("td3_rl", "sb3", "torchrl", "plain", "td3_rl_bf16")
-DEFAULT_IMPLS = IMPLS[:4]  # td3_rl_bf16 on request (--only): not an fp32 figure
+IMPLS = ("td3_rl", "sb3", "torchrl", "plain", "td3_rl_bf16", "td3_rl_compile")
+DEFAULT_IMPLS = IMPLS[:4]  # the options on request (--only): bf16 is not an fp32 figure
 
 
 def _peak_rss_mib() -> float:
@@ -50,7 +53,8 @@ def _peak_rss_mib() -> float:
 
 
 # ---------------------------------------------------------------- td3_rl
-def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int, matmul_dtype: str = "float32") -> dict:
+def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int, matmul_dtype: str = "float32",
+               compile_losses: bool = False) -> dict:
     from td3_rl import TD3Config
     from td3_rl.training import build_trainer
 
@@ -63,6 +67,8 @@ def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int
             progress=False, run_dir=str(Path(tmp) / "run"), threads=2, matmul_dtype=matmul_dtype,
         )
         trainer = build_trainer(cfg)
+        if compile_losses:  # the hook calls the loss's methods, now compiled
+            trainer.td3.loss.compile_losses()
 
         def mark(batch):  # after collection, before this batch's updates
             marks.append((int(trainer.collected_frames), time.perf_counter()))
@@ -239,8 +245,13 @@ def run_td3_rl_bf16(random_steps: int, steps: int, buffer: int, frames_per_batch
     return run_td3_rl(random_steps, steps, buffer, frames_per_batch, matmul_dtype="bfloat16")
 
 
+def run_td3_rl_compile(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
+    """td3_rl with its loss compiled (``TD3Loss.compile_losses``)."""
+    return run_td3_rl(random_steps, steps, buffer, frames_per_batch, compile_losses=True)
+
+
 RUNNERS = {"td3_rl": run_td3_rl, "sb3": run_sb3, "torchrl": run_torchrl, "plain": run_plain,
-           "td3_rl_bf16": run_td3_rl_bf16}
+           "td3_rl_bf16": run_td3_rl_bf16, "td3_rl_compile": run_td3_rl_compile}
 
 
 def _child(args: argparse.Namespace) -> None:
@@ -272,7 +283,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--frames-per-batch", type=int, default=50, help="collection batch of the TorchRL-based loops (default 50)")
     p.add_argument("--repeats", type=int, default=3, help="alternating repeats; medians reported (default 3)")
     p.add_argument("--only", nargs="+", choices=IMPLS, default=list(DEFAULT_IMPLS),
-                   help="implementations to run (default: the four fp32 ones; add td3_rl_bf16 for config matmul_dtype='bfloat16')")
+                   help="implementations to run (default: the four fp32 ones; add td3_rl_bf16 for config matmul_dtype='bfloat16', "
+                        "td3_rl_compile for TD3Loss.compile_losses())")
     p.add_argument("--buffer-sweep", action="store_true", help="td3_rl at buffer 10k vs 1M instead")
     p.add_argument("--child", choices=IMPLS, help=argparse.SUPPRESS)
     args = p.parse_args(argv)

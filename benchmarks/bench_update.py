@@ -68,8 +68,7 @@ def td3_rl_update(hidden: tuple[int, ...], lr: float, *, adam: str = "lean", com
         opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=lr, **kw)
         opt_pi = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=lr, **kw)
     if compile_losses:
-        loss.value_loss = torch.compile(loss.value_loss, dynamic=False)
-        loss.actor_loss = torch.compile(loss.actor_loss, dynamic=False)
+        loss.compile_losses()
     hook = DelayedUpdateHook(loss, opt_q, opt_pi, TargetUpdater(loss, tau=0.005), policy_delay=2)
     return hook.step
 

@@ -389,6 +389,48 @@ class TD3Loss(LossModule):
         """The dtype of the hidden layers' matrix products (``torch.float32`` unless set)."""
         return torch.float32 if self._matmul_dtype is None else self._matmul_dtype
 
+    def compile_losses(self, **compile_kwargs: Any) -> "TD3Loss":
+        """``torch.compile`` :meth:`value_loss` and :meth:`actor_loss` of this loss, in place.
+
+        The matrix products stay library calls; what compiling buys is the fused
+        element-wise work around them (noise, clamps, target, ReLU backward, the loss
+        terms) in forward and backward. On this project's 2-core CPU it measured 1.07x
+        on the update (``benchmarks/bench_update.py --probes``) and nothing on whole
+        training steps (docs/benchmarks.md), so the trainer does not use it. The first
+        call of each loss compiles (tens of seconds on a CPU); a new batch size
+        compiles again. The smoothing noise is drawn by torch's own generator
+        (inductor's ``fallback_random``), so a seeded compiled run draws the same
+        noise as an eager one.
+
+        Args:
+            compile_kwargs: passed to ``torch.compile`` (default ``dynamic=False``;
+                ``options`` are merged with ``fallback_random=True``).
+
+        Returns:
+            ``self``.
+
+        Example:
+            >>> import torch
+            >>> from torchrl.data import Bounded
+            >>> from td3_rl import make_actor, make_critic
+            >>> spec = Bounded(-1.0, 1.0, shape=(1,))
+            >>> loss = TD3Loss(make_actor(spec, 3, hidden_sizes=(8,)), make_critic(spec, 3, hidden_sizes=(8,)),
+            ...                action_spec=spec).compile_losses()
+            >>> loss.is_compiled
+            True
+        """
+        options = {"fallback_random": True, **compile_kwargs.pop("options", {})}
+        compile_kwargs.setdefault("dynamic", False)
+        eager_value, eager_actor = type(self).value_loss.__get__(self), type(self).actor_loss.__get__(self)
+        self.value_loss = torch.compile(eager_value, options=options, **compile_kwargs)
+        self.actor_loss = torch.compile(eager_actor, options=options, **compile_kwargs)
+        return self
+
+    @property
+    def is_compiled(self) -> bool:
+        """Whether :meth:`compile_losses` was called."""
+        return "value_loss" in self.__dict__
+
     def _fast(self) -> bool:
         fast = (
             self._actor_program is not None

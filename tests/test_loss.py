@@ -345,6 +345,28 @@ def test_runs_under_torch_compile_with_same_numbers():
         torch.testing.assert_close(g, e, atol=1e-5, rtol=1e-5)
 
 
+def test_compile_losses_trains_like_eager():
+    """``compile_losses``: the same parameters as eager after updates through the hook (fwd and bwd compiled)."""
+    from td3_rl import TargetUpdater, make_optimizers
+    from td3_rl.hooks import DelayedUpdateHook
+
+    low, high = BOUNDS["asymmetric"]
+    losses = [build(low, high), build(low, high).compile_losses()]
+    assert not losses[0].is_compiled and losses[1].is_compiled
+    hooks = [DelayedUpdateHook(l, *make_optimizers(l), TargetUpdater(l, tau=0.05), policy_delay=2) for l in losses]
+    for k in range(4):
+        batch = make_batch(low, high, seed=10 + k)
+        for hook in hooks:
+            torch.manual_seed(k)  # the same smoothing noise in both (fallback_random)
+            hook.step(batch.clone())
+    eager, compiled = (l.state_dict() for l in losses)
+    assert eager.keys() == compiled.keys()
+    for key in eager:
+        torch.testing.assert_close(compiled[key], eager[key], atol=1e-5, rtol=1e-5, msg=lambda m: f"{key}: {m}")
+    moved = build(low, high).state_dict()
+    assert any(not torch.equal(moved[k], eager[k]) for k in eager)
+
+
 def test_bf16_matmuls_stay_close_to_fp32_with_fp32_outputs_and_grads():
     low, high = BOUNDS["asymmetric"]
     ref = build(low, high)
