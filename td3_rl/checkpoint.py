@@ -296,11 +296,27 @@ def restore_env_state(env: EnvBase, state: dict[str, Any] | None, carrier: Tenso
 _TREES = ("_sum_tree", "_min_tree")
 
 
+_ROWS = "__rows__"  # marks a storage saved without its unwritten rows; holds the capacity
+
+
+def _map_tensors(tree: Any, fn: Any) -> Any:
+    """``fn`` on every tensor of a nested state dict, keeping each mapping's type and
+    ``_metadata`` (where a TensorDict state dict keeps its batch size: the capacity)."""
+    if isinstance(tree, dict):
+        out = type(tree)((k, _map_tensors(v, fn)) for k, v in tree.items())
+        if hasattr(tree, "_metadata"):
+            out._metadata = copy.deepcopy(tree._metadata)
+        return out
+    return fn(tree) if isinstance(tree, torch.Tensor) else tree
+
+
 def buffer_state(buffer: Any) -> dict[str, Any]:
-    """``buffer.state_dict()`` in a form ``weights_only`` loading accepts.
+    """``buffer.state_dict()`` in a form ``weights_only`` loading accepts, without unwritten rows.
 
     A PrioritizedSampler's segment trees are C++ objects holding numpy arrays;
-    they are stored as a tensor of their leaf values instead.
+    they are stored as a tensor of their leaf values instead. A storage that is not
+    full yet is stored as its written rows only (a 1M buffer after 100k steps
+    takes a tenth of the space); :func:`load_buffer_state` restores the capacity.
     """
     state = buffer.state_dict()
     sampler = state.get("_sampler")
@@ -312,11 +328,29 @@ def buffer_state(buffer: Any) -> dict[str, Any]:
             if key in sampler and not isinstance(sampler[key], torch.Tensor):
                 sampler[key] = {"__leaf_values__": torch.as_tensor(sampler[key][index]).clone()}
         state = {**state, "_sampler": sampler}
+    storage = state.get("_storage")
+    if isinstance(storage, dict) and isinstance(storage.get("_storage"), (dict, torch.Tensor)):
+        rows, capacity = int(storage.get("_len", 0)), int(buffer.storage.max_size)
+        if rows < capacity:
+            # clone: saving a slice would write the whole tensor it views
+            filled = _map_tensors(storage["_storage"], lambda t: t[:rows].clone())
+            state = {**state, "_storage": {**storage, "_storage": filled, _ROWS: capacity}}
     return state
 
 
 def load_buffer_state(buffer: Any, state: dict[str, Any]) -> None:
     """Load :func:`buffer_state` output into a buffer built like the saved one."""
+    storage = state.get("_storage")
+    if isinstance(storage, dict) and _ROWS in storage:
+        capacity = int(storage[_ROWS])
+
+        def pad(t: torch.Tensor) -> torch.Tensor:
+            full = t.new_zeros((capacity, *t.shape[1:]))
+            full[: t.shape[0]] = t
+            return full
+
+        storage = {k: v for k, v in storage.items() if k != _ROWS}
+        state = {**state, "_storage": {**storage, "_storage": _map_tensors(storage["_storage"], pad)}}
     sampler = state.get("_sampler")
     if isinstance(sampler, dict) and any(isinstance(sampler.get(k), dict) for k in _TREES):
         sampler = dict(sampler)

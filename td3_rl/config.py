@@ -76,7 +76,7 @@ class TD3Config:
     logger: str = _f("csv", "Logger backend: csv, tensorboard or wandb.", choices=("csv", "tensorboard", "wandb"))
     run_dir: str = _f("", "Run folder (config, metrics, evaluations, checkpoints). Empty = runs/<task>/seed<seed>.")
     checkpoint_every: int = _f(50_000, "Write a checkpoint every this many env steps (0 = only at the end).")
-    save_buffer: bool = _f(False, "Include the replay buffer in checkpoints (exact resume, large files).")
+    save_buffer: bool = _f(False, "Include the replay buffer in checkpoints (exact resume; the written rows only, about 250 bytes per HalfCheetah transition).")
     resume: bool = _f(False, "Continue the run found in run_dir from its latest checkpoint.")
     video: bool = _f(False, "Record one deterministic episode to <run_dir>/final.mp4 at the end.")
     progress: bool = _f(True, "Show a progress bar with steps/s and the latest evaluation return.")

@@ -168,3 +168,43 @@ def test_load_policy_with_mismatched_actor(tmp_path):
     ck.save_checkpoint(tmp_path, payload, 1)
     with pytest.raises(ck.CheckpointError, match="cannot rebuild the actor"):
         ck.load_policy(tmp_path)
+
+
+@pytest.mark.parametrize("storage", ["memory", "memmap"])
+@pytest.mark.parametrize("filled", [300, 1000, 1700])  # part-filled, exactly full, wrapped around
+def test_replay_buffer_round_trip_stores_only_written_rows(tmp_path, storage, filled):
+    from td3_rl.replay import make_replay_buffer
+
+    def buffer(folder):
+        return make_replay_buffer(capacity=1000, batch_size=8, storage=storage, scratch_dir=tmp_path / folder)
+
+    def rows(n, start):
+        x = torch.arange(start, start + n, dtype=torch.float32)
+        return TensorDict({"observation": x[:, None].expand(n, 4).clone(),
+                           "next": {"reward": x[:, None], "done": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+
+    saved = buffer("a")
+    for start in range(0, filled, 100):
+        saved.extend(rows(min(100, filled - start), start))
+    f = io.BytesIO()
+    torch.save(ck.buffer_state(saved), f)
+    size = f.tell()
+    f.seek(0)
+    loaded = buffer("b")
+    ck.load_buffer_state(loaded, torch.load(f, weights_only=True))
+
+    assert len(loaded) == len(saved) == min(filled, 1000)
+    n = len(saved)
+    torch.testing.assert_close(loaded.storage[:n]["observation"], saved.storage[:n]["observation"])
+    full = saved.storage._storage.bytes()  # every row of the capacity
+    assert (size < 0.6 * full) if filled < 1000 else (size > full), (size, full)
+    torch.manual_seed(0)
+    a = saved.sample()
+    torch.manual_seed(0)
+    b = loaded.sample()
+    torch.testing.assert_close(a["observation"], b["observation"])
+    # Both keep writing where the saved one stopped, with the capacity intact.
+    saved.extend(rows(150, 5000))
+    loaded.extend(rows(150, 5000))
+    assert len(loaded) == len(saved) and loaded.storage._storage.batch_size == torch.Size([1000])
+    torch.testing.assert_close(loaded.storage[: len(saved)]["observation"], saved.storage[: len(saved)]["observation"])
