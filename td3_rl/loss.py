@@ -421,6 +421,7 @@ class TD3Loss(LossModule):
         """
         options = {"fallback_random": True, **compile_kwargs.pop("options", {})}
         compile_kwargs.setdefault("dynamic", False)
+        # The class's methods, not self.value_loss: a second call must not compile a compiled function.
         eager_value, eager_actor = type(self).value_loss.__get__(self), type(self).actor_loss.__get__(self)
         self.value_loss = torch.compile(eager_value, options=options, **compile_kwargs)
         self.actor_loss = torch.compile(eager_actor, options=options, **compile_kwargs)

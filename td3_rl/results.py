@@ -139,7 +139,8 @@ def load_curves(
     else:
         from td3_rl.config import TD3Config
 
-        group_of = lambda c: c.task if key == "task" else str(TD3Config.fill_defaults(c.config).get(key))  # noqa: E731
+        default = TD3Config.fill_defaults({}).get(key)  # once, not per run
+        group_of = lambda c: c.task if key == "task" else str(c.config.get(key, default))  # noqa: E731
     groups: dict[str, list[Curve]] = {}
     for run in find_runs(run_dirs):
         curve = load_curve(run)
