@@ -218,7 +218,8 @@ class _BatchedLinear(torch.autograd.Function):
 
     The ``forward(ctx, ...)`` form on purpose: with a separate ``setup_context``,
     ``Function.apply`` binds the arguments through ``inspect.signature`` on every
-    call (≈ 30 µs here, more than the layer's own dispatch). That form is kept in
+    call (1.64x the cost of a tiny layer's forward + backward here,
+    ``benchmarks/bench_batched_linear.py``). That form is kept in
     :class:`_BatchedLinearVmap` for calls under ``torch.vmap``, which needs it.
     """
 

@@ -20,6 +20,7 @@ def _load(name: str):
 
 
 bench_update = _load("bench_update")
+bench_batched_linear = _load("bench_batched_linear")
 
 
 def test_bench_update_prints_every_row_and_the_ratios():
@@ -71,3 +72,15 @@ def test_batched_linear_under_vmap_uses_the_vmap_capable_function():
     torch.testing.assert_close(out, ref)
     g = torch.randn_like(out)
     torch.testing.assert_close(torch.autograd.grad(out, (w, b), g), torch.autograd.grad(ref, (w, b), g))
+
+
+def test_bench_batched_linear_prints_its_three_rows():
+    threads = torch.get_num_threads()
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out):
+            bench_batched_linear.main(["--calls", "3", "--repeats", "1"])
+    finally:
+        torch.set_num_threads(threads)
+    text = out.getvalue()
+    assert "setup_context form" in text and "autograd baddbmm" in text and "this / first" in text
