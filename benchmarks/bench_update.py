@@ -5,15 +5,19 @@ step plus a soft update of all targets every second call, all with Adam. Sizes a
 the benchmark protocol's (DESIGN.md §8): hidden 400-300, batch 256, obs 26, act 6.
 
 The implementations run in the same process, alternating, for several repeats;
-the script prints the median ms per update of each and the ratios. Run:
+the script prints the median ms per update of each, the ratios, and the minor page
+faults per update (memory that the allocator gave back to the OS and touches
+afresh). Run:
 
-    .venv/bin/python benchmarks/bench_update.py            # defaults below
+    .venv/bin/python benchmarks/bench_update.py                 # defaults below
     .venv/bin/python benchmarks/bench_update.py --repeats 9 --updates 200
+    .venv/bin/python benchmarks/bench_update.py --tune-malloc   # glibc keeps freed memory, all rows alike
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import copy
 import statistics
 import time
@@ -223,10 +227,21 @@ def gemm_floor(hidden: tuple[int, ...], batch: int) -> Callable[[TensorDict], No
 
 def time_updates(step: Callable[[TensorDict], None], batches: list[TensorDict], n: int) -> float:
     """Median-free single measurement: ms per update over n updates."""
+    return time_and_count(step, batches, n)[0]
+
+
+def time_and_count(step: Callable[[TensorDict], None], batches: list[TensorDict], n: int) -> tuple[float, float]:
+    """ms per update over n updates, and the process's minor page faults per update.
+
+    Page faults count fresh memory being touched: an allocator that returns freed
+    memory to the OS and asks for it again costs one fault per 4 KiB page.
+    """
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     t0 = time.perf_counter()
     for i in range(n):
         step(batches[i % len(batches)])
-    return (time.perf_counter() - t0) / n * 1e3
+    t1 = time.perf_counter()
+    return (t1 - t0) / n * 1e3, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / n
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
@@ -240,7 +255,14 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--bf16", action="store_true", help="also time td3_rl with bf16 hidden-layer matrix products (matmul_dtype=bfloat16)")
     p.add_argument("--probes", action="store_true",
                    help="also time td3_rl with autograd's bmm backward, stock fused / foreach Adam, and torch.compile'd losses (the alternatives)")
+    p.add_argument("--tune-malloc", action="store_true",
+                   help="call td3_rl.tune_malloc() first: glibc keeps freed memory, for every row alike (no page-fault cycles)")
     args = p.parse_args(argv)
+    if args.tune_malloc:
+        from td3_rl import tune_malloc
+
+        if not tune_malloc():
+            raise SystemExit("--tune-malloc needs glibc")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     hidden = tuple(args.hidden)
@@ -261,18 +283,23 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     for step in impls.values():
         time_updates(step, batches, args.warmup)
     times: dict[str, list[float]] = {k: [] for k in impls}
+    faults: dict[str, list[float]] = {k: [] for k in impls}
     names = list(impls)
     for r in range(args.repeats):
         order = names[r % len(names):] + names[: r % len(names)]  # rotate who goes first
         for name in order:
-            times[name].append(time_updates(impls[name], batches, args.updates))
+            ms, pf = time_and_count(impls[name], batches, args.updates)
+            times[name].append(ms)
+            faults[name].append(pf)
     med = {k: statistics.median(v) for k, v in times.items()}
-    print(f"TD3 update, CPU, {args.threads} threads, hidden {hidden}, batch {args.batch}, obs {OBS}, act {ACT}")
+    print(f"TD3 update, CPU, {args.threads} threads, hidden {hidden}, batch {args.batch}, obs {OBS}, act {ACT}, "
+          f"malloc {'tuned (td3_rl.tune_malloc)' if args.tune_malloc else 'glibc defaults'}")
     print(f"{args.repeats} alternating repeats x {args.updates} updates; median ms/update (min-max)")
-    print(f"{'implementation':40s} {'ms/update':>10s} {'range':>15s} {'td3_rl / this':>14s}")
+    print(f"{'implementation':40s} {'ms/update':>10s} {'range':>15s} {'td3_rl / this':>14s} {'faults/update':>14s}")
     for k in names:
         lo, hi = min(times[k]), max(times[k])
-        print(f"{k:40s} {med[k]:10.2f} {lo:7.2f}-{hi:<7.2f} {med['td3_rl'] / med[k]:14.2f}")
+        pf = statistics.median(faults[k])
+        print(f"{k:40s} {med[k]:10.2f} {lo:7.2f}-{hi:<7.2f} {med['td3_rl'] / med[k]:14.2f} {pf:14.0f}")
     return med
 
 

@@ -22,6 +22,7 @@ _EXPORTS = {
     "TargetUpdater": "td3_rl.target",
     "LeanAdam": "td3_rl.optim",
     "make_optimizers": "td3_rl.optim",
+    "tune_malloc": "td3_rl.allocator",
     "DelayedUpdateHook": "td3_rl.hooks",
     "TD3Config": "td3_rl.config",
     "train": "td3_rl.training",

@@ -28,13 +28,14 @@ def test_bench_update_prints_every_row_and_the_ratios():
     out = io.StringIO()
     try:
         with contextlib.redirect_stdout(out):
-            med = bench_update.main("--hidden 16 16 --batch 8 --updates 2 --repeats 1 --warmup 1 --threads 1 --bf16".split())
+            med = bench_update.main("--hidden 16 16 --batch 8 --updates 2 --repeats 1 --warmup 1 --threads 1 --bf16 --tune-malloc".split())
     finally:
         torch.set_num_threads(threads)
     assert set(med) == {"td3_rl", "torchrl TD3Loss+SoftUpdate", "plain eager PyTorch", "matrix products only",
                         "td3_rl, matmul_dtype=bfloat16"}
     assert all(v > 0 for v in med.values())
-    assert "td3_rl / this" in out.getvalue()
+    assert "td3_rl / this" in out.getvalue() and "faults/update" in out.getvalue()
+    assert "malloc tuned" in out.getvalue()
 
 
 def test_batched_linear_matches_autograd_bmm_with_contiguous_weight_grads():
