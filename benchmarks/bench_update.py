@@ -109,21 +109,6 @@ def td3_rl_autograd_bmm_update(hidden: tuple[int, ...], lr: float) -> Callable[[
     return probe
 
 
-def td3_rl_out_of_place_relu_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
-    """Probe: td3_rl with every ReLU out of place (a new tensor), as before the fourth session.
-
-    ``MLPProgram`` applies ReLU in place on a linear layer's fresh output.
-    """
-    import dataclasses
-
-    step = td3_rl_update(hidden, lr)
-    loss = step.__self__.loss_module
-    for name in ("_actor_program", "_qvalue_program"):
-        prog = getattr(loss, name)
-        setattr(loss, name, dataclasses.replace(prog, ops=tuple(dataclasses.replace(op, fn_=None) for op in prog.ops)))
-    return step
-
-
 # ----------------------------------------------------------------- torchrl
 def torchrl_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
     from torchrl.objectives import SoftUpdate, TD3Loss
@@ -269,8 +254,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--warmup", type=int, default=30, help="untimed updates per implementation first (default 30)")
     p.add_argument("--bf16", action="store_true", help="also time td3_rl with bf16 hidden-layer matrix products (matmul_dtype=bfloat16)")
     p.add_argument("--probes", action="store_true",
-                   help="also time td3_rl with autograd's bmm backward, out-of-place ReLU, stock fused / foreach Adam, "
-                        "and torch.compile'd losses (the alternatives)")
+                   help="also time td3_rl with autograd's bmm backward, stock fused / foreach Adam, and torch.compile'd losses (the alternatives)")
     p.add_argument("--tune-malloc", action="store_true",
                    help="call td3_rl.tune_malloc() first: glibc keeps freed memory, for every row alike (no page-fault cycles)")
     args = p.parse_args(argv)
@@ -293,7 +277,6 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         impls["td3_rl, matmul_dtype=bfloat16"] = td3_rl_bf16_update(hidden, 1e-3)
     if args.probes:
         impls["td3_rl, autograd bmm backward (probe)"] = td3_rl_autograd_bmm_update(hidden, 1e-3)
-        impls["td3_rl, out-of-place ReLU (probe)"] = td3_rl_out_of_place_relu_update(hidden, 1e-3)
         impls["td3_rl, stock fused Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="fused")
         impls["td3_rl, foreach Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="foreach")
         impls["td3_rl, compiled losses (probe)"] = td3_rl_update(hidden, 1e-3, compile_losses=True)

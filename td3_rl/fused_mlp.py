@@ -61,7 +61,6 @@ class _Op:
     kind: str  # "linear" | "act" | "squash"
     keys: tuple = ()
     fn: Callable | None = None
-    fn_: Callable | None = None  # in-place form, for a fresh linear output (see MLPProgram._evaluate)
 
 
 def _is_plain_sequential(module: nn.Module) -> bool:
@@ -94,7 +93,7 @@ def _flatten(module: nn.Module, prefix: tuple[str, ...], ops: list[_Op]) -> bool
     fn = _activation(module)
     if fn is None:
         return False
-    ops.append(_Op("act", fn=fn, fn_=torch.relu_ if fn is torch.relu else None))
+    ops.append(_Op("act", fn=fn))
     return True
 
 
@@ -141,7 +140,6 @@ class MLPProgram:
         it = iter(tensors)
         last = self._last_linear() if dtype is not None else -1
         h = x
-        fresh = False  # h is a linear layer's own output, which no backward reads
         for i, op in enumerate(self.ops):
             if op.kind == "linear":
                 w, b = next(it), next(it)
@@ -151,17 +149,11 @@ class MLPProgram:
                     h, w = h.to(dtype), w.to(dtype)
                     b = None if b is None else b.to(dtype)
                 h = linear(h, w, b)
-                # addmm / bmm save their inputs, not their output, so an activation may
-                # overwrite it (one pass over memory the GEMM just wrote, no new tensor);
-                # not a view (the wide first layer's), where autograd would add a copy.
-                fresh = h._base is None
             elif op.kind == "act":
-                h = op.fn_(h) if fresh and op.fn_ is not None else op.fn(h)
-                fresh = False
+                h = op.fn(h)
             else:
                 loc, scale = next(it), next(it)
                 h = squash(loc, torch.tanh(h), scale)
-                fresh = False
         return h
 
     def run(self, x: torch.Tensor, tensors: Sequence[torch.Tensor | None],
