@@ -17,8 +17,8 @@ afresh). Run:
 from __future__ import annotations
 
 import argparse
-import resource
 import copy
+import resource
 import statistics
 import time
 from collections.abc import Callable

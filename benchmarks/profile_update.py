@@ -38,7 +38,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.tune_malloc:
         from td3_rl import tune_malloc
 
-        tune_malloc()
+        if not tune_malloc():
+            raise SystemExit("--tune-malloc needs glibc")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     step = td3_rl_update((400, 300), 1e-3)

@@ -6,9 +6,9 @@ leave that much free memory at the top of the heap, and glibc *trims* it (gives 
 back to the OS with ``brk``); the next update asks for it again and touches every
 4 KiB page afresh, one page fault each. Whether this happens depends on the
 process's allocation history: in ``benchmarks/bench_update.py`` td3_rl's update
-paid ≈ 800 page faults per call (≈ 15% of its time), TorchRL's ≈ 250 and the plain
-loop's none; in the recipes' training runs it is ≈ 0.5 per env step (measured, see
-docs/benchmarks.md).
+paid 200–800 page faults per call (about a fifth of its time), TorchRL's 200–400
+and the plain loop's about 5; in the recipes' training runs it is ≈ 0.5 per env
+step (measured, with the commands, in docs/benchmarks.md).
 
 :func:`tune_malloc` sets two process-wide ``mallopt`` values so that freed memory
 stays with the process: ``M_TRIM_THRESHOLD`` (how much free memory at the top of

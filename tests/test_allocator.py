@@ -29,8 +29,7 @@ def test_freed_update_sized_memory_is_reused_without_page_faults():
     for _ in range(50):
         one_round()
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-    # Returning the memory each round costs ≈ 1300 faults per round (5.3 MB / 4 KiB):
-    # with glibc's defaults, this loop measured ≈ 1670 per round in a fresh process.
+    # Returning the memory each round would cost ≈ 1300 faults per round (5.3 MB / 4 KiB).
     assert faults < 50, f"{faults} page faults over 50 rounds"
 
 
