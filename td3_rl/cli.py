@@ -245,7 +245,10 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
 
 def _run_train(args: argparse.Namespace) -> int:
     with user_errors(FileNotFoundError, ValueError):
-        base = TD3Config.load(args.config) if args.config else TD3Config()
+        if args.config:
+            base = TD3Config.load(args.config)
+        else:  # the task's recipe settings, as the recipes and `td3-rl sweep` use
+            base = importlib.import_module("td3_rl.sweep").base_config(getattr(args, "task", TD3Config().task))
     config = resolve_config(args, base)
     check_config(config)
     _train_and_report(config)
@@ -299,7 +302,9 @@ def _run_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-register_subcommand("train", "Train TD3 (every config field is an option).", _configure_train, _run_train)
+register_subcommand("train", "Train TD3 (every config field is an option). Defaults are the task's recipe settings "
+                    "(init_random_steps 1e4 for halfcheetah, ant, humanoid, 1e3 otherwise).",
+                    _configure_train, _run_train)
 register_subcommand("eval", "Evaluate a run's latest checkpoint; optionally record a video.", _configure_eval, _run_eval)
 register_subcommand("plot", "Plot evaluation curves, mean ± std across runs of each task.", _configure_plot, _run_plot)
 

@@ -152,6 +152,7 @@ class _Schedule:
         self.trainer = trainer
         self.run = run
         self._new_eval = False  # an evaluation not yet logged
+        self._flushing = False  # whether setup turned on flush-to-zero
 
     @staticmethod
     def _due(now: int, last: int, every: int) -> bool:
@@ -216,6 +217,8 @@ class _Schedule:
 
     def setup(self) -> None:
         run = self.run
+        # Thread-local CPU state: set here, in the thread that trains, and undone in shutdown.
+        self._flushing = run.config.flush_denormal and torch.set_flush_denormal(True)
         if run.resumed_from is not None:
             # Rows logged after the checkpoint belong to the lost part of the run;
             # the resumed run logs them again. Dropped only once training starts.
@@ -227,6 +230,9 @@ class _Schedule:
             pbar.unit = "step"
 
     def shutdown(self) -> None:
+        if getattr(self, "_flushing", False):
+            torch.set_flush_denormal(False)  # PyTorch's default
+            self._flushing = False
         pbar = getattr(self.trainer, "_pbar", None)
         if pbar is not None:  # the Trainer leaves its bar open
             pbar.close()

@@ -225,3 +225,11 @@ def test_readme_loop_example_runs_when_shortened():
     assert scope["targets"].num_updates == 15  # steps 30, 32, ..., 58: the delayed cadence
     assert scope["actor"] is scope["explore"][0]
     assert next(scope["actor"].parameters()).data_ptr() == next(iter(scope["loss"].actor_network_params.values(True, True))).data_ptr()
+
+
+@pytest.mark.parametrize("task", ["hopper", "halfcheetah"])
+def test_train_starts_from_the_tasks_recipe_settings(task, fake_train, tmp_path):
+    assert main(["train", "--task", task, "--run-dir", str(tmp_path / task)]) == 0
+    assert fake_train[-1].init_random_steps == TASKS[task].init_random_steps  # 1e3 / 1e4, as the recipes
+    assert main(["train", "--task", task, "--init-random-steps", "7", "--run-dir", str(tmp_path / "x")]) == 0
+    assert fake_train[-1].init_random_steps == 7  # an explicit option still wins

@@ -248,3 +248,22 @@ def test_bf16_matmuls_run_end_to_end(tmp_path):
     assert run.hook.num_updates > 0
     assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in run.loss.parameters())
     assert TD3Config.load(tmp_path / "config.json").matmul_dtype == "bfloat16"
+
+
+def _flushes() -> bool:
+    """Whether this thread flushes subnormals: 1e-30 * 1e-10 is 1e-40, a float32 subnormal."""
+    return (torch.tensor([1e-30]) * torch.tensor([1e-10])).item() == 0.0
+
+
+@pytest.mark.parametrize("flush", [True, False])
+def test_flush_denormal_only_while_training(tmp_path, flush):
+    if flush and not torch.set_flush_denormal(False):
+        pytest.skip("this CPU cannot flush subnormals")
+    assert not _flushes()
+    trainer = build_trainer(_cfg(tmp_path, total_steps=200, eval_every=0, checkpoint_every=0, flush_denormal=flush))
+    seen: list[bool] = []
+    trainer.register_op("post_steps", lambda: seen.append(_flushes()))
+    trainer.train()
+    trainer.td3.eval_env.close()
+    assert seen and all(s is flush for s in seen)
+    assert not _flushes()  # PyTorch's default again once training ends
