@@ -16,12 +16,18 @@ Only the training steps after the random warm-up are timed. Shares of the window
 are printed (ratios within one run, as every figure on docs/benchmarks.md). Run::
 
     .venv/bin/python benchmarks/profile_train.py
-    .venv/bin/python benchmarks/profile_train.py --steps 4000 --buffer 1000000
+    .venv/bin/python benchmarks/profile_train.py --steps 6000
+    .venv/bin/python benchmarks/profile_train.py --steps 6000 --no-flush   # PyTorch's default
+    .venv/bin/python benchmarks/profile_train.py --steps 6000 --compare-flush   # both, alternating
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from collections import defaultdict
@@ -63,7 +69,8 @@ class PhaseTimer:
         return timed
 
 
-def profile(random_steps: int, steps: int, buffer: int, threads: int) -> tuple[PhaseTimer, float, int]:
+def profile(random_steps: int, steps: int, buffer: int, threads: int,
+            flush_denormal: bool = True) -> tuple[PhaseTimer, float, int]:
     """Train once; return the timer, the timed window's seconds and its env steps."""
     from td3_rl import TD3Config
     from td3_rl.training import build_trainer
@@ -75,6 +82,7 @@ def profile(random_steps: int, steps: int, buffer: int, threads: int) -> tuple[P
             task="halfcheetah", total_steps=random_steps + steps, init_random_steps=random_steps,
             batch_size=BATCH, hidden_sizes=HIDDEN, buffer_size=buffer, eval_every=0, eval_episodes=1,
             checkpoint_every=0, progress=False, run_dir=str(Path(tmp) / "run"), threads=threads,
+            flush_denormal=flush_denormal,
         )
         trainer = build_trainer(cfg)
         run = trainer.td3
@@ -106,30 +114,74 @@ def profile(random_steps: int, steps: int, buffer: int, threads: int) -> tuple[P
     return timer, elapsed, timed_steps
 
 
+def phase_ms(timer: PhaseTimer, elapsed: float, steps: int) -> dict[str, float]:
+    """Milliseconds per env step of each phase, the window's total under ``"total"``."""
+    parts = {k: v for k, v in timer.seconds.items() if k.startswith("update: ")}
+    top = {k: v for k, v in timer.seconds.items() if not k.startswith("update: ")}
+    top["Trainer loop and hooks (the rest)"] = elapsed - sum(top.values())
+    parts["update: backward passes and the rest"] = timer.seconds["update"] - sum(parts.values())
+    return {k: 1e3 * v / steps for k, v in {**top, **parts, "total": elapsed}.items()}
+
+
+def _child_ms(args: argparse.Namespace, no_flush: bool) -> dict[str, float]:
+    cmd = [sys.executable, __file__, "--json", "--random", str(args.random), "--steps", str(args.steps),
+           "--buffer", str(args.buffer), "--threads", str(args.threads)] + (["--no-flush"] if no_flush else [])
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[len("RESULT "):])
+    raise RuntimeError(f"profile child failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+
+
+def compare_flush(args: argparse.Namespace) -> None:
+    """Both settings in fresh processes, alternating, ``--repeats`` times; medians and ratios."""
+    runs: dict[bool, list[dict[str, float]]] = {False: [], True: []}
+    for r in range(args.repeats):
+        for no_flush in ((False, True) if r % 2 == 0 else (True, False)):
+            ms = _child_ms(args, no_flush)
+            runs[no_flush].append(ms)
+            print(f"  repeat {r + 1}, subnormals {'computed' if no_flush else 'flushed '}: "
+                  f"{1e3 / ms['total']:.1f} steps/s", flush=True)
+    med = {k: {name: statistics.median(m[name] for m in ms) for name in ms[0]} for k, ms in runs.items()}
+    print(f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
+          f"{args.steps} steps after {args.random} random; median of {args.repeats}")
+    print("| phase | ms / env step, flushed | computed (PyTorch's default) | computed / flushed |")
+    print("|---|---:|---:|---:|")
+    for name in med[False]:
+        a, b = med[False][name], med[True][name]
+        print(f"| {name} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--random", type=int, default=1000, help="untimed uniform-random warm-up steps (default 1000)")
     p.add_argument("--steps", type=int, default=2000, help="training steps (default 2000; the first batch's collection and the last batch's updates are untimed)")
     p.add_argument("--buffer", type=int, default=1_000_000, help="replay capacity (default 1M)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-    p.add_argument("--flush-denormal", action="store_true", help="torch.set_flush_denormal(True) first")
+    p.add_argument("--no-flush", action="store_true", help="flush_denormal=False: compute on subnormal floats (PyTorch's default)")
+    p.add_argument("--compare-flush", action="store_true",
+                   help="run both flush settings in fresh processes, alternating, and print the ratios")
+    p.add_argument("--repeats", type=int, default=3, help="repeats of --compare-flush (default 3)")
+    p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.steps < 100:
         p.error("--steps must be at least 100 (two collection batches of 50)")
+    if args.compare_flush:
+        return compare_flush(args)
     torch.manual_seed(0)
-    if args.flush_denormal and not torch.set_flush_denormal(True):
-        raise SystemExit("--flush-denormal: this CPU does not support flushing subnormals")
-    timer, elapsed, n = profile(args.random, args.steps, args.buffer, args.threads)
-    parts = {k: v for k, v in timer.seconds.items() if k.startswith("update: ")}
-    top = {k: v for k, v in timer.seconds.items() if not k.startswith("update: ")}
-    top["Trainer loop and hooks (the rest)"] = elapsed - sum(top.values())
-    parts["update: backward passes and the rest"] = timer.seconds["update"] - sum(parts.values())
-    print(f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads: "
+    timer, elapsed, n = profile(args.random, args.steps, args.buffer, args.threads, flush_denormal=not args.no_flush)
+    ms = phase_ms(timer, elapsed, n)
+    if args.json:
+        print("RESULT " + json.dumps(ms), flush=True)
+        return
+    print(f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
+          f"subnormals {'computed' if args.no_flush else 'flushed'}: "
           f"{n} timed env steps, {n / elapsed:.1f} steps/s (profiling wrappers included)")
     print("| phase | ms / env step | share |")
     print("|---|---:|---:|")
-    for name, sec in [*top.items(), *parts.items()]:
-        print(f"| {name} | {1e3 * sec / n:.3f} | {100 * sec / elapsed:.1f}% |")
+    total = ms.pop("total")
+    for name, v in ms.items():
+        print(f"| {name} | {v:.3f} | {100 * v / total:.1f}% |")
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ _EXPORTS = {
     "LeanAdam": "td3_rl.optim",
     "make_optimizers": "td3_rl.optim",
     "tune_malloc": "td3_rl.allocator",
+    "set_flush_denormal": "td3_rl.denormal",
     "DelayedUpdateHook": "td3_rl.hooks",
     "TD3Config": "td3_rl.config",
     "train": "td3_rl.training",

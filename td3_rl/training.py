@@ -50,6 +50,7 @@ from torchrl.trainers import Trainer
 from td3_rl import checkpoint as ckpt
 from td3_rl.collector import TransitionCollector
 from td3_rl.config import TD3Config
+from td3_rl.denormal import set_flush_denormal
 from td3_rl.envs import make_env, resolve_env_id
 from td3_rl.evaluate import evaluate_policy
 from td3_rl.exploration import AdditiveGaussianExploration
@@ -217,8 +218,8 @@ class _Schedule:
 
     def setup(self) -> None:
         run = self.run
-        # Thread-local CPU state: set here, in the thread that trains, and undone in shutdown.
-        self._flushing = run.config.flush_denormal and torch.set_flush_denormal(True)
+        # Per-thread CPU state: set here, in the thread that trains (and its OpenMP team), undone in shutdown.
+        self._flushing = run.config.flush_denormal and set_flush_denormal(True) > 0
         if run.resumed_from is not None:
             # Rows logged after the checkpoint belong to the lost part of the run;
             # the resumed run logs them again. Dropped only once training starts.
@@ -231,7 +232,7 @@ class _Schedule:
 
     def shutdown(self) -> None:
         if getattr(self, "_flushing", False):
-            torch.set_flush_denormal(False)  # PyTorch's default
+            set_flush_denormal(False)  # PyTorch's default
             self._flushing = False
         pbar = getattr(self.trainer, "_pbar", None)
         if pbar is not None:  # the Trainer leaves its bar open

@@ -85,3 +85,19 @@ def test_bench_batched_linear_prints_its_three_rows():
         torch.set_num_threads(threads)
     text = out.getvalue()
     assert "setup_context form" in text and "autograd baddbmm" in text and "this / first" in text
+
+
+def test_profile_train_accounts_for_the_whole_window():
+    profile_train = _load("profile_train")
+    threads = torch.get_num_threads()
+    try:
+        timer, elapsed, steps = profile_train.profile(random_steps=100, steps=150, buffer=1000, threads=1)
+    finally:
+        torch.set_num_threads(threads)
+    assert steps == 100  # batches 2 and 3 collected, batches 1 and 2 updated, in the window
+    assert timer.calls["collection"] == 2 and timer.calls["update"] == 100 and timer.calls["replay sample"] == 100
+    assert timer.calls["update: actor loss forward"] == 50  # the delayed actor: every second update
+    parts = sum(v for k, v in timer.seconds.items() if k.startswith("update: "))
+    assert 0 < parts < timer.seconds["update"]
+    outside = sum(v for k, v in timer.seconds.items() if not k.startswith("update: "))
+    assert 0 < outside < elapsed

@@ -5,6 +5,7 @@ import copy
 import pytest
 import torch
 
+from td3_rl.denormal import _gnu_openmp, set_flush_denormal
 from td3_rl.optim import LeanAdam
 
 
@@ -63,3 +64,63 @@ def test_closure_and_amsgrad_use_the_stock_step():
     opt.zero_grad()
     loss = opt.step(lambda: net(x).pow(2).mean().backward() or 1.5)
     assert loss == 1.5
+
+
+
+def _adam_with_dead_units(flush: bool, steps: int = 900) -> tuple[torch.Tensor, torch.Tensor]:
+    """Adam on a weight whose second half stops getting gradient (an inactive unit)."""
+    torch.manual_seed(0)
+    w = torch.nn.Parameter(torch.randn(64, 64))
+    opt = LeanAdam([w], lr=1e-3)
+    set_flush_denormal(flush)
+    try:
+        for i in range(steps):
+            g = torch.randn_like(w)
+            if i >= 50:
+                g[32:] = 0.0  # exp_avg of these entries decays by 0.9 per step
+            w.grad = g
+            opt.step()
+    finally:
+        set_flush_denormal(False)
+    return w.detach().clone(), opt.state[w]["exp_avg"].clone()
+
+
+def _subnormals(t: torch.Tensor) -> int:
+    return int(((t != 0) & (t.abs() < torch.finfo(torch.float32).tiny)).sum())
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_flushing_subnormals_changes_no_weight(threads):
+    """TD3Config.flush_denormal's premise: the Adam moments that go subnormal move no weight.
+
+    The plain run goes first, so torch's OpenMP workers exist before flushing is
+    turned on: ``torch.set_flush_denormal`` alone would miss them (the fused Adam
+    kernel gives the dead half of the weight to the second thread).
+    """
+    if not torch.set_flush_denormal(False):
+        pytest.skip("this CPU cannot flush subnormals")
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        w_plain, m_plain = _adam_with_dead_units(flush=False)
+        w_flush, m_flush = _adam_with_dead_units(flush=True)
+    finally:
+        torch.set_num_threads(before)
+    assert _subnormals(m_plain) > 100  # the case arises (0.9**850 ≈ 1e-39)...
+    assert _subnormals(m_flush) == 0  # ...flushing zeroes it on every thread...
+    assert torch.equal(w_plain, w_flush)  # ...and every weight comes out bit-identical
+
+
+def test_set_flush_denormal_reaches_the_openmp_team():
+    if not torch.set_flush_denormal(False):
+        pytest.skip("this CPU cannot flush subnormals")
+    if _gnu_openmp() is None:
+        pytest.skip("torch does not run on GNU OpenMP here")
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        torch.ones(1 << 20).sum()  # start the team without flushing
+        assert set_flush_denormal(True) == 2
+        assert set_flush_denormal(False) == 2
+    finally:
+        torch.set_num_threads(before)
