@@ -65,7 +65,8 @@ __all__ = ["TD3Run", "build_trainer", "train", "ConfigMismatchError", "TrainingI
 
 EVAL_SEED_OFFSET = 10_000
 # Fields a resumed run may change; anything else must match the saved run.
-RESUMABLE_FIELDS = ("resume", "total_steps", "progress", "run_dir")
+RESUMABLE_FIELDS = ("resume", "total_steps", "progress", "run_dir",
+                    "flush_denormal")  # moves no weight (tests/test_optim.py), so a resume may switch it
 EVAL_COLUMNS = ("step", "mean_return", "std_return")
 
 
