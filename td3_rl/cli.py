@@ -289,7 +289,9 @@ def _configure_plot(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR",
                    help="Run folders, or folders holding runs (e.g. runs/hopper).")
     p.add_argument("-o", "--output", type=Path, default=Path("curves.png"), help="PNG to write (default: curves.png).")
-    p.add_argument("--by", default="task", help="Config field to group runs by, one panel each (default: task).")
+    p.add_argument("--by", default="task",
+                   help="Config field to group runs by, one panel each (default: task), or 'sweep': one panel per "
+                        "sweep folder (e.g. the ablations of a task), as td3-rl table --group-by sweep.")
     p.add_argument("--title", help="Figure title.")
 
 
@@ -297,7 +299,8 @@ def _run_plot(args: argparse.Namespace) -> int:
     from td3_rl.results import plot_runs
 
     with user_errors(FileNotFoundError, ValueError):
-        out = plot_runs(args.run_dirs, args.output, key=args.by, title=args.title)
+        key = importlib.import_module("td3_rl.sweep").group_key(args.by)
+        out = plot_runs(args.run_dirs, args.output, key=key, title=args.title)
     print(f"wrote {out}")
     return 0
 

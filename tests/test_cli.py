@@ -233,3 +233,20 @@ def test_train_starts_from_the_tasks_recipe_settings(task, fake_train, tmp_path)
     assert fake_train[-1].init_random_steps == TASKS[task].init_random_steps  # 1e3 / 1e4, as the recipes
     assert main(["train", "--task", task, "--init-random-steps", "7", "--run-dir", str(tmp_path / "x")]) == 0
     assert fake_train[-1].init_random_steps == 7  # an explicit option still wins
+
+
+def test_plot_by_sweep_draws_one_panel_per_sweep_folder(tmp_path, monkeypatch):
+    import td3_rl.results as results
+
+    for sweep in ("ip-none", "ip-no_cdq"):
+        run = tmp_path / sweep / "seed0"
+        run.mkdir(parents=True)
+        (tmp_path / sweep / "sweep.json").write_text("{}")
+        (run / "config.json").write_text(json.dumps({"task": "inverted_pendulum"}))
+        (run / "evaluations.csv").write_text("step,mean_return,std_return\n5000,1.0,0.1\n")
+    groups: dict = {}
+    real = results.load_curves
+    monkeypatch.setattr(results, "load_curves", lambda dirs, key: groups.update(real(dirs, key)) or groups)
+    assert main(["plot", str(tmp_path / "ip-none"), str(tmp_path / "ip-no_cdq"), "--by", "sweep",
+                 "-o", str(tmp_path / "c.png")]) == 0
+    assert list(groups) == ["ip-none", "ip-no_cdq"]  # by task, both would share one panel
