@@ -317,14 +317,18 @@ def main(argv: list[str] | None = None) -> None:
             print(f"  repeat {r + 1}: {impl:11s} buffer {buf:>9,d}: {res['steps_per_s']:7.1f} steps/s, peak RSS {res['peak_rss_mib']:.0f} MiB{extra}", flush=True)
     med = {v: statistics.median(x["steps_per_s"] for x in rs) for v, rs in results.items()}
     rss = {v: max(x["peak_rss_mib"] for x in rs) for v, rs in results.items()}
+    ref = ("td3_rl", args.buffer) if ("td3_rl", args.buffer) in results else next(iter(results))
+    # The VM's speed drifts within a run; a ratio inside one repeat (all rows back to back)
+    # cancels most of it, so the median of those is printed next to the ratio of medians.
+    per_repeat = {v: statistics.median(a["steps_per_s"] / b["steps_per_s"] for a, b in zip(results[ref], rs))
+                  for v, rs in results.items()}
     print()
     print(f"{TASK_ID}, hidden {HIDDEN}, batch {BATCH}, UTD 1, CPU, 2 threads; "
           f"{args.random} random + {args.steps} timed steps; median of {args.repeats}")
-    print(f"| implementation | buffer | env steps/s | peak RSS (MiB) | td3_rl / this |")
-    print(f"|---|---:|---:|---:|---:|")
-    ours = med.get(("td3_rl", args.buffer)) or next(iter(med.values()))
+    print(f"| implementation | buffer | env steps/s | peak RSS (MiB) | {ref[0]} / this | same, median of per-repeat ratios |")
+    print(f"|---|---:|---:|---:|---:|---:|")
     for (impl, buf), v in med.items():
-        print(f"| {impl} | {buf:,d} | {v:.1f} | {rss[(impl, buf)]:.0f} | {ours / v:.2f} |")
+        print(f"| {impl} | {buf:,d} | {v:.1f} | {rss[(impl, buf)]:.0f} | {med[ref] / v:.2f} | {per_repeat[(impl, buf)]:.2f} |")
 
 
 if __name__ == "__main__":
