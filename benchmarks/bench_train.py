@@ -275,16 +275,21 @@ def _child(args: argparse.Namespace) -> None:
     print("RESULT " + json.dumps(out), flush=True)
 
 
+def child_result(cmd: list[str], what: str) -> dict:
+    """Run a measurement subprocess and return the JSON of its ``RESULT`` line."""
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[len("RESULT "):])
+    raise RuntimeError(f"{what} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+
+
 def measure(impl: str, args: argparse.Namespace, buffer: int | None = None) -> dict:
     cmd = [
         sys.executable, __file__, "--child", impl, "--random", str(args.random), "--steps", str(args.steps),
         "--buffer", str(buffer or args.buffer), "--frames-per-batch", str(args.frames_per_batch),
     ]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    for line in proc.stdout.splitlines():
-        if line.startswith("RESULT "):
-            return json.loads(line[len("RESULT "):])
-    raise RuntimeError(f"{impl} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+    return child_result(cmd, impl)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -35,6 +34,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_train import child_result  # noqa: E402
 
 HIDDEN = (400, 300)
 BATCH = 256
@@ -126,11 +128,7 @@ def phase_ms(timer: PhaseTimer, elapsed: float, steps: int) -> dict[str, float]:
 def _child_ms(args: argparse.Namespace, no_flush: bool) -> dict[str, float]:
     cmd = [sys.executable, __file__, "--json", "--random", str(args.random), "--steps", str(args.steps),
            "--buffer", str(args.buffer), "--threads", str(args.threads)] + (["--no-flush"] if no_flush else [])
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    for line in proc.stdout.splitlines():
-        if line.startswith("RESULT "):
-            return json.loads(line[len("RESULT "):])
-    raise RuntimeError(f"profile child failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+    return child_result(cmd, "profile child")
 
 
 def compare_flush(args: argparse.Namespace) -> None:

@@ -5,9 +5,9 @@ unit) decays by ``beta1`` per step and spends about 150 steps in float32's
 subnormal range (below 1.2e-38) before it reaches 0. This CPU computes on
 subnormals many times slower than on normal floats: after 5000 Hopper updates 36%
 of Adam's first moments were subnormal, and in HalfCheetah's first 7000 steps the
-critics' Adam step took 2.9x as long as with them flushed (docs/benchmarks.md). Flushing them changes no weight: a step
-of ``lr * m / (sqrt(v) + eps)`` with ``|m| < 1.2e-38`` lies far below any
-weight's rounding step (``tests/test_optim.py``).
+critics' Adam step took 2.9x as long as with them flushed (docs/benchmarks.md).
+Flushing them changes no weight: a step of ``lr * m / (sqrt(v) + eps)`` with
+``|m| < 1.2e-38`` lies far below any weight's rounding step (``tests/test_optim.py``).
 
 Why not just ``torch.set_flush_denormal(True)``: it sets the FTZ/DAZ bits of the
 calling thread, and threads inherit them only when they are created. The OpenMP

@@ -232,7 +232,7 @@ class _Schedule:
             pbar.unit = "step"
 
     def shutdown(self) -> None:
-        if getattr(self, "_flushing", False):
+        if self._flushing:
             set_flush_denormal(False)  # PyTorch's default
             self._flushing = False
         pbar = getattr(self.trainer, "_pbar", None)

@@ -66,7 +66,6 @@ def test_closure_and_amsgrad_use_the_stock_step():
     assert loss == 1.5
 
 
-
 def _adam_with_dead_units(flush: bool, steps: int = 900) -> tuple[torch.Tensor, torch.Tensor]:
     """Adam on a weight whose second half stops getting gradient (an inactive unit)."""
     torch.manual_seed(0)
