@@ -100,6 +100,13 @@ class DelayedUpdateHook(OptimizationStepper):
         check_finite: raise :class:`NonFiniteLossError` *before* any optimizer step
             when a loss is NaN/inf, so the parameters stay the last finite ones
             (one host sync per loss; turn off for the last bit of speed).
+        manual_grads: use the loss's hand-written gradients
+            (``value_loss_with_grads`` / ``actor_loss_with_grads`` of
+            :class:`td3_rl.TD3Loss`) instead of ``loss.backward()``. ``None``
+            (default): whenever the loss offers them (``has_manual_grads``); ``True``:
+            always (an error if it cannot); ``False``: always autograd. Both give the
+            same gradients up to float rounding; the hand-written ones are faster
+            (docs/benchmarks.md).
 
     Returns of :meth:`step`: a TensorDict of detached scalars ``loss_qvalue`` and
     ``loss_actor``; on critic-only steps ``loss_actor`` repeats the latest actor
@@ -120,6 +127,7 @@ class DelayedUpdateHook(OptimizationStepper):
         policy_delay: int = 2,
         replay_buffer: Any | None = None,
         check_finite: bool = True,
+        manual_grads: bool | None = None,
     ) -> None:
         if isinstance(policy_delay, bool) or int(policy_delay) != policy_delay or policy_delay < 1:
             raise ValueError(f"policy_delay must be an integer >= 1, got {policy_delay!r}")
@@ -137,6 +145,9 @@ class DelayedUpdateHook(OptimizationStepper):
         self.policy_delay = int(policy_delay)
         self.replay_buffer = replay_buffer
         self.check_finite = bool(check_finite)
+        if manual_grads not in (None, True, False):
+            raise ValueError(f"manual_grads must be None, True or False, got {manual_grads!r}")
+        self.manual_grads = manual_grads
         keys = getattr(loss_module, "tensor_keys", None)
         self.priority_key = getattr(keys, "priority", "td_error")
         self.num_updates = 0  # critic updates done; the phase of the delay
@@ -160,17 +171,26 @@ class DelayedUpdateHook(OptimizationStepper):
             trainer, batch = trainer_or_batch, sub_batch
         loss = self.loss_module
         step = self.num_updates + 1
+        manual = self._manual()
 
-        q_loss, q_meta = loss.value_loss(batch)
-        self._guard(q_loss, "critic", step)
-        q_loss.backward()
+        if manual:  # loss and gradients in one pass, no autograd graph
+            q_loss, q_meta = loss.value_loss_with_grads(batch)
+            self._guard(q_loss, "critic", step, self.critic_optimizer)
+        else:
+            q_loss, q_meta = loss.value_loss(batch)
+            self._guard(q_loss, "critic", step)
+            q_loss.backward()
         self.critic_optimizer.step()
         self.critic_optimizer.zero_grad(set_to_none=True)
 
         if step % self.policy_delay == 0:
-            a_loss, _ = loss.actor_loss(batch)
-            self._guard(a_loss, "actor", step)
-            a_loss.backward()
+            if manual:
+                a_loss, _ = loss.actor_loss_with_grads(batch)
+                self._guard(a_loss, "actor", step, self.actor_optimizer)
+            else:
+                a_loss, _ = loss.actor_loss(batch)
+                self._guard(a_loss, "actor", step)
+                a_loss.backward()
             self.actor_optimizer.step()
             self.actor_optimizer.zero_grad(set_to_none=True)
             # Targets move only after an actor step (TD3 paper, author code).
@@ -188,8 +208,23 @@ class DelayedUpdateHook(OptimizationStepper):
         actor_out = self._last_actor_loss if self._last_actor_loss is not None else torch.zeros_like(q_loss.detach())
         return TensorDict({"loss_qvalue": q_loss.detach(), "loss_actor": actor_out}, batch_size=[])
 
-    def _guard(self, value: torch.Tensor, which: str, step: int) -> None:
+    def _manual(self) -> bool:
+        """Whether this step uses the loss's hand-written gradients (checked per step:
+        e.g. ``compile_losses()`` after construction switches them off)."""
+        if self.manual_grads is False:
+            return False
+        available = bool(getattr(self.loss_module, "has_manual_grads", False))
+        if self.manual_grads and not available:
+            raise RuntimeError(
+                "manual_grads=True, but the loss cannot compute hand-written gradients "
+                "(see TD3Loss.has_manual_grads); pass manual_grads=None to fall back to autograd"
+            )
+        return available
+
+    def _guard(self, value: torch.Tensor, which: str, step: int, optimizer: Any = None) -> None:
         if self.check_finite and not bool(torch.isfinite(value).all()):
+            if optimizer is not None:  # its gradients were already written: drop them
+                optimizer.zero_grad(set_to_none=True)
             raise NonFiniteLossError(
                 f"the {which} loss is {value.item()} at optimisation step {step}; "
                 "no optimizer stepped on it (check rewards/observations for NaN, or lower the learning rates)"

@@ -70,6 +70,7 @@ from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 from torchrl.objectives.value import TD0Estimator
 
+from td3_rl import manual_grad
 from td3_rl.fused_mlp import MLPProgram
 from td3_rl.networks import action_bounds
 
@@ -575,6 +576,138 @@ class TD3Loss(LossModule):
         q1 = q1.squeeze(-1).reshape(batch_shape)
         loss = self._reduce_loss(-q1, tensordict=tensordict, weights=weights)
         return loss, {"state_action_value_actor": q1.detach()}
+
+    # ------------------------------------------- losses with hand-written gradients
+    @property
+    def has_manual_grads(self) -> bool:
+        """Whether :meth:`value_loss_with_grads` and :meth:`actor_loss_with_grads` can run.
+
+        True on the fast path with fp32 matrix products, ReLU/Tanh MLPs, a scalar
+        reduction and losses that :meth:`compile_losses` did not replace.
+        """
+        return (
+            self._matmul_dtype is None
+            and not self.is_compiled
+            and self.reduction in ("mean", "sum")
+            and manual_grad.supports(self._actor_program)
+            and manual_grad.supports(self._qvalue_program)
+            and self._fast()
+        )
+
+    def _check_manual_grads(self) -> None:
+        if not self.has_manual_grads:
+            raise RuntimeError(
+                "hand-written gradients need the fast path with fp32 matrix products, ReLU or Tanh MLPs, "
+                "reduction 'mean' or 'sum' and uncompiled losses; use value_loss()/actor_loss() and backward()"
+            )
+
+    def _hand_reduction(self, tensordict: TensorDictBase, weights: torch.Tensor | None) -> float | None:
+        """``1/B`` or 1 when the reduction is a plain mean or sum over the batch, else None."""
+        if weights is not None or any(tensordict.get(k, None) is not None for k in self._loss_mask_keys()):
+            return None
+        return 1.0 / tensordict.numel() if self.reduction == "mean" else 1.0
+
+    def value_loss_with_grads(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """:meth:`value_loss` and its ``backward()`` in one, with a hand-written backward.
+
+        Adds ∂loss/∂θ to each critic parameter's ``.grad`` exactly where
+        ``value_loss(td)[0].backward()`` would (up to float rounding), without building
+        an autograd graph; on TD3's sizes this makes the update faster
+        (docs/benchmarks.md). Needs :attr:`has_manual_grads`.
+
+        Returns:
+            ``(loss, metadata)`` as :meth:`value_loss`, the loss detached.
+
+        Example:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl.data import Bounded
+            >>> from td3_rl import make_actor, make_critic
+            >>> spec = Bounded(-1.0, 1.0, shape=(1,))
+            >>> loss = TD3Loss(make_actor(spec, 3, hidden_sizes=(8,)), make_critic(spec, 3, hidden_sizes=(8,)),
+            ...                action_spec=spec)
+            >>> batch = TensorDict({"observation": torch.randn(4, 3), "action": torch.rand(4, 1),
+            ...     "next": {"observation": torch.randn(4, 3), "reward": torch.randn(4, 1),
+            ...              "terminated": torch.zeros(4, 1, dtype=torch.bool)}}, [4])
+            >>> q_loss, meta = loss.value_loss_with_grads(batch)
+            >>> all(p.grad is not None for p in loss.qvalue_network_params.values(True, True))
+            True
+        """
+        self._check_manual_grads()
+        batch_shape = tensordict.batch_size
+        weights = self._maybe_get_priority_weight(tensordict)
+        next_value = self._next_state_value(tensordict)
+        target = self._target_value(tensordict, next_value).reshape(-1)  # [B]
+        act = tensordict.get(self.tensor_keys.action)
+        params = self._qvalue_program.tensors(self.qvalue_network_params)
+        q, tape = manual_grad.forward_with_tape(
+            self._qvalue_program, self._critic_input(tensordict, act.reshape(-1, act.shape[-1])), params, ensemble=True
+        )
+        q = q.squeeze(-1)  # [N, B]
+        scale = self._hand_reduction(tensordict, weights) if self.loss_function == "l2" else None
+        if scale is not None:  # Σ_i mean (q_i − y)²: the gradient is 2 (q − y) / B
+            diff = q - target
+            per_sample = diff.square().sum(0)
+            loss = per_sample.mean() if self.reduction == "mean" else per_sample.sum()
+            dq = diff.mul_(2.0 * scale)
+        else:
+            loss, dq = manual_grad.small_loss_and_grad(q, lambda p: self._reduce_loss(
+                _distance(p, target, self.loss_function).sum(0).reshape(batch_shape),
+                tensordict=tensordict, weights=weights))
+        _, grads = manual_grad.backward_from_tape(self._qvalue_program, tape, dq.unsqueeze(-1))
+        manual_grad.accumulate_grads(params, grads)
+        n = q.shape[0]
+        metadata = {
+            "td_error": (q - target).square().reshape(n, *batch_shape),
+            "next_state_value": next_value.reshape(batch_shape),
+            "pred_value": q.reshape(n, *batch_shape),
+            "target_value": target.reshape(batch_shape),
+        }
+        return loss, metadata
+
+    def actor_loss_with_grads(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """:meth:`actor_loss` and its ``backward()`` in one, with a hand-written backward.
+
+        Adds ∂loss/∂φ to each actor parameter's ``.grad``; the critics get none. Q_1 is
+        read when this is called, as by :meth:`actor_loss`. Needs :attr:`has_manual_grads`.
+
+        Returns:
+            ``(loss, metadata)`` as :meth:`actor_loss`, the loss detached.
+        """
+        self._check_manual_grads()
+        batch_shape = tensordict.batch_size
+        weights = self._maybe_get_priority_weight(tensordict)
+        actor_params = self._actor_program.tensors(self.actor_network_params)
+        action, actor_tape = manual_grad.forward_with_tape(
+            self._actor_program, self._actor_input(tensordict), actor_params
+        )
+        q1_tensors = [None if t is None else t[0] for t in
+                      self._qvalue_program.tensors(self.qvalue_network_params, detach=True)]
+        x, start = self._critic_input_and_action_column(tensordict, action)
+        q1, critic_tape = manual_grad.forward_with_tape(self._qvalue_program, x, q1_tensors)
+        q1 = q1.reshape(-1)  # [B]
+        scale = self._hand_reduction(tensordict, weights)
+        if scale is not None:
+            loss = -(q1.mean() if self.reduction == "mean" else q1.sum())
+            dq1 = torch.full_like(q1, -scale)
+        else:
+            loss, dq1 = manual_grad.small_loss_and_grad(
+                q1, lambda p: self._reduce_loss(-p.reshape(batch_shape), tensordict=tensordict, weights=weights))
+        dx, _ = manual_grad.backward_from_tape(self._qvalue_program, critic_tape, dq1.unsqueeze(-1),
+                                               need_input_grad=True, need_param_grads=False)
+        d_action = dx[:, start:start + action.shape[-1]]
+        _, grads = manual_grad.backward_from_tape(self._actor_program, actor_tape, d_action)
+        manual_grad.accumulate_grads(actor_params, grads)
+        return loss, {"state_action_value_actor": q1.reshape(batch_shape)}
+
+    def _critic_input_and_action_column(self, tensordict: TensorDictBase, action: torch.Tensor):
+        """The critic's input for ``action`` and the column where the action starts in it."""
+        start = 0
+        for k in self.qvalue_network.in_keys:
+            if k == self.tensor_keys.action:
+                break
+            start += tensordict.get(k).shape[-1]
+        return self._critic_input(tensordict, action), start
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -1,0 +1,206 @@
+"""Hand-written forward and backward passes of :class:`~td3_rl.fused_mlp.MLPProgram` networks.
+
+TD3's networks are small MLPs, and on a CPU at TD3's sizes autograd's bookkeeping
+(a graph node per op, the engine, gradient accumulation) costs about as much per
+update as the arithmetic that is not matrix products. For a program of linear
+layers, ReLU or Tanh activations and an optional tanh squash to the action bounds,
+the backward pass is a fixed sequence of matrix products and element-wise masks.
+:func:`forward_with_tape` runs the network and keeps what that sequence needs;
+:func:`backward_from_tape` runs it. :class:`~td3_rl.loss.TD3Loss` uses them in
+``value_loss_with_grads`` / ``actor_loss_with_grads``, which the update hook calls.
+
+The gradients are the same as autograd's up to float rounding (``tests/test_manual_grad.py``
+compares every parameter's gradient with autograd's and with an independent
+computation of the TD3 formulas).
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from tensordict.nn import TensorDictModule
+    >>> from td3_rl.fused_mlp import MLPProgram
+    >>> net = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.ReLU(),
+    ...                        torch.nn.Linear(4, 1)), in_keys=["x"], out_keys=["y"])
+    >>> prog = MLPProgram.from_module(net)
+    >>> supports(prog)
+    True
+    >>> tensors = prog.tensors(TensorDict.from_module(net))
+    >>> x = torch.randn(5, 3)
+    >>> out, tape = forward_with_tape(prog, x, tensors)
+    >>> _, grads = backward_from_tape(prog, tape, torch.ones_like(out))
+    >>> net.module(x).sum().backward()
+    >>> torch.allclose(grads[0], net.module[0].weight.grad, atol=1e-6)
+    True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+
+from td3_rl.fused_mlp import MLPProgram
+
+__all__ = ["Tape", "supports", "forward_with_tape", "backward_from_tape"]
+
+_threshold_backward = torch.ops.aten.threshold_backward
+_tanh_backward = torch.ops.aten.tanh_backward
+_ACTIVATIONS = {torch.relu: "relu", torch.tanh: "tanh"}
+
+
+def supports(program: MLPProgram | None) -> bool:
+    """Whether ``program`` is made only of linear layers, ReLU/Tanh and the tanh squash."""
+    if program is None:
+        return False
+    return all(op.kind != "act" or op.fn in _ACTIVATIONS for op in program.ops)
+
+
+@dataclass
+class Tape:
+    """What :func:`backward_from_tape` needs of one forward pass, one entry per op."""
+
+    ensemble: bool
+    tensors: list[torch.Tensor | None]
+    saved: list[tuple] = field(default_factory=list)
+
+
+def forward_with_tape(
+    program: MLPProgram, x: torch.Tensor, tensors: Sequence[torch.Tensor | None], ensemble: bool = False
+) -> tuple[torch.Tensor, Tape]:
+    """Run ``program`` without autograd and record its tape.
+
+    Args:
+        program: a program for which :func:`supports` is true.
+        x: ``[B, in]`` (shared by all members for an ensemble) or, for an ensemble,
+            ``[N, B, in]``.
+        tensors: the program's tensors in :meth:`MLPProgram.keys` order; stacked
+            ``[N, ...]`` for an ensemble.
+        ensemble: evaluate ``N`` stacked networks (output ``[N, B, out]``).
+
+    Returns:
+        ``(output, tape)``; the output is detached from any graph.
+    """
+    tape = Tape(ensemble, [None if t is None else t.detach() for t in tensors])
+    it = iter(tape.tensors)
+    # owned: h is a fresh buffer that nothing saved, so an activation may overwrite it in place.
+    h, owned = x.detach(), False
+    with torch.no_grad():
+        for op in program.ops:
+            if op.kind == "linear":
+                w, b = next(it), next(it)
+                tape.saved.append((h,))
+                h = _linear(h, w, b, ensemble)
+                owned = True
+            elif op.kind == "act":
+                fn = op.fn
+                h = (h.relu_() if fn is torch.relu else h.tanh_()) if owned else fn(h)
+                owned = False  # saved below: the backward reads this output
+                tape.saved.append((h,))
+            else:  # squash: loc + tanh(h) * scale
+                loc, scale = next(it), next(it)
+                t = h.tanh_() if owned else torch.tanh(h)
+                if ensemble:
+                    loc, scale = loc.unsqueeze(-2), scale.unsqueeze(-2)
+                tape.saved.append((t, scale))
+                h = torch.addcmul(loc, t, scale)
+                owned = True
+    return h, tape
+
+
+def _linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, ensemble: bool) -> torch.Tensor:
+    if not ensemble:
+        return h @ w.t() if b is None else torch.addmm(b, h, w.t())
+    n, out_f, in_f = w.shape
+    if h.dim() == 2:  # a shared input: one wide GEMM over the members' concatenated weights
+        wide = w.reshape(n * out_f, in_f).t()
+        flat = h @ wide if b is None else torch.addmm(b.reshape(-1), h, wide)
+        return flat.view(h.shape[0], n, out_f).transpose(0, 1)
+    if b is None:
+        return torch.bmm(h, w.transpose(1, 2))
+    return torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))
+
+
+def backward_from_tape(
+    program: MLPProgram, tape: Tape, grad_output: torch.Tensor, need_input_grad: bool = False,
+    need_param_grads: bool = True,
+) -> tuple[torch.Tensor | None, list[torch.Tensor | None]]:
+    """The gradients of ``Σ grad_output · output`` w.r.t. the input and the tensors.
+
+    Args:
+        program: the program that made ``tape``.
+        tape: from :func:`forward_with_tape`.
+        grad_output: ∂L/∂output, the output's shape.
+        need_input_grad: also return ∂L/∂x (summed over members for a shared
+            ensemble input).
+        need_param_grads: return the linear layers' weight and bias gradients
+            (False: only the input gradient is made, e.g. through a frozen critic).
+
+    Returns:
+        ``(grad_x or None, grads)`` with ``grads`` in the tensors' order; None for the
+        squash's ``loc``/``scale``, a missing bias, or everything when
+        ``need_param_grads`` is False.
+    """
+    tensors = tape.tensors
+    grads: list[torch.Tensor | None] = [None] * len(tensors)
+    slot = len(tensors)
+    first_linear = next(i for i, op in enumerate(program.ops) if op.kind == "linear")
+    g = grad_output
+    with torch.no_grad():
+        for i in range(len(program.ops) - 1, -1, -1):
+            op, saved = program.ops[i], tape.saved[i]
+            if op.kind == "act":
+                out = saved[0]
+                g = _threshold_backward(g, out, 0) if op.fn is torch.relu else _tanh_backward(g, out)
+            elif op.kind == "squash":
+                slot -= 2
+                t, scale = saved
+                g = _tanh_backward(g * scale, t)
+            else:
+                slot -= 2
+                w, b = tensors[slot], tensors[slot + 1]
+                h = saved[0]
+                if need_param_grads:
+                    grads[slot], grads[slot + 1] = _linear_param_grads(g, h, b is not None, tape.ensemble)
+                if i == first_linear and not need_input_grad:
+                    return None, grads
+                g = _linear_input_grad(g, w, h, tape.ensemble)
+    return g, grads
+
+
+def _linear_param_grads(g: torch.Tensor, h: torch.Tensor, has_bias: bool, ensemble: bool):
+    if not ensemble:
+        return g.t() @ h, (g.sum(0) if has_bias else None)
+    if h.dim() == 2:
+        h = h.expand(g.shape[0], *h.shape)
+    return torch.bmm(g.transpose(1, 2), h), (g.sum(1) if has_bias else None)
+
+
+def _linear_input_grad(g: torch.Tensor, w: torch.Tensor, h: torch.Tensor, ensemble: bool) -> torch.Tensor:
+    if not ensemble:
+        return g @ w
+    gh = torch.bmm(g, w)
+    return gh.sum(0) if h.dim() == 2 else gh
+
+
+def small_loss_and_grad(pred: torch.Tensor, loss_of) -> tuple[torch.Tensor, torch.Tensor]:
+    """``loss_of(pred)`` and ∂loss/∂pred, by autograd on this one small tensor only.
+
+    For the loss terms that have no hand-written gradient (masks, priority weights,
+    L1 or smooth-L1 distances): the networks' backward stays hand-written.
+    """
+    leaf = pred.detach().requires_grad_()
+    with torch.enable_grad():
+        loss = loss_of(leaf)
+    (grad,) = torch.autograd.grad(loss, leaf)
+    return loss.detach(), grad
+
+
+def accumulate_grads(params: Sequence[torch.Tensor | None], grads: Sequence[torch.Tensor | None]) -> None:
+    """Add ``grads`` to the parameters' ``.grad`` as ``backward()`` would (set if None)."""
+    for p, g in zip(params, grads):
+        if g is None or p is None or not p.requires_grad:
+            continue
+        if p.grad is None:
+            p.grad = g
+        else:
+            p.grad.add_(g)
