@@ -17,7 +17,9 @@ Implementations:
 5. ``td3_rl_bf16`` (only with ``--only``): 1. with ``matmul_dtype='bfloat16'``;
 6. ``td3_rl_compile`` (only with ``--only``): 1. with ``TD3Loss.compile_losses()``
    (the compilation, at the first updates, is not in the timed steps);
-7. ``td3_rl_no_flush`` (only with ``--only``): 1. with ``flush_denormal=False``.
+7. ``td3_rl_no_flush`` (only with ``--only``): 1. with ``flush_denormal=False``;
+8. ``td3_rl_autograd`` (only with ``--only``): 1. with ``manual_grads=False``
+   (autograd's backward instead of the hand-written one).
 
 The td3_rl rows flush subnormal floats to zero while training (``flush_denormal``,
 on by default in td3_rl); the peers run as they ship, with PyTorch's default.
@@ -30,6 +32,7 @@ Run::
     .venv/bin/python benchmarks/bench_train.py --only td3_rl td3_rl_bf16 sb3
     .venv/bin/python benchmarks/bench_train.py --only td3_rl td3_rl_compile
     .venv/bin/python benchmarks/bench_train.py --only td3_rl td3_rl_no_flush --steps 6000
+    .venv/bin/python benchmarks/bench_train.py --only td3_rl sb3 torchrl plain td3_rl_autograd
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ TASK_ID = "HalfCheetahBulletEnv-v0"
 HIDDEN = (400, 300)
 BATCH = 256
 LR = 1e-3
-IMPLS = ("td3_rl", "sb3", "torchrl", "plain", "td3_rl_bf16", "td3_rl_compile", "td3_rl_no_flush")
+IMPLS = ("td3_rl", "sb3", "torchrl", "plain", "td3_rl_bf16", "td3_rl_compile", "td3_rl_no_flush", "td3_rl_autograd")
 DEFAULT_IMPLS = IMPLS[:4]  # the options on request (--only): bf16 is not an fp32 figure
 
 
@@ -59,7 +62,7 @@ def _peak_rss_mib() -> float:
 
 # ---------------------------------------------------------------- td3_rl
 def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int, matmul_dtype: str = "float32",
-               compile_losses: bool = False, flush_denormal: bool = True) -> dict:
+               compile_losses: bool = False, flush_denormal: bool = True, manual_grads: bool = True) -> dict:
     from td3_rl import TD3Config
     from td3_rl.training import build_trainer
 
@@ -70,7 +73,7 @@ def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int
             batch_size=BATCH, hidden_sizes=HIDDEN, lr_actor=LR, lr_critic=LR, buffer_size=buffer,
             frames_per_batch=frames_per_batch, eval_every=0, eval_episodes=1, checkpoint_every=0,
             progress=False, run_dir=str(Path(tmp) / "run"), threads=2, matmul_dtype=matmul_dtype,
-            flush_denormal=flush_denormal,
+            flush_denormal=flush_denormal, manual_grads=manual_grads,
         )
         trainer = build_trainer(cfg)
         if compile_losses:  # the hook calls the loss's methods, now compiled
@@ -261,9 +264,14 @@ def run_td3_rl_no_flush(random_steps: int, steps: int, buffer: int, frames_per_b
     return run_td3_rl(random_steps, steps, buffer, frames_per_batch, flush_denormal=False)
 
 
+def run_td3_rl_autograd(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
+    """td3_rl with ``manual_grads=False`` (autograd's backward)."""
+    return run_td3_rl(random_steps, steps, buffer, frames_per_batch, manual_grads=False)
+
+
 RUNNERS = {"td3_rl": run_td3_rl, "sb3": run_sb3, "torchrl": run_torchrl, "plain": run_plain,
            "td3_rl_bf16": run_td3_rl_bf16, "td3_rl_compile": run_td3_rl_compile,
-           "td3_rl_no_flush": run_td3_rl_no_flush}
+           "td3_rl_no_flush": run_td3_rl_no_flush, "td3_rl_autograd": run_td3_rl_autograd}
 
 
 def _child(args: argparse.Namespace) -> None:
@@ -301,7 +309,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeats", type=int, default=3, help="alternating repeats; medians reported (default 3)")
     p.add_argument("--only", nargs="+", choices=IMPLS, default=list(DEFAULT_IMPLS),
                    help="implementations to run (default: the four fp32 ones; add td3_rl_bf16 for config matmul_dtype='bfloat16', "
-                        "td3_rl_compile for TD3Loss.compile_losses(), td3_rl_no_flush for flush_denormal=False)")
+                        "td3_rl_compile for TD3Loss.compile_losses(), td3_rl_no_flush for flush_denormal=False, "
+                        "td3_rl_autograd for manual_grads=False)")
     p.add_argument("--buffer-sweep", action="store_true", help="td3_rl at buffer 10k vs 1M instead")
     p.add_argument("--child", choices=IMPLS, help=argparse.SUPPRESS)
     args = p.parse_args(argv)

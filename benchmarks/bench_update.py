@@ -56,8 +56,12 @@ def make_batches(n: int, batch: int, seed: int = 0) -> list[TensorDict]:
 
 # ------------------------------------------------------------------ td3_rl
 def td3_rl_update(hidden: tuple[int, ...], lr: float, *, adam: str = "lean", compile_losses: bool = False,
-                  matmul_dtype: torch.dtype | None = None) -> Callable[[TensorDict], None]:
-    """td3_rl's update as the trainer runs it; ``adam="fused"|"foreach"`` (stock Adam) or ``compile_losses`` are probes."""
+                  matmul_dtype: torch.dtype | None = None, manual_grads: bool | None = None) -> Callable[[TensorDict], None]:
+    """td3_rl's update as the trainer runs it (hand-written gradients).
+
+    ``manual_grads=False`` (autograd's backward), ``adam="fused"|"foreach"`` (stock
+    Adam) and ``compile_losses`` are the alternatives.
+    """
     from td3_rl import TD3Loss, TargetUpdater, make_actor, make_critic
     from td3_rl.hooks import DelayedUpdateHook
     from td3_rl.optim import make_optimizers
@@ -73,7 +77,8 @@ def td3_rl_update(hidden: tuple[int, ...], lr: float, *, adam: str = "lean", com
         opt_pi = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=lr, **kw)
     if compile_losses:
         loss.compile_losses()
-    hook = DelayedUpdateHook(loss, opt_q, opt_pi, TargetUpdater(loss, tau=0.005), policy_delay=2)
+    hook = DelayedUpdateHook(loss, opt_q, opt_pi, TargetUpdater(loss, tau=0.005), policy_delay=2,
+                             manual_grads=manual_grads)
     return hook.step
 
 
@@ -87,7 +92,7 @@ def td3_rl_bf16_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDi
 
 
 def td3_rl_autograd_bmm_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
-    """Probe: td3_rl with autograd's own bmm backward instead of ``networks._BatchedLinear``.
+    """Probe: td3_rl's autograd path with autograd's own bmm backward instead of ``networks._BatchedLinear``.
 
     Autograd makes each stacked weight gradient as ``(hᵀ g)ᵀ``, a transposed layout
     that costs a strided copy when it is accumulated; ``_BatchedLinear`` makes it as ``gᵀ h``.
@@ -97,7 +102,7 @@ def td3_rl_autograd_bmm_update(hidden: tuple[int, ...], lr: float) -> Callable[[
     class AutogradBmm:
         apply = staticmethod(nets._batched_linear)
 
-    step = td3_rl_update(hidden, lr)
+    step = td3_rl_update(hidden, lr, manual_grads=False)  # _BatchedLinear serves only autograd
 
     def probe(batch: TensorDict) -> None:
         kept, nets._BatchedLinear = nets._BatchedLinear, AutogradBmm
@@ -254,7 +259,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--warmup", type=int, default=30, help="untimed updates per implementation first (default 30)")
     p.add_argument("--bf16", action="store_true", help="also time td3_rl with bf16 hidden-layer matrix products (matmul_dtype=bfloat16)")
     p.add_argument("--probes", action="store_true",
-                   help="also time td3_rl with autograd's bmm backward, stock fused / foreach Adam, and torch.compile'd losses (the alternatives)")
+                   help="also time td3_rl's autograd path with autograd's bmm backward, td3_rl with stock fused / foreach Adam, "
+                        "and with torch.compile'd losses (which run on autograd): the alternatives")
     p.add_argument("--tune-malloc", action="store_true",
                    help="call td3_rl.tune_malloc() first: glibc keeps freed memory, for every row alike (no page-fault cycles)")
     args = p.parse_args(argv)
@@ -269,6 +275,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     batches = make_batches(16, args.batch)
     impls = {
         "td3_rl": td3_rl_update(hidden, 1e-3),
+        "td3_rl, autograd backward": td3_rl_update(hidden, 1e-3, manual_grads=False),
         "torchrl TD3Loss+SoftUpdate": torchrl_update(hidden, 1e-3),
         "plain eager PyTorch": plain_update(hidden, 1e-3),
         "matrix products only": gemm_floor(hidden, args.batch),
@@ -276,7 +283,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     if args.bf16:
         impls["td3_rl, matmul_dtype=bfloat16"] = td3_rl_bf16_update(hidden, 1e-3)
     if args.probes:
-        impls["td3_rl, autograd bmm backward (probe)"] = td3_rl_autograd_bmm_update(hidden, 1e-3)
+        impls["td3_rl autograd, bmm backward (probe)"] = td3_rl_autograd_bmm_update(hidden, 1e-3)
         impls["td3_rl, stock fused Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="fused")
         impls["td3_rl, foreach Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="foreach")
         impls["td3_rl, compiled losses (probe)"] = td3_rl_update(hidden, 1e-3, compile_losses=True)

@@ -86,6 +86,7 @@ class TD3Config:
     threads: int = _f(0, "torch.set_num_threads for the run (0 = leave torch's default).")
     matmul_dtype: str = _f("float32", "Dtype of the hidden layers' matrix products in the updates: 'float32', or 'bfloat16' (AMX CPUs, GPUs; fp32 master weights, output layers, targets and losses; see docs/benchmarks.md for its speed and docs/results.md for its learning).", choices=("float32", "bfloat16"))
     flush_denormal: bool = _f(True, "Flush subnormal floats to zero (FTZ/DAZ) while training, on every torch thread (td3_rl.set_flush_denormal). Adam's moments of inactive units decay into the subnormal range, where this CPU computes many times slower; values below 1.2e-38 become 0, which moves no weight (docs/benchmarks.md). Switched back off when training ends.")
+    manual_grads: bool = _f(True, "Compute the update's gradients with td3_rl's hand-written backward passes (TD3Loss.value_loss_with_grads / actor_loss_with_grads) wherever the loss supports them, instead of autograd. The same gradients up to float rounding, and a faster update (docs/benchmarks.md); False: always autograd.")
     collector: str = _f("lean", "Collector: 'lean' (td3_rl.collector.TransitionCollector, gymnasium envs, fastest) or 'torchrl' (torchrl.collectors.Collector).", choices=("lean", "torchrl"))
 
     # ------------------------------------------------------------------------

@@ -65,8 +65,9 @@ __all__ = ["TD3Run", "build_trainer", "train", "ConfigMismatchError", "TrainingI
 
 EVAL_SEED_OFFSET = 10_000
 # Fields a resumed run may change; anything else must match the saved run.
-RESUMABLE_FIELDS = ("resume", "total_steps", "progress", "run_dir",
-                    "flush_denormal")  # moves no weight (tests/test_optim.py), so a resume may switch it
+# flush_denormal moves no weight (tests/test_optim.py); manual_grads gives autograd's
+# gradients up to rounding (tests/test_manual_grad.py): a resume may switch either.
+RESUMABLE_FIELDS = ("resume", "total_steps", "progress", "run_dir", "flush_denormal", "manual_grads")
 EVAL_COLUMNS = ("step", "mean_return", "std_return")
 
 
@@ -439,7 +440,8 @@ def build_trainer(config: TD3Config) -> Trainer:
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
     updater = TargetUpdater(loss, tau=cfg.tau)
     critic_opt, actor_opt = make_optimizers(loss, lr_critic=cfg.lr_critic, lr_actor=cfg.lr_actor)
-    hook = DelayedUpdateHook(loss, critic_opt, actor_opt, updater, policy_delay=cfg.policy_delay)
+    hook = DelayedUpdateHook(loss, critic_opt, actor_opt, updater, policy_delay=cfg.policy_delay,
+                             manual_grads=None if cfg.manual_grads else False)  # None: where the loss supports them
 
     policy = TensorDictSequential(actor, AdditiveGaussianExploration(spec, sigma=cfg.exploration_noise).to(device))
     replay_buffer = make_replay_buffer(cfg)
