@@ -6,9 +6,10 @@ phase with ``perf_counter`` wrappers on the trainer's own pieces:
 
 * collection: ``TransitionCollector.collect`` (policy, noise, PyBullet steps);
 * replay: ``extend`` of each collected batch and ``sample`` of each training batch;
-* the update (``DelayedUpdateHook.step``), split into the critic and actor loss
-  forwards, the two optimizer steps, the soft update, and the rest of the step
-  (backward passes, finiteness checks);
+* the update (``DelayedUpdateHook.step``), split into the critic and actor losses
+  (with hand-written gradients, the default, each loss call makes its gradients
+  too; with ``--autograd`` the backward passes are in "the rest"), the two
+  optimizer steps, the soft update, and the rest of the step (finiteness checks);
 * the Trainer's own work: everything else in the timed window (its loop, hooks,
   logging of the batch).
 
@@ -19,6 +20,8 @@ are printed (ratios within one run, as every figure on docs/benchmarks.md). Run:
     .venv/bin/python benchmarks/profile_train.py --steps 6000
     .venv/bin/python benchmarks/profile_train.py --steps 6000 --no-flush   # PyTorch's default
     .venv/bin/python benchmarks/profile_train.py --steps 6000 --compare-flush   # both, alternating
+    .venv/bin/python benchmarks/profile_train.py --autograd                    # manual_grads=False
+    .venv/bin/python benchmarks/profile_train.py --compare-grads --repeats 3    # hand-written vs autograd
 """
 
 from __future__ import annotations
@@ -72,7 +75,7 @@ class PhaseTimer:
 
 
 def profile(random_steps: int, steps: int, buffer: int, threads: int,
-            flush_denormal: bool = True) -> tuple[PhaseTimer, float, int]:
+            flush_denormal: bool = True, manual_grads: bool = True) -> tuple[PhaseTimer, float, int]:
     """Train once; return the timer, the timed window's seconds and its env steps."""
     from td3_rl import TD3Config
     from td3_rl.training import build_trainer
@@ -84,7 +87,7 @@ def profile(random_steps: int, steps: int, buffer: int, threads: int,
             task="halfcheetah", total_steps=random_steps + steps, init_random_steps=random_steps,
             batch_size=BATCH, hidden_sizes=HIDDEN, buffer_size=buffer, eval_every=0, eval_episodes=1,
             checkpoint_every=0, progress=False, run_dir=str(Path(tmp) / "run"), threads=threads,
-            flush_denormal=flush_denormal,
+            flush_denormal=flush_denormal, manual_grads=manual_grads,
         )
         trainer = build_trainer(cfg)
         run = trainer.td3
@@ -95,6 +98,10 @@ def profile(random_steps: int, steps: int, buffer: int, threads: int,
         hook.step = timer.wrap("update", hook.step)
         loss.value_loss = timer.wrap("update: critic loss forward", loss.value_loss)
         loss.actor_loss = timer.wrap("update: actor loss forward", loss.actor_loss)
+        loss.value_loss_with_grads = timer.wrap("update: critic loss and its gradients (hand-written)",
+                                                loss.value_loss_with_grads)
+        loss.actor_loss_with_grads = timer.wrap("update: actor loss and its gradients (hand-written)",
+                                                loss.actor_loss_with_grads)
         hook.critic_optimizer.step = timer.wrap("update: critic Adam", hook.critic_optimizer.step)
         hook.actor_optimizer.step = timer.wrap("update: actor Adam", hook.actor_optimizer.step)
         hook.target_updater.step = timer.wrap("update: soft update", hook.target_updater.step)
@@ -125,29 +132,38 @@ def phase_ms(timer: PhaseTimer, elapsed: float, steps: int) -> dict[str, float]:
     return {k: 1e3 * v / steps for k, v in {**top, **parts, "total": elapsed}.items()}
 
 
-def _child_ms(args: argparse.Namespace, no_flush: bool) -> dict[str, float]:
+# The settings --compare-* alternate: (child flag, label) for the default and the other.
+COMPARISONS = {
+    "flush": (("", "flushed"), ("--no-flush", "computed (PyTorch's default)")),
+    "grads": (("", "hand-written gradients"), ("--autograd", "autograd")),
+}
+
+
+def _child_ms(args: argparse.Namespace, flag: str) -> dict[str, float]:
     cmd = [sys.executable, __file__, "--json", "--random", str(args.random), "--steps", str(args.steps),
-           "--buffer", str(args.buffer), "--threads", str(args.threads)] + (["--no-flush"] if no_flush else [])
+           "--buffer", str(args.buffer), "--threads", str(args.threads)] + ([flag] if flag else [])
     return child_result(cmd, "profile child")
 
 
-def compare_flush(args: argparse.Namespace) -> None:
-    """Both settings in fresh processes, alternating, ``--repeats`` times; medians and ratios."""
-    runs: dict[bool, list[dict[str, float]]] = {False: [], True: []}
+def compare(args: argparse.Namespace, what: str) -> None:
+    """Both settings of ``what`` in fresh processes, alternating, ``--repeats`` times; medians and ratios."""
+    settings = COMPARISONS[what]
+    runs: dict[int, list[dict[str, float]]] = {0: [], 1: []}
     for r in range(args.repeats):
-        for no_flush in ((False, True) if r % 2 == 0 else (True, False)):
-            ms = _child_ms(args, no_flush)
-            runs[no_flush].append(ms)
-            print(f"  repeat {r + 1}, subnormals {'computed' if no_flush else 'flushed '}: "
-                  f"{1e3 / ms['total']:.1f} steps/s", flush=True)
-    med = {k: {name: statistics.median(m[name] for m in ms) for name in ms[0]} for k, ms in runs.items()}
+        for i in ((0, 1) if r % 2 == 0 else (1, 0)):
+            ms = _child_ms(args, settings[i][0])
+            runs[i].append(ms)
+            print(f"  repeat {r + 1}, {settings[i][1]}: {1e3 / ms['total']:.1f} steps/s", flush=True)
+    names = list(dict.fromkeys([*runs[0][0], *runs[1][0]]))  # phases of either setting
+    med = {i: {n: statistics.median(m.get(n, 0.0) for m in ms) for n in names} for i, ms in runs.items()}
     print(f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
           f"{args.steps} steps after {args.random} random; median of {args.repeats}")
-    print("| phase | ms / env step, flushed | computed (PyTorch's default) | computed / flushed |")
+    print(f"| phase | ms / env step, {settings[0][1]} | {settings[1][1]} | {settings[1][1]} / {settings[0][1]} |")
     print("|---|---:|---:|---:|")
-    for name in med[False]:
-        a, b = med[False][name], med[True][name]
-        print(f"| {name} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
+    for name in names:
+        a, b = med[0][name], med[1][name]
+        ratio = f"{b / a:.2f}" if a > 0 and b > 0 else "-"
+        print(f"| {name} | {a:.3f} | {b:.3f} | {ratio} |")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -157,23 +173,28 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--buffer", type=int, default=1_000_000, help="replay capacity (default 1M)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.add_argument("--no-flush", action="store_true", help="flush_denormal=False: compute on subnormal floats (PyTorch's default)")
+    p.add_argument("--autograd", action="store_true", help="manual_grads=False: autograd's backward instead of the hand-written one")
     p.add_argument("--compare-flush", action="store_true",
                    help="run both flush settings in fresh processes, alternating, and print the ratios")
-    p.add_argument("--repeats", type=int, default=3, help="repeats of --compare-flush (default 3)")
+    p.add_argument("--compare-grads", action="store_true",
+                   help="the same for hand-written gradients (the default) against autograd")
+    p.add_argument("--repeats", type=int, default=3, help="repeats of --compare-flush / --compare-grads (default 3)")
     p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.steps < 100:
         p.error("--steps must be at least 100 (two collection batches of 50)")
-    if args.compare_flush:
-        return compare_flush(args)
+    if args.compare_flush or args.compare_grads:
+        return compare(args, "flush" if args.compare_flush else "grads")
     torch.manual_seed(0)
-    timer, elapsed, n = profile(args.random, args.steps, args.buffer, args.threads, flush_denormal=not args.no_flush)
+    timer, elapsed, n = profile(args.random, args.steps, args.buffer, args.threads, flush_denormal=not args.no_flush,
+                                manual_grads=not args.autograd)
     ms = phase_ms(timer, elapsed, n)
     if args.json:
         print("RESULT " + json.dumps(ms), flush=True)
         return
     print(f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
-          f"subnormals {'computed' if args.no_flush else 'flushed'}: "
+          f"subnormals {'computed' if args.no_flush else 'flushed'}, "
+          f"{'autograd' if args.autograd else 'hand-written gradients'}: "
           f"{n} timed env steps, {n / elapsed:.1f} steps/s (profiling wrappers included)")
     print("| phase | ms / env step | share |")
     print("|---|---:|---:|")

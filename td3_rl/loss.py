@@ -426,12 +426,13 @@ class TD3Loss(LossModule):
         eager_value, eager_actor = type(self).value_loss.__get__(self), type(self).actor_loss.__get__(self)
         self.value_loss = torch.compile(eager_value, options=options, **compile_kwargs)
         self.actor_loss = torch.compile(eager_actor, options=options, **compile_kwargs)
+        self._losses_compiled = True
         return self
 
     @property
     def is_compiled(self) -> bool:
         """Whether :meth:`compile_losses` was called."""
-        return "value_loss" in self.__dict__
+        return getattr(self, "_losses_compiled", False)
 
     def _fast(self) -> bool:
         fast = (

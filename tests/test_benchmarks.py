@@ -7,6 +7,7 @@ import importlib.util
 import io
 from pathlib import Path
 
+import pytest
 import torch
 
 ROOT = Path(__file__).parents[1] / "benchmarks"
@@ -31,7 +32,7 @@ def test_bench_update_prints_every_row_and_the_ratios():
             med = bench_update.main("--hidden 16 16 --batch 8 --updates 2 --repeats 1 --warmup 1 --threads 1 --bf16 --tune-malloc".split())
     finally:
         torch.set_num_threads(threads)
-    assert set(med) == {"td3_rl", "torchrl TD3Loss+SoftUpdate", "plain eager PyTorch", "matrix products only",
+    assert set(med) == {"td3_rl", "td3_rl, autograd backward", "torchrl TD3Loss+SoftUpdate", "plain eager PyTorch", "matrix products only",
                         "td3_rl, matmul_dtype=bfloat16"}
     assert all(v > 0 for v in med.values())
     assert "td3_rl / this" in out.getvalue() and "faults/update" in out.getvalue()
@@ -87,16 +88,19 @@ def test_bench_batched_linear_prints_its_three_rows():
     assert "setup_context form" in text and "autograd baddbmm" in text and "this / first" in text
 
 
-def test_profile_train_accounts_for_the_whole_window():
+@pytest.mark.parametrize("manual_grads", [True, False])
+def test_profile_train_accounts_for_the_whole_window(manual_grads):
     profile_train = _load("profile_train")
     threads = torch.get_num_threads()
     try:
-        timer, elapsed, steps = profile_train.profile(random_steps=100, steps=150, buffer=1000, threads=1)
+        timer, elapsed, steps = profile_train.profile(random_steps=100, steps=150, buffer=1000, threads=1,
+                                                      manual_grads=manual_grads)
     finally:
         torch.set_num_threads(threads)
     assert steps == 100  # batches 2 and 3 collected, batches 1 and 2 updated, in the window
     assert timer.calls["collection"] == 2 and timer.calls["update"] == 100 and timer.calls["replay sample"] == 100
-    assert timer.calls["update: actor loss forward"] == 50  # the delayed actor: every second update
+    actor = "update: actor loss and its gradients (hand-written)" if manual_grads else "update: actor loss forward"
+    assert timer.calls[actor] == 50  # the delayed actor: every second update
     parts = sum(v for k, v in timer.seconds.items() if k.startswith("update: "))
     assert 0 < parts < timer.seconds["update"]
     outside = sum(v for k, v in timer.seconds.items() if not k.startswith("update: "))

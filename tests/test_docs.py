@@ -20,3 +20,10 @@ def test_first_example_runs(page, capsys):
     exec(compile(code, str(DOCS / page), "exec"), {"__name__": "__docs__"})
     out = capsys.readouterr().out
     assert "updates, evaluation return" in out
+
+
+def test_hand_written_gradients_example_runs(capsys):
+    page = DOCS / "composing_the_loss.md"
+    code = next(b for b in python_blocks(page) if "value_loss_with_grads" in b)
+    exec(compile(code, str(page), "exec"), {"__name__": "__docs__"})
+    assert "hand-written gradients: critic loss" in capsys.readouterr().out

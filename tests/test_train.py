@@ -267,3 +267,18 @@ def test_flush_denormal_only_while_training(tmp_path, flush):
     trainer.td3.eval_env.close()
     assert seen and all(s is flush for s in seen)
     assert not _flushes()  # PyTorch's default again once training ends
+
+
+def test_manual_grads_train_like_autograd(tmp_path):
+    """The hand-written gradients (the default) and autograd give the same run."""
+    runs = {}
+    for manual in (True, False):
+        trainer = build_trainer(_cfg(tmp_path / str(manual), total_steps=300, eval_every=0, checkpoint_every=0,
+                                     manual_grads=manual))
+        assert trainer.td3.hook._manual() is manual
+        trainer.train()
+        trainer.td3.eval_env.close()
+        runs[manual] = _params(tmp_path / str(manual))
+    assert runs[True].keys() == runs[False].keys()
+    for key in runs[True]:
+        torch.testing.assert_close(runs[True][key], runs[False][key], atol=1e-4, rtol=1e-4, msg=key)
