@@ -22,6 +22,12 @@ are printed (ratios within one run, as every figure on docs/benchmarks.md). Run:
     .venv/bin/python benchmarks/profile_train.py --steps 6000 --compare-flush   # both, alternating
     .venv/bin/python benchmarks/profile_train.py --autograd                    # manual_grads=False
     .venv/bin/python benchmarks/profile_train.py --compare-grads --repeats 3    # hand-written vs autograd
+    .venv/bin/python benchmarks/profile_train.py --steps 6000 --interleave-grads   # both in one run, batch by batch
+
+``--interleave-grads`` switches the hook between hand-written gradients and autograd
+at every collected batch of one training run (both give the same parameters, so the
+run is the same) and times the updates of each: an A/B test at the same moment,
+on the same data, that the VM's drift between processes cannot bias.
 """
 
 from __future__ import annotations
@@ -75,7 +81,8 @@ class PhaseTimer:
 
 
 def profile(random_steps: int, steps: int, buffer: int, threads: int,
-            flush_denormal: bool = True, manual_grads: bool = True) -> tuple[PhaseTimer, float, int]:
+            flush_denormal: bool = True, manual_grads: bool = True,
+            interleave_grads: bool = False) -> tuple[PhaseTimer, float, int]:
     """Train once; return the timer, the timed window's seconds and its env steps."""
     from td3_rl import TD3Config
     from td3_rl.training import build_trainer
@@ -95,7 +102,11 @@ def profile(random_steps: int, steps: int, buffer: int, threads: int,
         col.collect = timer.wrap("collection", col.collect)
         rb.extend = timer.wrap("replay extend", rb.extend)
         rb.sample = timer.wrap("replay sample", rb.sample)
-        hook.step = timer.wrap("update", hook.step)
+        if interleave_grads:  # the updates of each path under their own name
+            timed = {mode: timer.wrap(f"update, {mode}", hook.step) for mode in ("hand-written gradients", "autograd")}
+            hook.step = lambda *a, **k: timed["autograd" if hook.manual_grads is False else "hand-written gradients"](*a, **k)
+        else:
+            hook.step = timer.wrap("update", hook.step)
         loss.value_loss = timer.wrap("update: critic loss forward", loss.value_loss)
         loss.actor_loss = timer.wrap("update: actor loss forward", loss.actor_loss)
         loss.value_loss_with_grads = timer.wrap("update: critic loss and its gradients (hand-written)",
@@ -110,6 +121,8 @@ def profile(random_steps: int, steps: int, buffer: int, threads: int,
             # Window: from the first training batch's mark to the last batch's, i.e. the
             # collection of batches 2..K and the updates of batches 1..K-1 (equal counts).
             frames, now = int(trainer.collected_frames), time.perf_counter()
+            if interleave_grads:  # the next batch's updates use the other path
+                hook.manual_grads = None if hook.manual_grads is False else False
             if frames > random_steps and not timer.active and "start" not in window:
                 timer.active, window["start"], window["frames"] = True, now, frames
             elif frames >= random_steps + steps and timer.active:
@@ -166,6 +179,21 @@ def compare(args: argparse.Namespace, what: str) -> None:
         print(f"| {name} | {a:.3f} | {b:.3f} | {ratio} |")
 
 
+def interleave(args: argparse.Namespace) -> None:
+    """Both gradient paths in one run, alternating batch by batch; ms per update of each."""
+    torch.manual_seed(0)
+    timer, _, _ = profile(args.random, args.steps, args.buffer, args.threads, interleave_grads=True)
+    names = ("update, hand-written gradients", "update, autograd")
+    ms = {n: 1e3 * timer.seconds[n] / timer.calls[n] for n in names}
+    print(f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
+          f"{args.steps} steps after {args.random} random, the path switched at every batch")
+    print("| path | updates | ms / update |")
+    print("|---|---:|---:|")
+    for n in names:
+        print(f"| {n.removeprefix('update, ')} | {timer.calls[n]} | {ms[n]:.3f} |")
+    print(f"hand-written / autograd: {ms[names[0]] / ms[names[1]]:.3f}")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--random", type=int, default=1000, help="untimed uniform-random warm-up steps (default 1000)")
@@ -178,6 +206,9 @@ def main(argv: list[str] | None = None) -> None:
                    help="run both flush settings in fresh processes, alternating, and print the ratios")
     p.add_argument("--compare-grads", action="store_true",
                    help="the same for hand-written gradients (the default) against autograd")
+    p.add_argument("--interleave-grads", action="store_true",
+                   help="one run, switching between hand-written gradients and autograd at every batch; "
+                        "prints the ms per update of each")
     p.add_argument("--repeats", type=int, default=3, help="repeats of --compare-flush / --compare-grads (default 3)")
     p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -185,6 +216,8 @@ def main(argv: list[str] | None = None) -> None:
         p.error("--steps must be at least 100 (two collection batches of 50)")
     if args.compare_flush or args.compare_grads:
         return compare(args, "flush" if args.compare_flush else "grads")
+    if args.interleave_grads:
+        return interleave(args)
     torch.manual_seed(0)
     timer, elapsed, n = profile(args.random, args.steps, args.buffer, args.threads, flush_denormal=not args.no_flush,
                                 manual_grads=not args.autograd)

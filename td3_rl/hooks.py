@@ -6,6 +6,9 @@ One :class:`DelayedUpdateHook` owns the whole gradient step of TD3 (DESIGN §2):
 * every ``policy_delay``-th call, after the critic: actor loss → backward → actor
   optimizer step → zero grad, and *then* one soft update of every target network.
 
+"Loss → backward" is one hand-written pass (``TD3Loss.value_loss_with_grads`` /
+``actor_loss_with_grads``) when the loss offers it, autograd otherwise.
+
 Targets move only on actor steps. TorchRL 0.15's ``TD3Trainer`` registers a
 ``TargetNetUpdaterHook`` at ``post_optim`` and so moves them after every critic
 step; do not combine this hook with that one.
@@ -169,28 +172,15 @@ class DelayedUpdateHook(OptimizationStepper):
             trainer, batch = None, trainer_or_batch
         else:
             trainer, batch = trainer_or_batch, sub_batch
-        loss = self.loss_module
         step = self.num_updates + 1
         manual = self._manual()
 
-        if manual:  # loss and gradients in one pass, no autograd graph
-            q_loss, q_meta = loss.value_loss_with_grads(batch)
-            self._guard(q_loss, "critic", step, self.critic_optimizer)
-        else:
-            q_loss, q_meta = loss.value_loss(batch)
-            self._guard(q_loss, "critic", step)
-            q_loss.backward()
+        q_loss, q_meta = self._loss_and_grads("value", batch, step, manual)
         self.critic_optimizer.step()
         self.critic_optimizer.zero_grad(set_to_none=True)
 
         if step % self.policy_delay == 0:
-            if manual:
-                a_loss, _ = loss.actor_loss_with_grads(batch)
-                self._guard(a_loss, "actor", step, self.actor_optimizer)
-            else:
-                a_loss, _ = loss.actor_loss(batch)
-                self._guard(a_loss, "actor", step)
-                a_loss.backward()
+            a_loss, _ = self._loss_and_grads("actor", batch, step, manual)
             self.actor_optimizer.step()
             self.actor_optimizer.zero_grad(set_to_none=True)
             # Targets move only after an actor step (TD3 paper, author code).
@@ -207,6 +197,18 @@ class DelayedUpdateHook(OptimizationStepper):
 
         actor_out = self._last_actor_loss if self._last_actor_loss is not None else torch.zeros_like(q_loss.detach())
         return TensorDict({"loss_qvalue": q_loss.detach(), "loss_actor": actor_out}, batch_size=[])
+
+    def _loss_and_grads(self, name: str, batch: TensorDictBase, step: int, manual: bool):
+        """The ``"value"`` or ``"actor"`` loss, checked, with its gradients in ``.grad``."""
+        which, optimizer = ("critic", self.critic_optimizer) if name == "value" else ("actor", self.actor_optimizer)
+        if manual:  # the loss and its gradients in one pass, no autograd graph
+            value, meta = getattr(self.loss_module, f"{name}_loss_with_grads")(batch)
+            self._guard(value, which, step, optimizer)
+        else:
+            value, meta = getattr(self.loss_module, f"{name}_loss")(batch)
+            self._guard(value, which, step)
+            value.backward()
+        return value, meta
 
     def _manual(self) -> bool:
         """Whether this step uses the loss's hand-written gradients (checked per step:

@@ -105,3 +105,16 @@ def test_profile_train_accounts_for_the_whole_window(manual_grads):
     assert 0 < parts < timer.seconds["update"]
     outside = sum(v for k, v in timer.seconds.items() if not k.startswith("update: "))
     assert 0 < outside < elapsed
+
+
+def test_profile_train_interleaves_the_gradient_paths_batch_by_batch():
+    profile_train = _load("profile_train")
+    threads = torch.get_num_threads()
+    try:
+        timer, _, _ = profile_train.profile(random_steps=100, steps=250, buffer=1000, threads=1, interleave_grads=True)
+    finally:
+        torch.set_num_threads(threads)
+    # 200 timed updates in 4 batches of 50, two per path
+    assert timer.calls["update, hand-written gradients"] == 100 and timer.calls["update, autograd"] == 100
+    assert timer.calls["update: actor loss and its gradients (hand-written)"] == 50
+    assert timer.calls["update: actor loss forward"] == 50
