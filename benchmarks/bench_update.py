@@ -257,7 +257,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--updates", type=int, default=100, help="updates per timed block (default 100)")
     p.add_argument("--repeats", type=int, default=7, help="alternating repeats; medians are reported (default 7)")
     p.add_argument("--warmup", type=int, default=30, help="untimed updates per implementation first (default 30)")
-    p.add_argument("--bf16", action="store_true", help="also time td3_rl with bf16 hidden-layer matrix products (matmul_dtype=bfloat16)")
+    p.add_argument("--bf16", action="store_true", help="also time td3_rl with bf16 hidden-layer matrix products (matmul_dtype=bfloat16), "
+                        "with hand-written gradients and with autograd")
     p.add_argument("--probes", action="store_true",
                    help="also time td3_rl's autograd path with autograd's bmm backward, td3_rl with stock fused / foreach Adam, "
                         "and with torch.compile'd losses (which run on autograd): the alternatives")
@@ -282,6 +283,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     }
     if args.bf16:
         impls["td3_rl, matmul_dtype=bfloat16"] = td3_rl_bf16_update(hidden, 1e-3)
+        impls["td3_rl, bfloat16, autograd backward"] = td3_rl_update(hidden, 1e-3, matmul_dtype=torch.bfloat16,
+                                                                     manual_grads=False)
     if args.probes:
         impls["td3_rl autograd, bmm backward (probe)"] = td3_rl_autograd_bmm_update(hidden, 1e-3)
         impls["td3_rl, stock fused Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="fused")

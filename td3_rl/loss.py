@@ -583,12 +583,11 @@ class TD3Loss(LossModule):
     def has_manual_grads(self) -> bool:
         """Whether :meth:`value_loss_with_grads` and :meth:`actor_loss_with_grads` can run.
 
-        True on the fast path with fp32 matrix products, ReLU/Tanh MLPs, a scalar
+        True on the fast path (any ``matmul_dtype``) with ReLU/Tanh MLPs, a scalar
         reduction and losses that :meth:`compile_losses` did not replace.
         """
         return (
-            self._matmul_dtype is None
-            and not self.is_compiled
+            not self.is_compiled
             and self.reduction in ("mean", "sum")
             and manual_grad.supports(self._actor_program)
             and manual_grad.supports(self._qvalue_program)
@@ -598,7 +597,7 @@ class TD3Loss(LossModule):
     def _check_manual_grads(self) -> None:
         if not self.has_manual_grads:
             raise RuntimeError(
-                "hand-written gradients need the fast path with fp32 matrix products, ReLU or Tanh MLPs, "
+                "hand-written gradients need the fast path with ReLU or Tanh MLPs, "
                 "reduction 'mean' or 'sum' and uncompiled losses; use value_loss()/actor_loss() and backward()"
             )
 
@@ -642,7 +641,8 @@ class TD3Loss(LossModule):
         act = tensordict.get(self.tensor_keys.action)
         params = self._qvalue_program.tensors(self.qvalue_network_params)
         q, tape = manual_grad.forward_with_tape(
-            self._qvalue_program, self._critic_input(tensordict, act.reshape(-1, act.shape[-1])), params, ensemble=True
+            self._qvalue_program, self._critic_input(tensordict, act.reshape(-1, act.shape[-1])), params,
+            ensemble=True, dtype=self._matmul_dtype,
         )
         q = q.squeeze(-1)  # [N, B]
         scale = self._hand_reduction(tensordict, weights) if self.loss_function == "l2" else None
@@ -680,12 +680,12 @@ class TD3Loss(LossModule):
         weights = self._maybe_get_priority_weight(tensordict)
         actor_params = self._actor_program.tensors(self.actor_network_params)
         action, actor_tape = manual_grad.forward_with_tape(
-            self._actor_program, self._actor_input(tensordict), actor_params
+            self._actor_program, self._actor_input(tensordict), actor_params, dtype=self._matmul_dtype
         )
         q1_tensors = [None if t is None else t[0] for t in
                       self._qvalue_program.tensors(self.qvalue_network_params, detach=True)]
         x, start = self._critic_input_and_action_column(tensordict, action)
-        q1, critic_tape = manual_grad.forward_with_tape(self._qvalue_program, x, q1_tensors)
+        q1, critic_tape = manual_grad.forward_with_tape(self._qvalue_program, x, q1_tensors, dtype=self._matmul_dtype)
         q1 = q1.reshape(-1)  # [B]
         scale = self._hand_reduction(tensordict, weights)
         if scale is not None:

@@ -61,11 +61,13 @@ class Tape:
 
     ensemble: bool
     tensors: list[torch.Tensor | None]
+    input_dtype: torch.dtype
     saved: list[tuple] = field(default_factory=list)
 
 
 def forward_with_tape(
-    program: MLPProgram, x: torch.Tensor, tensors: Sequence[torch.Tensor | None], ensemble: bool = False
+    program: MLPProgram, x: torch.Tensor, tensors: Sequence[torch.Tensor | None], ensemble: bool = False,
+    dtype: torch.dtype | None = None,
 ) -> tuple[torch.Tensor, Tape]:
     """Run ``program`` without autograd and record its tape.
 
@@ -76,19 +78,30 @@ def forward_with_tape(
         tensors: the program's tensors in :meth:`MLPProgram.keys` order; stacked
             ``[N, ...]`` for an ensemble.
         ensemble: evaluate ``N`` stacked networks (output ``[N, B, out]``).
+        dtype: run every linear layer but the last in this dtype (e.g.
+            ``torch.bfloat16``) on casts of the parameters, as
+            :meth:`MLPProgram.run` does; the backward then makes those layers'
+            gradients in that dtype and returns them in the parameters' dtype.
 
     Returns:
         ``(output, tape)``; the output is detached from any graph.
     """
-    tape = Tape(ensemble, [None if t is None else t.detach() for t in tensors])
+    tape = Tape(ensemble, [None if t is None else t.detach() for t in tensors], x.dtype)
     it = iter(tape.tensors)
+    last = max(i for i, op in enumerate(program.ops) if op.kind == "linear") if dtype is not None else -1
     # owned: h is a fresh buffer that nothing saved, so an activation may overwrite it in place.
     h, owned = x.detach(), False
     with torch.no_grad():
-        for op in program.ops:
+        for i, op in enumerate(program.ops):
             if op.kind == "linear":
                 w, b = next(it), next(it)
-                tape.saved.append((h,))
+                cast = None  # the weight this layer multiplied by, when it is a cast
+                if i == last:
+                    h = h.to(w.dtype)  # the output layer runs in the parameters' dtype
+                elif dtype is not None:
+                    h, w = h.to(dtype), w.to(dtype)
+                    b, cast = (None if b is None else b.to(dtype)), w
+                tape.saved.append((h, cast))
                 h = _linear(h, w, b, ensemble)
                 owned = True
             elif op.kind == "act":
@@ -150,6 +163,7 @@ def backward_from_tape(
             op, saved = program.ops[i], tape.saved[i]
             if op.kind == "act":
                 out = saved[0]
+                g = g.to(out.dtype)  # from an fp32 output layer into a reduced-precision one
                 g = _threshold_backward(g, out, 0) if op.fn is torch.relu else _tanh_backward(g, out)
             elif op.kind == "squash":
                 slot -= 2
@@ -158,13 +172,16 @@ def backward_from_tape(
             else:
                 slot -= 2
                 w, b = tensors[slot], tensors[slot + 1]
-                h = saved[0]
+                h, cast = saved
+                if cast is not None:
+                    g = g.to(cast.dtype)
                 if need_param_grads:
-                    grads[slot], grads[slot + 1] = _linear_param_grads(g, h, b is not None, tape.ensemble)
+                    gw, gb = _linear_param_grads(g, h, b is not None, tape.ensemble)
+                    grads[slot], grads[slot + 1] = gw.to(w.dtype), (None if gb is None else gb.to(b.dtype))
                 if i == first_linear and not need_input_grad:
                     return None, grads
-                g = _linear_input_grad(g, w, h, tape.ensemble)
-    return g, grads
+                g = _linear_input_grad(g, w if cast is None else cast, h, tape.ensemble)
+    return g.to(tape.input_dtype), grads
 
 
 def _linear_param_grads(g: torch.Tensor, h: torch.Tensor, has_bias: bool, ensemble: bool):

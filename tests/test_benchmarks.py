@@ -33,7 +33,7 @@ def test_bench_update_prints_every_row_and_the_ratios():
     finally:
         torch.set_num_threads(threads)
     assert set(med) == {"td3_rl", "td3_rl, autograd backward", "torchrl TD3Loss+SoftUpdate", "plain eager PyTorch", "matrix products only",
-                        "td3_rl, matmul_dtype=bfloat16"}
+                        "td3_rl, matmul_dtype=bfloat16", "td3_rl, bfloat16, autograd backward"}
     assert all(v > 0 for v in med.values())
     assert "td3_rl / this" in out.getvalue() and "faults/update" in out.getvalue()
     assert "malloc tuned" in out.getvalue()

@@ -55,7 +55,7 @@ def test_matches_independent_reference(n, bounds):
     assert all(p.grad is None for p in loss.qvalue_network_params.values(True, True))
 
 
-def _same_as_autograd(loss: TD3Loss, batch: TensorDict) -> None:
+def _same_as_autograd(loss: TD3Loss, batch: TensorDict, tol: float = 1e-5) -> None:
     """Both losses, values, metadata and every gradient: hand-written vs autograd."""
     twin = copy.deepcopy(loss)
     for name in ("value", "actor"):
@@ -65,16 +65,17 @@ def _same_as_autograd(loss: TD3Loss, batch: TensorDict) -> None:
         torch.manual_seed(7)
         want, want_meta = getattr(twin, f"{name}_loss")(batch)
         want.backward()
-        torch.testing.assert_close(got, want.detach(), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(got, want.detach(), atol=tol, rtol=tol)
         assert got_meta.keys() == want_meta.keys()
         for key in got_meta:
-            torch.testing.assert_close(got_meta[key], want_meta[key].detach(), atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(got_meta[key], want_meta[key].detach(), atol=tol, rtol=tol)
         for params in ("qvalue_network_params", "actor_network_params"):
             mine, theirs = grads(getattr(loss, params)), grads(getattr(twin, params))
             assert [g is None for g in mine] == [g is None for g in theirs], params
             for g, ref in zip(mine, theirs):
                 if ref is not None:
-                    torch.testing.assert_close(g, ref, atol=1e-5, rtol=1e-5)
+                    assert g.dtype == ref.dtype == torch.float32
+                    torch.testing.assert_close(g, ref, atol=tol, rtol=tol)
 
 
 @pytest.mark.parametrize("case", ["weights", "l1", "smooth_l1", "sum", "mask"])
@@ -138,7 +139,16 @@ def test_frozen_parameters_get_no_gradient():
     assert loss.actor_network_params.get(("module", "0", "0", "bias")).grad is not None
 
 
-@pytest.mark.parametrize("why", ["bf16", "compiled", "reduction_none", "silu", "generic"])
+@pytest.mark.parametrize("n", [1, 2])
+def test_bf16_matmuls_match_autograd_in_bf16(n):
+    """matmul_dtype=bfloat16: the same casts as the autograd path, fp32 gradients for fp32 weights."""
+    low, high = BOUNDS["asymmetric"]
+    loss = build(low, high, n=n, matmul_dtype=torch.bfloat16)
+    assert loss.has_manual_grads
+    _same_as_autograd(loss, make_batch(low, high))
+
+
+@pytest.mark.parametrize("why", ["compiled", "reduction_none", "silu", "generic"])
 def test_unsupported_losses_say_so(why):
     low, high = BOUNDS["unit"]
     if why == "silu":
@@ -149,8 +159,7 @@ def test_unsupported_losses_say_so(why):
                                   in_keys=["observation", "action"], out_keys=["state_action_value"])
         loss = TD3Loss(actor, critic, action_spec=spec)
     else:
-        kw = {"bf16": {"matmul_dtype": torch.bfloat16}, "reduction_none": {"reduction": "none"},
-              "generic": {"fast_path": False}}.get(why, {})
+        kw = {"reduction_none": {"reduction": "none"}, "generic": {"fast_path": False}}.get(why, {})
         loss = build(low, high, **kw)
         if why == "compiled":
             loss.compile_losses()
