@@ -1,10 +1,12 @@
 """Hand-written forward and backward passes of :class:`~td3_rl.fused_mlp.MLPProgram` networks.
 
-TD3's networks are small MLPs, and on a CPU at TD3's sizes autograd's bookkeeping
-(a graph node per op, the engine, gradient accumulation) costs about as much per
-update as the arithmetic that is not matrix products. For a program of linear
-layers, ReLU or Tanh activations and an optional tanh squash to the action bounds,
-the backward pass is a fixed sequence of matrix products and element-wise masks.
+TD3's networks are small MLPs, and at TD3's sizes on a CPU autograd's bookkeeping
+(a graph node per op, the engine, gradient accumulation) is a sizeable part of an
+update: with autograd, a td3_rl update took 1.08-1.18x as long as with these
+passes (``benchmarks/bench_update.py``, docs/benchmarks.md). For a program of
+linear layers, ReLU or Tanh activations and an optional tanh squash to the action
+bounds, the backward pass is a fixed sequence of matrix products and element-wise
+masks.
 :func:`forward_with_tape` runs the network and keeps what that sequence needs;
 :func:`backward_from_tape` runs it. :class:`~td3_rl.loss.TD3Loss` uses them in
 ``value_loss_with_grads`` / ``actor_loss_with_grads``, which the update hook calls.
@@ -41,7 +43,7 @@ import torch
 
 from td3_rl.fused_mlp import MLPProgram
 
-__all__ = ["Tape", "supports", "forward_with_tape", "backward_from_tape"]
+__all__ = ["Tape", "supports", "forward_with_tape", "backward_from_tape", "small_loss_and_grad", "accumulate_grads"]
 
 _threshold_backward = torch.ops.aten.threshold_backward
 _tanh_backward = torch.ops.aten.tanh_backward
