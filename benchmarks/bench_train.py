@@ -340,7 +340,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{TASK_ID}, hidden {HIDDEN}, batch {BATCH}, UTD 1, CPU, 2 threads; "
           f"{args.random} random + {args.steps} timed steps; median of {args.repeats}")
     print(f"| implementation | buffer | env steps/s | peak RSS (MiB) | {ref[0]} / this | same, median of per-repeat ratios |")
-    print(f"|---|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|")
     for (impl, buf), v in med.items():
         print(f"| {impl} | {buf:,d} | {v:.1f} | {rss[(impl, buf)]:.0f} | {med[ref] / v:.2f} | {per_repeat[(impl, buf)]:.2f} |")
 

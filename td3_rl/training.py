@@ -28,7 +28,6 @@ Example (a few hundred steps of Pendulum; a real run uses a recipe):
 from __future__ import annotations
 
 import csv
-import dataclasses
 import importlib.util
 import math
 import random

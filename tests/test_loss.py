@@ -115,6 +115,22 @@ def reference(loss, batch, eps, low, high, gamma=0.99, sigma=0.2, c=0.5):
     return y, critic_loss, critic_grads, actor_loss, actor_grads
 
 
+def checked_value_loss(loss, batch, low, high, value_loss):
+    """``value_loss(batch)`` checked against the reference with the same smoothing noise.
+
+    Returns ``(loss_q, (y, ref_q, ref_critic_grads, ref_actor_loss, ref_actor_grads))``.
+    """
+    torch.manual_seed(123)
+    loss_q, meta = value_loss(batch)
+    torch.manual_seed(123)
+    eps = torch.randn(batch.shape[0], low.numel())
+    ref = reference(loss, batch, eps, low, high)
+    torch.testing.assert_close(meta["target_value"], ref[0], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(loss_q, ref[1], atol=1e-5, rtol=1e-5)
+    assert meta["td_error"].shape == (loss.num_qvalue_nets, batch.shape[0])
+    return loss_q, ref
+
+
 @pytest.mark.parametrize("n", [2, 3])
 @pytest.mark.parametrize("bounds", ["unit", "asymmetric"])
 @pytest.mark.parametrize("fast_path", [True, False])
@@ -123,15 +139,7 @@ def test_matches_independent_reference(n, bounds, fast_path):
     loss = build(low, high, n=n, fast_path=fast_path)
     assert loss._fast() == fast_path
     batch = make_batch(low, high)
-    torch.manual_seed(123)
-    loss_q, meta = loss.value_loss(batch)
-    torch.manual_seed(123)
-    eps = torch.randn(B, low.numel())
-    y, ref_q, ref_cg, ref_pi, ref_ag = reference(loss, batch, eps, low, high)
-
-    torch.testing.assert_close(meta["target_value"], y, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(loss_q, ref_q, atol=1e-5, rtol=1e-5)
-    assert meta["td_error"].shape == (n, B)
+    loss_q, (_, _, ref_cg, ref_pi, ref_ag) = checked_value_loss(loss, batch, low, high, loss.value_loss)
     loss_q.backward()
     for g, ref in zip([p.grad for p in trainable(loss.qvalue_network_params)], ref_cg, strict=True):
         torch.testing.assert_close(g, ref, atol=1e-5, rtol=1e-5)

@@ -9,7 +9,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from test_loss import BOUNDS, B, build, make_batch, reference, trainable
+from test_loss import BOUNDS, B, build, checked_value_loss, make_batch, trainable
 from torch import nn
 from torchrl.data import Bounded
 
@@ -33,15 +33,8 @@ def test_matches_independent_reference(n, bounds):
     loss = build(low, high, n=n)
     assert loss.has_manual_grads
     batch = make_batch(low, high)
-    torch.manual_seed(123)
-    loss_q, meta = loss.value_loss_with_grads(batch)
-    torch.manual_seed(123)
-    eps = torch.randn(B, low.numel())
-    y, ref_q, ref_cg, ref_pi, ref_ag = reference(loss, batch, eps, low, high)
-
-    torch.testing.assert_close(meta["target_value"], y, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(loss_q, ref_q, atol=1e-5, rtol=1e-5)
-    assert not loss_q.requires_grad and meta["td_error"].shape == (n, B)
+    loss_q, (_, _, ref_cg, ref_pi, ref_ag) = checked_value_loss(loss, batch, low, high, loss.value_loss_with_grads)
+    assert not loss_q.requires_grad
     for g, ref in zip(grads(loss.qvalue_network_params), ref_cg, strict=True):
         torch.testing.assert_close(g, ref, atol=1e-5, rtol=1e-5)
     assert all(p.grad is None for p in loss.actor_network_params.values(True, True))
