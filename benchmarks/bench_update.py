@@ -3,6 +3,8 @@
 An "update" is what TD3 does per env step: a critic step every call, and an actor
 step plus a soft update of all targets every second call, all with Adam. Sizes are
 the benchmark protocol's (DESIGN.md §8): hidden 400-300, batch 256, obs 26, act 6.
+The td3_rl row is the hook as the trainer runs it (hand-written gradients); the
+"autograd backward" row is the same update with ``manual_grads=False``.
 
 The implementations run in the same process, alternating, for several repeats;
 the script prints the median ms per update of each, the ratios, and the minor page

@@ -28,7 +28,11 @@ When both networks are plain MLPs (our builders, ``torchrl.modules.MLP``, an
 ``nn.Sequential`` of Linear + activations) the loss runs a fused fast path straight
 on the parameter tensors (see :mod:`td3_rl.fused_mlp`); any other TensorDictModule
 goes through the generic path (``torch.vmap`` over the stacked critic parameters).
-Both compute the same numbers.
+Both compute the same numbers. On the fast path, ``value_loss_with_grads`` and
+``actor_loss_with_grads`` also compute each loss *and* its gradients in one pass
+with a hand-written backward (:mod:`td3_rl.manual_grad`), without an autograd
+graph; :class:`~td3_rl.hooks.DelayedUpdateHook` uses them when they are available
+(``has_manual_grads``).
 
 Example:
     >>> import torch
