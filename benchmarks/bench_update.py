@@ -14,14 +14,18 @@ afresh). Run:
     .venv/bin/python benchmarks/bench_update.py                 # defaults below
     .venv/bin/python benchmarks/bench_update.py --repeats 9 --updates 200
     .venv/bin/python benchmarks/bench_update.py --tune-malloc   # glibc keeps freed memory, all rows alike
+    .venv/bin/python benchmarks/bench_update.py --isolate       # each measurement in a fresh process
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import json
 import resource
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 
@@ -251,6 +255,52 @@ def time_and_count(step: Callable[[TensorDict], None], batches: list[TensorDict]
     return (t1 - t0) / n * 1e3, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / n
 
 
+def implementations(args: argparse.Namespace, hidden: tuple[int, ...]) -> dict[str, Callable[[], Callable]]:
+    """The rows to time, by name, as factories of update steps (built only where they run)."""
+    rows: dict[str, Callable[[], Callable]] = {
+        "td3_rl": lambda: td3_rl_update(hidden, 1e-3),
+        "td3_rl, autograd backward": lambda: td3_rl_update(hidden, 1e-3, manual_grads=False),
+        "torchrl TD3Loss+SoftUpdate": lambda: torchrl_update(hidden, 1e-3),
+        "plain eager PyTorch": lambda: plain_update(hidden, 1e-3),
+        "matrix products only": lambda: gemm_floor(hidden, args.batch),
+    }
+    if args.bf16:
+        rows["td3_rl, matmul_dtype=bfloat16"] = lambda: td3_rl_bf16_update(hidden, 1e-3)
+        rows["td3_rl, bfloat16, autograd backward"] = lambda: td3_rl_update(
+            hidden, 1e-3, matmul_dtype=torch.bfloat16, manual_grads=False)
+    if args.probes:
+        rows["td3_rl autograd, bmm backward (probe)"] = lambda: td3_rl_autograd_bmm_update(hidden, 1e-3)
+        rows["td3_rl, stock fused Adam (probe)"] = lambda: td3_rl_update(hidden, 1e-3, adam="fused")
+        rows["td3_rl, foreach Adam (probe)"] = lambda: td3_rl_update(hidden, 1e-3, adam="foreach")
+        rows["td3_rl, compiled losses (probe)"] = lambda: td3_rl_update(hidden, 1e-3, compile_losses=True)
+    return rows
+
+
+def _child(args: argparse.Namespace, make: Callable[[], Callable]) -> dict[str, float]:
+    """``--isolate``'s measurement process: one row, warmed up, timed once; prints a RESULT line."""
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    batches = make_batches(16, args.batch)
+    step = make()
+    time_updates(step, batches, args.warmup)
+    ms, pf = time_and_count(step, batches, args.updates)
+    print("RESULT " + json.dumps({"ms": ms, "faults": pf}), flush=True)
+    return {args.child: ms}
+
+
+def _isolated(args: argparse.Namespace, name: str) -> tuple[float, float]:
+    """One measurement of row ``name`` in a fresh process (its own heap and caches)."""
+    cmd = [sys.executable, __file__, "--child", name, "--hidden", *map(str, args.hidden), "--batch", str(args.batch),
+           "--threads", str(args.threads), "--updates", str(args.updates), "--warmup", str(args.warmup)]
+    cmd += ["--tune-malloc"] * args.tune_malloc + ["--bf16"] * args.bf16 + ["--probes"] * args.probes
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            out = json.loads(line[len("RESULT "):])
+            return out["ms"], out["faults"]
+    raise RuntimeError(f"{name} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+
+
 def main(argv: list[str] | None = None) -> dict[str, float]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--hidden", type=int, nargs="+", default=[400, 300], help="hidden widths (default 400 300)")
@@ -266,46 +316,42 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
                         "and with torch.compile'd losses (which run on autograd): the alternatives")
     p.add_argument("--tune-malloc", action="store_true",
                    help="call td3_rl.tune_malloc() first: glibc keeps freed memory, for every row alike (no page-fault cycles)")
+    p.add_argument("--isolate", action="store_true",
+                   help="run every measurement in its own process (each row with its own heap), still alternating")
+    p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.tune_malloc:
         from td3_rl import tune_malloc
 
         if not tune_malloc():
             raise SystemExit("--tune-malloc needs glibc")
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
     hidden = tuple(args.hidden)
-    batches = make_batches(16, args.batch)
-    impls = {
-        "td3_rl": td3_rl_update(hidden, 1e-3),
-        "td3_rl, autograd backward": td3_rl_update(hidden, 1e-3, manual_grads=False),
-        "torchrl TD3Loss+SoftUpdate": torchrl_update(hidden, 1e-3),
-        "plain eager PyTorch": plain_update(hidden, 1e-3),
-        "matrix products only": gemm_floor(hidden, args.batch),
-    }
-    if args.bf16:
-        impls["td3_rl, matmul_dtype=bfloat16"] = td3_rl_bf16_update(hidden, 1e-3)
-        impls["td3_rl, bfloat16, autograd backward"] = td3_rl_update(hidden, 1e-3, matmul_dtype=torch.bfloat16,
-                                                                     manual_grads=False)
-    if args.probes:
-        impls["td3_rl autograd, bmm backward (probe)"] = td3_rl_autograd_bmm_update(hidden, 1e-3)
-        impls["td3_rl, stock fused Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="fused")
-        impls["td3_rl, foreach Adam (probe)"] = td3_rl_update(hidden, 1e-3, adam="foreach")
-        impls["td3_rl, compiled losses (probe)"] = td3_rl_update(hidden, 1e-3, compile_losses=True)
-    for step in impls.values():
-        time_updates(step, batches, args.warmup)
-    times: dict[str, list[float]] = {k: [] for k in impls}
-    faults: dict[str, list[float]] = {k: [] for k in impls}
-    names = list(impls)
+    factories = implementations(args, hidden)
+    if args.child:
+        return _child(args, factories[args.child])
+    names = list(factories)
+    times: dict[str, list[float]] = {k: [] for k in names}
+    faults: dict[str, list[float]] = {k: [] for k in names}
+    if args.isolate:
+        measure = lambda name: _isolated(args, name)  # noqa: E731 - a fresh process per measurement
+    else:
+        torch.set_num_threads(args.threads)
+        torch.manual_seed(0)
+        batches = make_batches(16, args.batch)
+        impls = {name: make() for name, make in factories.items()}
+        for step in impls.values():
+            time_updates(step, batches, args.warmup)
+        measure = lambda name: time_and_count(impls[name], batches, args.updates)  # noqa: E731
     for r in range(args.repeats):
         order = names[r % len(names):] + names[: r % len(names)]  # rotate who goes first
         for name in order:
-            ms, pf = time_and_count(impls[name], batches, args.updates)
+            ms, pf = measure(name)
             times[name].append(ms)
             faults[name].append(pf)
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"TD3 update, CPU, {args.threads} threads, hidden {hidden}, batch {args.batch}, obs {OBS}, act {ACT}, "
-          f"malloc {'tuned (td3_rl.tune_malloc)' if args.tune_malloc else 'glibc defaults'}")
+          f"malloc {'tuned (td3_rl.tune_malloc)' if args.tune_malloc else 'glibc defaults'}"
+          f"{', each measurement in its own process' if args.isolate else ''}")
     print(f"{args.repeats} alternating repeats x {args.updates} updates; median ms/update (min-max)")
     print(f"{'implementation':40s} {'ms/update':>10s} {'range':>15s} {'td3_rl / this':>14s} {'faults/update':>14s}")
     for k in names:

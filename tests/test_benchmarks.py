@@ -118,3 +118,13 @@ def test_profile_train_interleaves_the_gradient_paths_batch_by_batch():
     assert timer.calls["update, hand-written gradients"] == 100 and timer.calls["update, autograd"] == 100
     assert timer.calls["update: actor loss and its gradients (hand-written)"] == 50
     assert timer.calls["update: actor loss forward"] == 50
+
+
+def test_bench_update_isolate_runs_each_measurement_in_its_own_process():
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        med = bench_update.main("--hidden 8 --batch 4 --updates 2 --repeats 1 --warmup 1 --threads 1 --isolate".split())
+    assert set(med) == {"td3_rl", "td3_rl, autograd backward", "torchrl TD3Loss+SoftUpdate", "plain eager PyTorch",
+                        "matrix products only"}
+    assert all(v > 0 for v in med.values())
+    assert "each measurement in its own process" in out.getvalue()
