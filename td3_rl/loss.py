@@ -588,8 +588,15 @@ class TD3Loss(LossModule):
         """Whether :meth:`value_loss_with_grads` and :meth:`actor_loss_with_grads` can run.
 
         True on the fast path (any ``matmul_dtype``) with ReLU/Tanh MLPs, a scalar
-        reduction and losses that :meth:`compile_losses` did not replace.
+        reduction and losses that :meth:`compile_losses` did not replace. False in a
+        subclass that overrides :meth:`value_loss` or :meth:`actor_loss` but not its
+        ``*_with_grads`` twin, so a changed loss is never bypassed.
         """
+        cls = type(self)
+        for name in ("value_loss", "actor_loss"):
+            if getattr(cls, name) is not getattr(TD3Loss, name) and (
+                    getattr(cls, f"{name}_with_grads") is getattr(TD3Loss, f"{name}_with_grads")):
+                return False
         return (
             not self.is_compiled
             and self.reduction in ("mean", "sum")

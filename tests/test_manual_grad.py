@@ -13,7 +13,7 @@ from test_loss import BOUNDS, B, build, checked_value_loss, make_batch, trainabl
 from torch import nn
 from torchrl.data import Bounded
 
-from td3_rl import TD3Loss, TargetUpdater
+from td3_rl import TD3Loss, TargetUpdater, make_actor, make_critic
 from td3_rl.hooks import DelayedUpdateHook, NonFiniteLossError
 from td3_rl.optim import make_optimizers
 
@@ -204,3 +204,20 @@ def test_non_finite_loss_on_the_manual_path_leaves_no_gradient_and_no_step():
         hook.step(batch)
     assert all(p.grad is None for p in trainable(loss.qvalue_network_params))
     assert all(torch.equal(a, p) for a, p in zip(before, trainable(loss.qvalue_network_params)))
+
+
+def test_a_subclass_that_changes_a_loss_is_not_bypassed():
+    """A subclass overriding value_loss (e.g. to add a penalty) gets autograd in the hook."""
+    low, high = BOUNDS["unit"]
+
+    class Penalised(TD3Loss):
+        def value_loss(self, tensordict):
+            loss, meta = super().value_loss(tensordict)
+            return loss + 1.0, meta
+
+    spec = Bounded(low=low, high=high)
+    loss = Penalised(make_actor(spec, 5, hidden_sizes=(8,)), make_critic(spec, 5, hidden_sizes=(8,)), action_spec=spec)
+    assert not loss.has_manual_grads
+    hook = _hook(loss, None)
+    out = hook.step(make_batch(low, high))
+    assert not hook._manual() and out["loss_qvalue"] > 1.0
