@@ -24,16 +24,19 @@ import copy
 import json
 import resource
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 from torchrl.data import Bounded
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_train import child_result  # noqa: E402 - the same RESULT-line reader as the other benchmarks
 
 OBS, ACT = 26, 6
 
@@ -293,12 +296,8 @@ def _isolated(args: argparse.Namespace, name: str) -> tuple[float, float]:
     cmd = [sys.executable, __file__, "--child", name, "--hidden", *map(str, args.hidden), "--batch", str(args.batch),
            "--threads", str(args.threads), "--updates", str(args.updates), "--warmup", str(args.warmup)]
     cmd += ["--tune-malloc"] * args.tune_malloc + ["--bf16"] * args.bf16 + ["--probes"] * args.probes
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    for line in proc.stdout.splitlines():
-        if line.startswith("RESULT "):
-            out = json.loads(line[len("RESULT "):])
-            return out["ms"], out["faults"]
-    raise RuntimeError(f"{name} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+    out = child_result(cmd, name)
+    return out["ms"], out["faults"]
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:

@@ -656,10 +656,11 @@ class TD3Loss(LossModule):
             ensemble=True, dtype=self._matmul_dtype,
         )
         q = q.squeeze(-1)  # [N, B]
+        diff = q - target
+        td_error = diff.square()
         scale = self._hand_reduction(tensordict, weights) if self.loss_function == "l2" else None
         if scale is not None:  # Σ_i mean (q_i − y)²: the gradient is 2 (q − y) / B
-            diff = q - target
-            per_sample = diff.square().sum(0)
+            per_sample = td_error.sum(0)
             loss = per_sample.mean() if self.reduction == "mean" else per_sample.sum()
             dq = diff.mul_(2.0 * scale)
         else:
@@ -670,7 +671,7 @@ class TD3Loss(LossModule):
         manual_grad.accumulate_grads(params, grads)
         n = q.shape[0]
         metadata = {
-            "td_error": (q - target).square().reshape(n, *batch_shape),
+            "td_error": td_error.reshape(n, *batch_shape),
             "next_state_value": next_value.reshape(batch_shape),
             "pred_value": q.reshape(n, *batch_shape),
             "target_value": target.reshape(batch_shape),

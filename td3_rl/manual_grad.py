@@ -47,7 +47,7 @@ __all__ = ["Tape", "supports", "forward_with_tape", "backward_from_tape", "small
 
 _threshold_backward = torch.ops.aten.threshold_backward
 _tanh_backward = torch.ops.aten.tanh_backward
-_ACTIVATIONS = {torch.relu: "relu", torch.tanh: "tanh"}
+_ACTIVATIONS = (torch.relu, torch.tanh)  # the activations with a hand-written backward
 
 
 def supports(program: MLPProgram | None) -> bool:
@@ -90,7 +90,7 @@ def forward_with_tape(
     """
     tape = Tape(ensemble, [None if t is None else t.detach() for t in tensors], x.dtype)
     it = iter(tape.tensors)
-    last = max(i for i, op in enumerate(program.ops) if op.kind == "linear") if dtype is not None else -1
+    last = program._last_linear() if dtype is not None else -1
     # owned: h is a fresh buffer that nothing saved, so an activation may overwrite it in place.
     h, owned = x.detach(), False
     with torch.no_grad():
