@@ -22,6 +22,7 @@ _EXPORTS = {
     "TargetUpdater": "td3_rl.target",
     "LeanAdam": "td3_rl.optim",
     "make_optimizers": "td3_rl.optim",
+    "UniformBatchReader": "td3_rl.fast_sample",
     "tune_malloc": "td3_rl.allocator",
     "set_flush_denormal": "td3_rl.denormal",
     "DelayedUpdateHook": "td3_rl.hooks",

@@ -56,6 +56,10 @@ def _activation(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor] | N
     return None
 
 
+# Activations with an in-place form, used on outputs nothing else reads.
+_INPLACE: dict[Callable, Callable[[torch.Tensor], torch.Tensor]] = {torch.relu: torch.relu_, torch.tanh: torch.tanh_}
+
+
 @dataclass(frozen=True)
 class _Op:
     kind: str  # "linear" | "act" | "squash"
@@ -140,6 +144,7 @@ class MLPProgram:
         it = iter(tensors)
         last = self._last_linear() if dtype is not None else -1
         h = x
+        fresh = False  # h is a linear layer's new output that autograd does not track
         for i, op in enumerate(self.ops):
             if op.kind == "linear":
                 w, b = next(it), next(it)
@@ -149,11 +154,17 @@ class MLPProgram:
                     h, w = h.to(dtype), w.to(dtype)
                     b = None if b is None else b.to(dtype)
                 h = linear(h, w, b)
+                fresh = not h.requires_grad
             elif op.kind == "act":
-                h = op.fn(h)
+                # In place when nothing will read h again (e.g. the target networks under no_grad):
+                # saves a tensor and a pass over fresh memory per layer.
+                inplace = _INPLACE.get(op.fn) if fresh else None
+                h = inplace(h) if inplace is not None else op.fn(h)
+                fresh = False
             else:
                 loc, scale = next(it), next(it)
-                h = squash(loc, torch.tanh(h), scale)
+                h = squash(loc, h.tanh_() if fresh else torch.tanh(h), scale)
+                fresh = False
         return h
 
     def run(self, x: torch.Tensor, tensors: Sequence[torch.Tensor | None],

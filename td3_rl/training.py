@@ -53,6 +53,7 @@ from td3_rl.denormal import set_flush_denormal
 from td3_rl.envs import make_env, resolve_env_id
 from td3_rl.evaluate import evaluate_policy
 from td3_rl.exploration import AdditiveGaussianExploration
+from td3_rl.fast_sample import UniformBatchReader
 from td3_rl.hooks import DelayedUpdateHook, NonFiniteLossError
 from td3_rl.loss import TD3Loss
 from td3_rl.networks import action_bounds, make_actor, make_critic
@@ -121,14 +122,19 @@ class _Extend:
 
 
 class _Sample:
-    """``process_optim_batch``: one training batch from the buffer, on the update device."""
+    """``process_optim_batch``: one training batch from the buffer, on the update device.
+
+    Uniform in-memory buffers are read by :class:`~td3_rl.fast_sample.UniformBatchReader`
+    (the same batch as ``buffer.sample()``, cheaper); other buffers by ``sample()``.
+    """
 
     def __init__(self, buffer: Any, device: torch.device) -> None:
         self.buffer = buffer
         self.device = device
+        self.read = UniformBatchReader(buffer)
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
-        sample = self.buffer.sample()
+        sample = self.read()
         return sample if sample.device == self.device else sample.to(self.device, non_blocking=True)
 
 
