@@ -5,7 +5,8 @@ Runs ``bench_train.py``'s td3_rl setting (HalfCheetahBulletEnv-v0, 400-300, batc
 phase with ``perf_counter`` wrappers on the trainer's own pieces:
 
 * collection: ``TransitionCollector.collect`` (policy, noise, PyBullet steps);
-* replay: ``extend`` of each collected batch and ``sample`` of each training batch;
+* replay: ``extend`` of each collected batch and the read of each training batch
+  (``UniformBatchReader``, which falls back to ``sample()``);
 * the update (``DelayedUpdateHook.step``), split into the critic and actor losses
   (with hand-written gradients, the default, each loss call makes its gradients
   too; with ``--autograd`` the backward passes are in "the rest"), the two
@@ -23,6 +24,7 @@ are printed (ratios within one run, as every figure on docs/benchmarks.md). Run:
     .venv/bin/python benchmarks/profile_train.py --autograd                    # manual_grads=False
     .venv/bin/python benchmarks/profile_train.py --compare-grads --repeats 3    # hand-written vs autograd
     .venv/bin/python benchmarks/profile_train.py --steps 6000 --interleave-grads   # both in one run, batch by batch
+    .venv/bin/python benchmarks/profile_train.py --steps 6000 --interleave-sample  # the two replay readers, likewise
 
 ``--interleave-grads`` switches the hook between hand-written gradients and autograd
 at every collected batch of one training run (both give the same parameters, so the
@@ -82,7 +84,7 @@ class PhaseTimer:
 
 def profile(random_steps: int, steps: int, buffer: int, threads: int,
             flush_denormal: bool = True, manual_grads: bool = True,
-            interleave_grads: bool = False) -> tuple[PhaseTimer, float, int]:
+            interleave_grads: bool = False, interleave_sample: bool = False) -> tuple[PhaseTimer, float, int]:
     """Train once; return the timer, the timed window's seconds and its env steps."""
     from td3_rl import TD3Config
     from td3_rl.training import build_trainer
@@ -101,7 +103,14 @@ def profile(random_steps: int, steps: int, buffer: int, threads: int,
         hook, loss, rb, col = run.hook, run.loss, run.replay_buffer, run.collector
         col.collect = timer.wrap("collection", col.collect)
         rb.extend = timer.wrap("replay extend", rb.extend)
-        rb.sample = timer.wrap("replay sample", rb.sample)
+        reader = run.batch_reader  # the trainer's training batches (its fallback is rb.sample)
+        if interleave_sample:  # each reader under its own name
+            reads = {"UniformBatchReader": timer.wrap("replay sample, UniformBatchReader", reader.sample),
+                     "sample()": timer.wrap("replay sample, sample()", rb.sample)}
+            use = {"reader": "UniformBatchReader"}
+            reader.sample = lambda: reads[use["reader"]]()
+        else:
+            reader.sample = timer.wrap("replay sample", reader.sample)
         if interleave_grads:  # the updates of each path under their own name
             timed = {mode: timer.wrap(f"update, {mode}", hook.step) for mode in ("hand-written gradients", "autograd")}
             hook.step = lambda *a, **k: timed["autograd" if hook.manual_grads is False else "hand-written gradients"](*a, **k)
@@ -123,6 +132,8 @@ def profile(random_steps: int, steps: int, buffer: int, threads: int,
             frames, now = int(trainer.collected_frames), time.perf_counter()
             if interleave_grads:  # the next batch's updates use the other path
                 hook.manual_grads = None if hook.manual_grads is False else False
+            if interleave_sample:  # and the other reader
+                use["reader"] = "sample()" if use["reader"] == "UniformBatchReader" else "UniformBatchReader"
             if frames > random_steps and not timer.active and "start" not in window:
                 timer.active, window["start"], window["frames"] = True, now, frames
             elif frames >= random_steps + steps and timer.active:
@@ -194,6 +205,24 @@ def interleave(args: argparse.Namespace) -> None:
     print(f"hand-written / autograd: {ms[names[0]] / ms[names[1]]:.3f}")
 
 
+def interleave_sample(args: argparse.Namespace) -> None:
+    """Both replay readers in one run, alternating batch by batch; µs per batch of each."""
+    torch.manual_seed(0)
+    timer, elapsed, n = profile(args.random, args.steps, args.buffer, args.threads, interleave_sample=True)
+    names = ("replay sample, UniformBatchReader", "replay sample, sample()")
+    us = {k: 1e6 * timer.seconds[k] / timer.calls[k] for k in names}
+    print(f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
+          f"{args.steps} steps after {args.random} random, the reader switched at every batch "
+          f"(both draw the same batch); a training step took {1e3 * elapsed / n:.3f} ms")
+    print("| reader | batches | µs / batch | ms / env step saved |")
+    print("|---|---:|---:|---:|")
+    for k in names:
+        print(f"| {k.removeprefix('replay sample, ')} | {timer.calls[k]} | {us[k]:.1f} | "
+              f"{(us[names[1]] - us[k]) / 1e3:.3f} |")
+    print(f"UniformBatchReader / sample(): {us[names[0]] / us[names[1]]:.3f}; "
+          f"the difference is {100 * (us[names[1]] - us[names[0]]) / (1e6 * elapsed / n):.1f}% of a training step")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--random", type=int, default=1000, help="untimed uniform-random warm-up steps (default 1000)")
@@ -209,6 +238,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--interleave-grads", action="store_true",
                    help="one run, switching between hand-written gradients and autograd at every batch; "
                         "prints the ms per update of each")
+    p.add_argument("--interleave-sample", action="store_true",
+                   help="one run, switching between td3_rl's UniformBatchReader and the buffer's sample() at "
+                        "every batch (the same batches); prints the µs per batch of each")
     p.add_argument("--repeats", type=int, default=3, help="repeats of --compare-flush / --compare-grads (default 3)")
     p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -218,6 +250,8 @@ def main(argv: list[str] | None = None) -> None:
         return compare(args, "flush" if args.compare_flush else "grads")
     if args.interleave_grads:
         return interleave(args)
+    if args.interleave_sample:
+        return interleave_sample(args)
     torch.manual_seed(0)
     timer, elapsed, n = profile(args.random, args.steps, args.buffer, args.threads, flush_denormal=not args.no_flush,
                                 manual_grads=not args.autograd)

@@ -61,8 +61,8 @@ class UniformBatchReader:
             no sample unit; otherwise every call is ``buffer.sample()``.
         batch_size: transitions per batch; default the buffer's own.
 
-    Calling it returns a ``[batch_size]`` TensorDict with the stored keys and
-    ``"index"``, as ``buffer.sample()`` does.
+    Calling it (or :meth:`sample`) returns a ``[batch_size]`` TensorDict with the
+    stored keys and ``"index"``, as ``buffer.sample()`` does.
     """
 
     def __init__(self, buffer: Any, batch_size: int | None = None) -> None:
@@ -93,6 +93,10 @@ class UniformBatchReader:
         )
 
     def __call__(self) -> TensorDictBase:
+        return self.sample()
+
+    def sample(self) -> TensorDictBase:
+        """One batch: the direct read when :meth:`is_direct`, else ``buffer.sample()``."""
         if not self.is_direct():
             return self.buffer.sample(self.batch_size)
         rb = self.buffer

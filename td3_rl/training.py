@@ -98,6 +98,7 @@ class TD3Run:
     action_low: torch.Tensor
     action_high: torch.Tensor
     obs_dim: int
+    batch_reader: UniformBatchReader  # the training batches: replay_buffer.sample() or its direct read
     resumed_from: str | None = None
     resume_step: int = -1
     exact_resume: bool = False
@@ -128,13 +129,12 @@ class _Sample:
     (the same batch as ``buffer.sample()``, cheaper); other buffers by ``sample()``.
     """
 
-    def __init__(self, buffer: Any, device: torch.device) -> None:
-        self.buffer = buffer
+    def __init__(self, reader: UniformBatchReader, device: torch.device) -> None:
+        self.reader = reader
         self.device = device
-        self.read = UniformBatchReader(buffer)
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
-        sample = self.read()
+        sample = self.reader.sample()
         return sample if sample.device == self.device else sample.to(self.device, non_blocking=True)
 
 
@@ -472,11 +472,12 @@ def build_trainer(config: TD3Config) -> Trainer:
         config=cfg, run_dir=run_dir, env=env, eval_env=eval_env, actor=actor, policy=policy,
         loss=loss, updater=updater, hook=hook, replay_buffer=replay_buffer, collector=collector,
         logger=logger, action_low=low, action_high=high, obs_dim=obs_dim,
+        batch_reader=UniformBatchReader(replay_buffer),
     )
     trainer.td3 = run
     schedule = _Schedule(trainer, run)
     trainer.register_op("batch_process", _Extend(replay_buffer))
-    trainer.register_op("process_optim_batch", _Sample(replay_buffer, device))
+    trainer.register_op("process_optim_batch", _Sample(run.batch_reader, device))
     trainer.register_op("pre_steps_log", _TrainReturn())
     trainer.register_op("post_steps", schedule.after_batch)
     trainer.register_op("post_steps_log", schedule.log_std)

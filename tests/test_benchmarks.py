@@ -120,6 +120,30 @@ def test_profile_train_interleaves_the_gradient_paths_batch_by_batch():
     assert timer.calls["update: actor loss forward"] == 50
 
 
+def test_profile_train_interleaves_the_replay_readers_batch_by_batch():
+    profile_train = _load("profile_train")
+    threads = torch.get_num_threads()
+    try:
+        timer, _, _ = profile_train.profile(random_steps=100, steps=250, buffer=1000, threads=1, interleave_sample=True)
+    finally:
+        torch.set_num_threads(threads)
+    # 200 timed batches in 4 collected batches of 50, two per reader
+    assert timer.calls["replay sample, UniformBatchReader"] == 100 and timer.calls["replay sample, sample()"] == 100
+    assert "replay sample" not in timer.calls
+
+
+def test_bench_sample_compares_the_readers_on_the_same_batches():
+    bench_sample = _load("bench_sample")
+    out, threads = io.StringIO(), torch.get_num_threads()
+    try:
+        with contextlib.redirect_stdout(out):
+            bench_sample.main("--capacity 2000 --filled 1000 --batch 32 --calls 20 --repeats 2 --threads 1".split())
+    finally:
+        torch.set_num_threads(threads)
+    text = out.getvalue()
+    assert "same batch for the same seed: yes" in text and "reader / sample():" in text
+
+
 def test_bench_update_isolate_runs_each_measurement_in_its_own_process():
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
