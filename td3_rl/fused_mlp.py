@@ -26,12 +26,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import partial
+from functools import cached_property, partial
 
 import torch
 import torch.nn.functional as F
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictParams
 from torch import nn
 
 from td3_rl.networks import MLP, ScaleToBounds, _Actor, ensemble_linear
@@ -101,6 +101,33 @@ def _flatten(module: nn.Module, prefix: tuple[str, ...], ops: list[_Op]) -> bool
     return True
 
 
+def _direct_leaves(params: TensorDictBase, keys: Sequence[tuple | None]) -> list[torch.Tensor | None] | None:
+    """``[params.get(k) for k in keys]`` by dict lookups, or None where ``get`` could differ."""
+    root = params
+    if type(root) is TensorDictParams:
+        if root._get_post_hook:  # a hook may change what get returns
+            return None
+        root = root._param_td
+    if type(root) is not TensorDict:
+        return None
+    out: list[torch.Tensor | None] = []
+    for key in keys:
+        if key is None:
+            out.append(None)
+            continue
+        node = root
+        for part in key:
+            if type(node) is not TensorDict:
+                return None
+            node = node._tensordict.get(part)
+            if node is None:
+                return None
+        if not isinstance(node, torch.Tensor):
+            return None
+        out.append(node)
+    return out
+
+
 @dataclass(frozen=True)
 class MLPProgram:
     """A feed-forward network read into a list of ops over named parameter tensors."""
@@ -122,11 +149,21 @@ class MLPProgram:
 
     def keys(self) -> list:
         """Parameter keys in the order :meth:`run` consumes them (None for a missing bias)."""
-        return [k for op in self.ops for k in op.keys]
+        return list(self._keys)
+
+    @cached_property
+    def _keys(self) -> tuple:
+        return tuple(k for op in self.ops for k in op.keys)
 
     def tensors(self, params: TensorDictBase, detach: bool = False) -> list[torch.Tensor | None]:
-        """Fetch this program's tensors from a (possibly stacked) parameter TensorDict."""
-        out = [None if k is None else params.get(k) for k in self.keys()]
+        """Fetch this program's tensors from a (possibly stacked) parameter TensorDict.
+
+        Read through the TensorDicts' own dicts when that is the same as ``get``: a
+        ``TensorDictParams.get`` costs microseconds, and an update makes ~40 of them.
+        """
+        out = _direct_leaves(params, self._keys)
+        if out is None:
+            out = [None if k is None else params.get(k) for k in self._keys]
         if detach:
             out = [None if t is None else t.detach() for t in out]
         return out

@@ -65,6 +65,17 @@ class LeanAdam(torch.optim.Adam):
         self._lists = None
         super().add_param_group(param_group)
 
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        """``Optimizer.zero_grad``; ``set_to_none=True`` on the cached lists is a plain loop."""
+        if not set_to_none or self._lists is None:
+            return super().zero_grad(set_to_none)
+        # The stock method wraps the same loop in a profiler range and a dynamo guard,
+        # which cost more than the loop itself at TD3's sizes.
+        for params, *_ in self._lists:
+            for p in params:
+                p.grad = None
+        return None
+
     def _short_path_ok(self) -> bool:
         for g in self.param_groups:
             if (not g.get("fused") or g["amsgrad"] or g["maximize"] or g["capturable"] or g["differentiable"]

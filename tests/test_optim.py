@@ -55,6 +55,24 @@ def test_falls_back_when_a_gradient_is_missing_and_when_hooked():
     assert calls == [1, 1]  # a hook runs once per step
 
 
+def test_zero_grad_clears_every_gradient_before_and_after_the_lists_exist():
+    net, opt, _, _ = _pair()
+    x = torch.randn(16, 5)
+    for set_to_none in (True, True, False, True):  # the first runs before any step built the lists
+        net(x).pow(2).mean().backward()
+        opt.zero_grad(set_to_none=set_to_none)
+        if set_to_none:
+            assert all(p.grad is None for p in net.parameters())
+        else:
+            assert all(p.grad is not None and not p.grad.any() for p in net.parameters())
+        _step(net, opt, x)
+    opt.add_param_group({"params": [torch.nn.Parameter(torch.ones(2))]})  # drops the cached lists
+    extra = opt.param_groups[1]["params"][0]
+    extra.grad = torch.ones(2)
+    opt.zero_grad()
+    assert extra.grad is None
+
+
 def test_closure_and_amsgrad_use_the_stock_step():
     net, opt, ref, ref_opt = _pair(amsgrad=True)
     x = torch.randn(16, 5)
