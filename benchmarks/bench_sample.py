@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
             times[name].append(time_per_call(fn, args.calls))
     print(f"batch {args.batch} from {args.filled} of {args.capacity} transitions, {args.threads} threads, "
           f"{args.repeats} alternating repeats x {args.calls} samples; same batch for the same seed: yes")
-    print(f"| reader | µs / batch (median) | repeats |\n|---|---:|---|")
+    print("| reader | µs / batch (median) | repeats |\n|---|---:|---|")
     med = {name: statistics.median(ts) for name, ts in times.items()}
     for name, ts in times.items():
         print(f"| {name} | {med[name]:.1f} | {', '.join(f'{t:.0f}' for t in ts)} |")

@@ -123,6 +123,29 @@ def td3_rl_autograd_bmm_update(hidden: tuple[int, ...], lr: float) -> Callable[[
     return probe
 
 
+def td3_rl_stock_plumbing_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
+    """Probe: td3_rl with the seventh session's two Python shortcuts undone.
+
+    Parameters are read with ``TensorDictParams.get`` (not ``fused_mlp._direct_leaves``)
+    and gradients cleared with the stock ``Optimizer.zero_grad`` (not ``LeanAdam``'s loop).
+    """
+    import td3_rl.fused_mlp as fused
+    from td3_rl.optim import LeanAdam
+
+    step = td3_rl_update(hidden, lr)
+
+    def probe(batch: TensorDict) -> TensorDict:
+        kept_leaves, kept_zero = fused._direct_leaves, LeanAdam.zero_grad
+        fused._direct_leaves = lambda params, keys: None  # always the get() fallback
+        LeanAdam.zero_grad = torch.optim.Optimizer.zero_grad
+        try:
+            return step(batch)
+        finally:
+            fused._direct_leaves, LeanAdam.zero_grad = kept_leaves, kept_zero
+
+    return probe
+
+
 # ----------------------------------------------------------------- torchrl
 def torchrl_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
     from torchrl.objectives import SoftUpdate, TD3Loss
@@ -276,6 +299,7 @@ def implementations(args: argparse.Namespace, hidden: tuple[int, ...]) -> dict[s
         rows["td3_rl, stock fused Adam (probe)"] = lambda: td3_rl_update(hidden, 1e-3, adam="fused")
         rows["td3_rl, foreach Adam (probe)"] = lambda: td3_rl_update(hidden, 1e-3, adam="foreach")
         rows["td3_rl, compiled losses (probe)"] = lambda: td3_rl_update(hidden, 1e-3, compile_losses=True)
+        rows["td3_rl, get() and stock zero_grad (probe)"] = lambda: td3_rl_stock_plumbing_update(hidden, 1e-3)
     return rows
 
 

@@ -39,6 +39,25 @@ def test_bench_update_prints_every_row_and_the_ratios():
     assert "malloc tuned" in out.getvalue()
 
 
+def test_stock_plumbing_probe_runs_the_same_update_and_restores_the_shortcuts():
+    import td3_rl.fused_mlp as fused
+    from td3_rl.optim import LeanAdam
+
+    kept = (fused._direct_leaves, LeanAdam.zero_grad)
+    batches = bench_update.make_batches(4, 8)
+    torch.manual_seed(0)
+    shipped = bench_update.td3_rl_update((16, 16), 1e-3)
+    torch.manual_seed(0)
+    probe = bench_update.td3_rl_stock_plumbing_update((16, 16), 1e-3)
+    for i, batch in enumerate(batches):  # the same losses at every step: the same math
+        torch.manual_seed(i)  # the same smoothing noise
+        a = shipped(batch.clone())
+        torch.manual_seed(i)
+        b = probe(batch.clone())
+        assert torch.equal(a["loss_qvalue"], b["loss_qvalue"]) and torch.equal(a["loss_actor"], b["loss_actor"])
+    assert (fused._direct_leaves, LeanAdam.zero_grad) == kept
+
+
 def test_batched_linear_matches_autograd_bmm_with_contiguous_weight_grads():
     """What the autograd-bmm probe swaps out: the same gradients, in the weights' own layout."""
     from td3_rl.networks import _batched_linear, ensemble_linear
