@@ -190,37 +190,34 @@ def compare(args: argparse.Namespace, what: str) -> None:
         print(f"| {name} | {a:.3f} | {b:.3f} | {ratio} |")
 
 
-def interleave(args: argparse.Namespace) -> None:
-    """Both gradient paths in one run, alternating batch by batch; ms per update of each."""
-    torch.manual_seed(0)
-    timer, _, _ = profile(args.random, args.steps, args.buffer, args.threads, interleave_grads=True)
-    names = ("update, hand-written gradients", "update, autograd")
-    ms = {n: 1e3 * timer.seconds[n] / timer.calls[n] for n in names}
-    print(f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
-          f"{args.steps} steps after {args.random} random, the path switched at every batch")
-    print("| path | updates | ms / update |")
-    print("|---|---:|---:|")
-    for n in names:
-        print(f"| {n.removeprefix('update, ')} | {timer.calls[n]} | {ms[n]:.3f} |")
-    print(f"hand-written / autograd: {ms[names[0]] / ms[names[1]]:.3f}")
+# What --interleave-* alternates batch by batch: (profile() keyword, what switches, the two timed names).
+INTERLEAVED = {
+    "grads": ("interleave_grads", "the gradient path", ("update, hand-written gradients", "update, autograd")),
+    "sample": ("interleave_sample", "the replay reader (both draw the same batch)",
+               ("replay sample, UniformBatchReader", "replay sample, sample()")),
+}
 
 
-def interleave_sample(args: argparse.Namespace) -> None:
-    """Both replay readers in one run, alternating batch by batch; µs per batch of each."""
+def _setting(timed_name: str) -> str:
+    return timed_name.split(", ", 1)[1]  # "update, autograd" -> "autograd"
+
+
+def interleave(args: argparse.Namespace, what: str) -> None:
+    """Both settings of ``what`` in one run, switched at every batch; time per call of each."""
+    keyword, switched, names = INTERLEAVED[what]
     torch.manual_seed(0)
-    timer, elapsed, n = profile(args.random, args.steps, args.buffer, args.threads, interleave_sample=True)
-    names = ("replay sample, UniformBatchReader", "replay sample, sample()")
-    us = {k: 1e6 * timer.seconds[k] / timer.calls[k] for k in names}
+    timer, elapsed, n = profile(args.random, args.steps, args.buffer, args.threads, **{keyword: True})
+    per_call = {k: 1e3 * timer.seconds[k] / timer.calls[k] for k in names}
+    step_ms = 1e3 * elapsed / n
     print(f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
-          f"{args.steps} steps after {args.random} random, the reader switched at every batch "
-          f"(both draw the same batch); a training step took {1e3 * elapsed / n:.3f} ms")
-    print("| reader | batches | µs / batch | ms / env step saved |")
-    print("|---|---:|---:|---:|")
+          f"{args.steps} steps after {args.random} random, {switched} switched at every batch; "
+          f"a training step took {step_ms:.3f} ms")
+    print("| setting | calls | ms / call |\n|---|---:|---:|")
     for k in names:
-        print(f"| {k.removeprefix('replay sample, ')} | {timer.calls[k]} | {us[k]:.1f} | "
-              f"{(us[names[1]] - us[k]) / 1e3:.3f} |")
-    print(f"UniformBatchReader / sample(): {us[names[0]] / us[names[1]]:.3f}; "
-          f"the difference is {100 * (us[names[1]] - us[names[0]]) / (1e6 * elapsed / n):.1f}% of a training step")
+        print(f"| {_setting(k)} | {timer.calls[k]} | {per_call[k]:.3f} |")
+    first, second = (per_call[k] for k in names)
+    print(f"{_setting(names[0])} / {_setting(names[1])}: {first / second:.3f}; the difference is "
+          f"{100 * (second - first) / step_ms:.1f}% of a training step")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -248,10 +245,8 @@ def main(argv: list[str] | None = None) -> None:
         p.error("--steps must be at least 100 (two collection batches of 50)")
     if args.compare_flush or args.compare_grads:
         return compare(args, "flush" if args.compare_flush else "grads")
-    if args.interleave_grads:
-        return interleave(args)
-    if args.interleave_sample:
-        return interleave_sample(args)
+    if args.interleave_grads or args.interleave_sample:
+        return interleave(args, "grads" if args.interleave_grads else "sample")
     torch.manual_seed(0)
     timer, elapsed, n = profile(args.random, args.steps, args.buffer, args.threads, flush_denormal=not args.no_flush,
                                 manual_grads=not args.autograd)

@@ -126,13 +126,19 @@ def test_profile_train_accounts_for_the_whole_window(manual_grads):
     assert 0 < outside < elapsed
 
 
-def test_profile_train_interleaves_the_gradient_paths_batch_by_batch():
+def _interleaved_profile(**switch: bool):
+    """profile_train.profile over 4 timed batches of 50, switching what ``switch`` names."""
     profile_train = _load("profile_train")
     threads = torch.get_num_threads()
     try:
-        timer, _, _ = profile_train.profile(random_steps=100, steps=250, buffer=1000, threads=1, interleave_grads=True)
+        timer, _, _ = profile_train.profile(random_steps=100, steps=250, buffer=1000, threads=1, **switch)
     finally:
         torch.set_num_threads(threads)
+    return timer
+
+
+def test_profile_train_interleaves_the_gradient_paths_batch_by_batch():
+    timer = _interleaved_profile(interleave_grads=True)
     # 200 timed updates in 4 batches of 50, two per path
     assert timer.calls["update, hand-written gradients"] == 100 and timer.calls["update, autograd"] == 100
     assert timer.calls["update: actor loss and its gradients (hand-written)"] == 50
@@ -140,15 +146,23 @@ def test_profile_train_interleaves_the_gradient_paths_batch_by_batch():
 
 
 def test_profile_train_interleaves_the_replay_readers_batch_by_batch():
-    profile_train = _load("profile_train")
-    threads = torch.get_num_threads()
-    try:
-        timer, _, _ = profile_train.profile(random_steps=100, steps=250, buffer=1000, threads=1, interleave_sample=True)
-    finally:
-        torch.set_num_threads(threads)
+    timer = _interleaved_profile(interleave_sample=True)
     # 200 timed batches in 4 collected batches of 50, two per reader
     assert timer.calls["replay sample, UniformBatchReader"] == 100 and timer.calls["replay sample, sample()"] == 100
     assert "replay sample" not in timer.calls
+
+
+@pytest.mark.parametrize("flag", ["--interleave-grads", "--interleave-sample"])
+def test_profile_train_interleave_prints_both_settings_and_their_ratio(flag):
+    profile_train = _load("profile_train")
+    out, threads = io.StringIO(), torch.get_num_threads()
+    try:
+        with contextlib.redirect_stdout(out):
+            profile_train.main([flag, "--random", "100", "--steps", "150", "--buffer", "1000", "--threads", "1"])
+    finally:
+        torch.set_num_threads(threads)
+    text = out.getvalue()
+    assert "switched at every batch" in text and "% of a training step" in text and text.count("| ") >= 3
 
 
 def test_bench_sample_compares_the_readers_on_the_same_batches():
