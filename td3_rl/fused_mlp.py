@@ -60,6 +60,20 @@ def _activation(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor] | N
 _INPLACE: dict[Callable, Callable[[torch.Tensor], torch.Tensor]] = {torch.relu: torch.relu_, torch.tanh: torch.tanh_}
 
 
+def cast_operands(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, dtype: torch.dtype | None,
+                  is_last: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """One linear layer's operands under a reduced matmul ``dtype``.
+
+    The output layer (``is_last``) runs in the parameters' dtype, every other layer
+    on casts to ``dtype``; with ``dtype=None`` nothing is cast.
+    """
+    if is_last:
+        return h.to(w.dtype), w, b
+    if dtype is not None:
+        return h.to(dtype), w.to(dtype), (None if b is None else b.to(dtype))
+    return h, w, b
+
+
 @dataclass(frozen=True)
 class _Op:
     kind: str  # "linear" | "act" | "squash"
@@ -184,12 +198,7 @@ class MLPProgram:
         fresh = False  # h is a linear layer's new output that autograd does not track
         for i, op in enumerate(self.ops):
             if op.kind == "linear":
-                w, b = next(it), next(it)
-                if i == last:
-                    h = h.to(w.dtype)  # the output layer runs in the parameters' dtype
-                elif dtype is not None:
-                    h, w = h.to(dtype), w.to(dtype)
-                    b = None if b is None else b.to(dtype)
+                h, w, b = cast_operands(h, next(it), next(it), dtype, i == last)
                 h = linear(h, w, b)
                 fresh = not h.requires_grad
             elif op.kind == "act":

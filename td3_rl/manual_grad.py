@@ -19,7 +19,10 @@ Example:
     >>> import torch
     >>> from tensordict import TensorDict
     >>> from tensordict.nn import TensorDictModule
-    >>> from td3_rl.fused_mlp import MLPProgram
+    >>> import torch.nn.functional as F
+
+from td3_rl.fused_mlp import _INPLACE, MLPProgram, cast_operands
+from td3_rl.networks import ensemble_linear
     >>> net = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.ReLU(),
     ...                        torch.nn.Linear(4, 1)), in_keys=["x"], out_keys=["y"])
     >>> prog = MLPProgram.from_module(net)
@@ -40,14 +43,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
+import torch.nn.functional as F
 
-from td3_rl.fused_mlp import MLPProgram
+from td3_rl.fused_mlp import _INPLACE, MLPProgram, cast_operands
+from td3_rl.networks import ensemble_linear
 
 __all__ = ["Tape", "supports", "forward_with_tape", "backward_from_tape", "small_loss_and_grad", "accumulate_grads"]
 
 _threshold_backward = torch.ops.aten.threshold_backward
 _tanh_backward = torch.ops.aten.tanh_backward
-_ACTIVATIONS = (torch.relu, torch.tanh)  # the activations with a hand-written backward
+_ACTIVATIONS = (torch.relu, torch.tanh)  # the activations with a hand-written backward (all have an in-place form)
 
 
 def supports(program: MLPProgram | None) -> bool:
@@ -96,19 +101,13 @@ def forward_with_tape(
     with torch.no_grad():
         for i, op in enumerate(program.ops):
             if op.kind == "linear":
-                w, b = next(it), next(it)
-                cast = None  # the weight this layer multiplied by, when it is a cast
-                if i == last:
-                    h = h.to(w.dtype)  # the output layer runs in the parameters' dtype
-                elif dtype is not None:
-                    h, w = h.to(dtype), w.to(dtype)
-                    b, cast = (None if b is None else b.to(dtype)), w
+                h, w, b = cast_operands(h, next(it), next(it), dtype, i == last)
+                cast = w if dtype is not None and i != last else None  # the weight's cast, for the backward
                 tape.saved.append((h, cast))
-                h = _linear(h, w, b, ensemble)
+                h = ensemble_linear(h, w, b) if ensemble else F.linear(h, w, b)
                 owned = True
             elif op.kind == "act":
-                fn = op.fn
-                h = (h.relu_() if fn is torch.relu else h.tanh_()) if owned else fn(h)
+                h = _INPLACE[op.fn](h) if owned else op.fn(h)
                 owned = False  # saved below: the backward reads this output
                 tape.saved.append((h,))
             else:  # squash: loc + tanh(h) * scale
@@ -120,19 +119,6 @@ def forward_with_tape(
                 h = torch.addcmul(loc, t, scale)
                 owned = True
     return h, tape
-
-
-def _linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, ensemble: bool) -> torch.Tensor:
-    if not ensemble:
-        return h @ w.t() if b is None else torch.addmm(b, h, w.t())
-    n, out_f, in_f = w.shape
-    if h.dim() == 2:  # a shared input: one wide GEMM over the members' concatenated weights
-        wide = w.reshape(n * out_f, in_f).t()
-        flat = h @ wide if b is None else torch.addmm(b.reshape(-1), h, wide)
-        return flat.view(h.shape[0], n, out_f).transpose(0, 1)
-    if b is None:
-        return torch.bmm(h, w.transpose(1, 2))
-    return torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))
 
 
 def backward_from_tape(
