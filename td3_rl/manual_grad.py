@@ -52,6 +52,13 @@ __all__ = ["Tape", "supports", "forward_with_tape", "backward_from_tape", "small
 
 _threshold_backward = torch.ops.aten.threshold_backward
 _tanh_backward = torch.ops.aten.tanh_backward
+# The out= forms, used with out = the incoming gradient when that is a buffer this
+# pass made: the activation's backward then allocates nothing. Those buffers are the
+# largest of a critic's backward ([N, B, hidden]); freeing and re-requesting them every
+# update is what made glibc hand memory back to the OS and fault it in again
+# (docs/benchmarks.md, "Page faults in the critic's backward").
+_threshold_backward_into = torch.ops.aten.threshold_backward.grad_input
+_tanh_backward_into = torch.ops.aten.tanh_backward.grad_input
 _ACTIVATIONS = (torch.relu, torch.tanh)  # the activations with a hand-written backward (all have an in-place form)
 
 
@@ -145,18 +152,27 @@ def backward_from_tape(
     grads: list[torch.Tensor | None] = [None] * len(tensors)
     slot = len(tensors)
     first_linear = next(i for i, op in enumerate(program.ops) if op.kind == "linear")
-    g = grad_output
+    # owned: g is a buffer this pass made (not the caller's grad_output), so it may be
+    # overwritten in place.
+    g, owned = grad_output, False
     with torch.no_grad():
         for i in range(len(program.ops) - 1, -1, -1):
             op, saved = program.ops[i], tape.saved[i]
             if op.kind == "act":
                 out = saved[0]
-                g = g.to(out.dtype)  # from an fp32 output layer into a reduced-precision one
-                g = _threshold_backward(g, out, 0) if op.fn is torch.relu else _tanh_backward(g, out)
+                g_in = g.to(out.dtype)  # from an fp32 output layer into a reduced-precision one
+                g, owned = g_in, owned or g_in is not g
+                if op.fn is torch.relu:
+                    g = _threshold_backward_into(g, out, 0, grad_input=g) if owned else _threshold_backward(g, out, 0)
+                else:
+                    g = _tanh_backward_into(g, out, grad_input=g) if owned else _tanh_backward(g, out)
+                owned = True
             elif op.kind == "squash":
                 slot -= 2
                 t, scale = saved
-                g = _tanh_backward(g * scale, t)
+                g = g * scale
+                g = _tanh_backward_into(g, t, grad_input=g)
+                owned = True
             else:
                 slot -= 2
                 w, b = tensors[slot], tensors[slot + 1]
@@ -169,6 +185,7 @@ def backward_from_tape(
                 if i == first_linear and not need_input_grad:
                     return None, grads
                 g = _linear_input_grad(g, w if cast is None else cast, h, tape.ensemble)
+                owned = True
     return g.to(tape.input_dtype), grads
 
 

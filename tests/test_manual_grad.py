@@ -221,3 +221,68 @@ def test_a_subclass_that_changes_a_loss_is_not_bypassed():
     hook = _hook(loss, None)
     out = hook.step(make_batch(low, high))
     assert not hook._manual() and out["loss_qvalue"] > 1.0
+
+
+@pytest.mark.parametrize("last", ["linear", "relu", "tanh"])
+@pytest.mark.parametrize("ensemble", [False, True])
+def test_backward_overwrites_only_its_own_buffers(last, ensemble):
+    """The activations' backward runs in place on the gradients the pass made, never on
+    the caller's grad_output or the tape (which can be replayed), and gives the same
+    gradients as the out-of-place ops."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from td3_rl.fused_mlp import MLPProgram
+    from td3_rl.manual_grad import backward_from_tape, forward_with_tape
+
+    torch.manual_seed(0)
+    layers = [nn.Linear(5, 16), nn.ReLU(), nn.Linear(16, 8), nn.Tanh(), nn.Linear(8, 3)]
+    layers += {"linear": [], "relu": [nn.ReLU()], "tanh": [nn.Tanh()]}[last]
+    net = TensorDictModule(nn.Sequential(*layers), in_keys=["x"], out_keys=["y"])
+    prog = MLPProgram.from_module(net)
+    tensors = [t.detach() for t in prog.tensors(TensorDict.from_module(net))]
+    if ensemble:
+        tensors = [torch.stack([t, t + 0.1]) for t in tensors]
+    x = torch.randn(7, 5)
+    out, tape = forward_with_tape(prog, x, tensors, ensemble=ensemble)
+    grad_output = torch.randn_like(out)
+    kept_grad_output = grad_output.clone()
+    kept_tape = [tuple(t.clone() for t in s if t is not None) for s in tape.saved]
+
+    class Count(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.calls = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.calls.append(str(func))
+            return func(*args, **(kwargs or {}))
+
+    with Count() as count:
+        gx, grads = backward_from_tape(prog, tape, grad_output, need_input_grad=True)
+    assert torch.equal(grad_output, kept_grad_output)
+    for s, kept in zip(tape.saved, kept_tape):
+        assert all(torch.equal(a, b) for a, b in zip((t for t in s if t is not None), kept))
+    # only an activation that receives the caller's grad_output allocates its result
+    out_of_place = [c for c in count.calls if c in ("aten.threshold_backward.default", "aten.tanh_backward.default")]
+    assert len(out_of_place) == (0 if last == "linear" else 1)
+    gx2, grads2 = backward_from_tape(prog, tape, grad_output, need_input_grad=True)  # the tape replays
+    assert torch.equal(gx, gx2) and all(torch.equal(a, b) for a, b in zip(grads, grads2) if a is not None)
+    xr = x.clone().requires_grad_()
+    leaves = [t.clone().requires_grad_() for t in tensors]
+    ref = _replay_with_autograd(prog, xr, leaves, ensemble)
+    ref.backward(grad_output)
+    assert torch.allclose(gx, xr.grad, atol=1e-6)
+    for g, leaf in zip(grads, leaves):
+        assert torch.allclose(g, leaf.grad, atol=1e-6)
+
+
+def _replay_with_autograd(prog, x, leaves, ensemble):
+    """The program's forward with autograd, written here from its ops."""
+    it, h = iter(leaves), x
+    for op in prog.ops:
+        if op.kind == "linear":
+            w, b = next(it), next(it)
+            h = (h @ w.transpose(-1, -2) + b.unsqueeze(-2)) if ensemble else h @ w.t() + b
+        else:
+            h = op.fn(h)
+    return h
