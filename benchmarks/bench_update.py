@@ -146,6 +146,37 @@ def td3_rl_stock_plumbing_update(hidden: tuple[int, ...], lr: float) -> Callable
     return probe
 
 
+def td3_rl_fresh_buffers_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
+    """Probe: td3_rl with the eighth session's two allocation savings undone.
+
+    No workspaces (every hidden layer, forward and backward, gets a fresh tensor) and
+    the activations' backward out of place (``threshold_backward`` / ``tanh_backward``
+    allocating their result) instead of into the incoming gradient.
+    """
+    import td3_rl.manual_grad as mg
+
+    step = td3_rl_update(hidden, lr)
+    loss = step.__self__.loss_module
+    loss._workspaces = dict.fromkeys(loss._workspaces)  # None: the fresh-tensor path everywhere
+
+    def relu_fresh(g, out, threshold, grad_input):
+        return mg._threshold_backward(g, out, threshold)
+
+    def tanh_fresh(g, out, grad_input):
+        return mg._tanh_backward(g, out)
+
+    def probe(batch: TensorDict) -> TensorDict:
+        kept = mg._threshold_backward_into, mg._tanh_backward_into
+        mg._threshold_backward_into, mg._tanh_backward_into = relu_fresh, tanh_fresh
+        try:
+            return step(batch)
+        finally:
+            mg._threshold_backward_into, mg._tanh_backward_into = kept
+
+    probe.loss = loss  # type: ignore[attr-defined]  # for tests
+    return probe
+
+
 # ----------------------------------------------------------------- torchrl
 def torchrl_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
     from torchrl.objectives import SoftUpdate, TD3Loss
@@ -300,6 +331,7 @@ def implementations(args: argparse.Namespace, hidden: tuple[int, ...]) -> dict[s
         rows["td3_rl, foreach Adam (probe)"] = lambda: td3_rl_update(hidden, 1e-3, adam="foreach")
         rows["td3_rl, compiled losses (probe)"] = lambda: td3_rl_update(hidden, 1e-3, compile_losses=True)
         rows["td3_rl, get() and stock zero_grad (probe)"] = lambda: td3_rl_stock_plumbing_update(hidden, 1e-3)
+        rows["td3_rl, fresh buffers (probe)"] = lambda: td3_rl_fresh_buffers_update(hidden, 1e-3)
     return rows
 
 

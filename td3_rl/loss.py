@@ -77,6 +77,7 @@ from torchrl.objectives.value import TD0Estimator
 from td3_rl import manual_grad
 from td3_rl.fused_mlp import MLPProgram
 from td3_rl.networks import action_bounds
+from td3_rl.workspace import Workspace
 
 __all__ = ["TD3Loss"]
 
@@ -289,6 +290,10 @@ class TD3Loss(LossModule):
         if matmul_dtype not in (None, torch.float32, torch.bfloat16, torch.float16):
             raise ValueError(f"matmul_dtype must be None, torch.float32, torch.bfloat16 or torch.float16, got {matmul_dtype!r}")
         self._matmul_dtype = None if matmul_dtype in (None, torch.float32) else matmul_dtype
+        # Reused hidden-layer buffers, one workspace per network pass of the fast path
+        # (td3_rl/workspace.py): an update then allocates far less. They make the fast
+        # path's calls on one loss not thread-safe, as gradients in .grad already are.
+        self._workspaces = {name: Workspace() for name in ("target_actor", "target_q", "q", "actor", "q1")}
         if self._matmul_dtype is not None and (self._actor_program is None or self._qvalue_program is None):
             raise ValueError(
                 f"matmul_dtype={matmul_dtype} needs the fast path: plain MLP actor and critic "
@@ -506,6 +511,7 @@ class TD3Loss(LossModule):
                 next_action = self._actor_program.run(
                     self._actor_input(tensordict, ("next",)),
                     self._actor_program.tensors(self.target_actor_network_params), dtype=self._matmul_dtype,
+                    workspace=self._workspaces["target_actor"],
                 )
             else:
                 next_action = self._generic_actor(self.target_actor_network_params, tensordict.get("next"))
@@ -514,6 +520,7 @@ class TD3Loss(LossModule):
                 q_next = self._qvalue_program.run_ensemble(
                     self._critic_input(tensordict, next_action, ("next",)),
                     self._qvalue_program.tensors(self.target_qvalue_network_params), dtype=self._matmul_dtype,
+                    workspace=self._workspaces["target_q"],
                 )
             else:
                 q_next = self._generic_critics(self.target_qvalue_network_params, tensordict.get("next"), next_action)
@@ -651,9 +658,10 @@ class TD3Loss(LossModule):
         target = self._target_value(tensordict, next_value).reshape(-1)  # [B]
         act = tensordict.get(self.tensor_keys.action)
         params = self._qvalue_program.tensors(self.qvalue_network_params)
+        ws = self._workspaces["q"]
         q, tape = manual_grad.forward_with_tape(
             self._qvalue_program, self._critic_input(tensordict, act.reshape(-1, act.shape[-1])), params,
-            ensemble=True, dtype=self._matmul_dtype,
+            ensemble=True, dtype=self._matmul_dtype, workspace=ws,
         )
         q = q.squeeze(-1)  # [N, B]
         diff = q - target
@@ -667,7 +675,7 @@ class TD3Loss(LossModule):
             loss, dq = manual_grad.small_loss_and_grad(q, lambda p: self._reduce_loss(
                 _distance(p, target, self.loss_function).sum(0).reshape(batch_shape),
                 tensordict=tensordict, weights=weights))
-        _, grads = manual_grad.backward_from_tape(self._qvalue_program, tape, dq.unsqueeze(-1))
+        _, grads = manual_grad.backward_from_tape(self._qvalue_program, tape, dq.unsqueeze(-1), workspace=ws)
         manual_grad.accumulate_grads(params, grads)
         n = q.shape[0]
         metadata = {
@@ -691,13 +699,16 @@ class TD3Loss(LossModule):
         batch_shape = tensordict.batch_size
         weights = self._maybe_get_priority_weight(tensordict)
         actor_params = self._actor_program.tensors(self.actor_network_params)
+        actor_ws, q1_ws = self._workspaces["actor"], self._workspaces["q1"]
         action, actor_tape = manual_grad.forward_with_tape(
-            self._actor_program, self._actor_input(tensordict), actor_params, dtype=self._matmul_dtype
+            self._actor_program, self._actor_input(tensordict), actor_params, dtype=self._matmul_dtype,
+            workspace=actor_ws,
         )
         q1_tensors = [None if t is None else t[0] for t in
                       self._qvalue_program.tensors(self.qvalue_network_params, detach=True)]
         x, start = self._critic_input_and_action_column(tensordict, action)
-        q1, critic_tape = manual_grad.forward_with_tape(self._qvalue_program, x, q1_tensors, dtype=self._matmul_dtype)
+        q1, critic_tape = manual_grad.forward_with_tape(self._qvalue_program, x, q1_tensors, dtype=self._matmul_dtype,
+                                                        workspace=q1_ws)
         q1 = q1.reshape(-1)  # [B]
         scale = self._hand_reduction(tensordict, weights)
         if scale is not None:
@@ -707,9 +718,9 @@ class TD3Loss(LossModule):
             loss, dq1 = manual_grad.small_loss_and_grad(
                 q1, lambda p: self._reduce_loss(-p.reshape(batch_shape), tensordict=tensordict, weights=weights))
         dx, _ = manual_grad.backward_from_tape(self._qvalue_program, critic_tape, dq1.unsqueeze(-1),
-                                               need_input_grad=True, need_param_grads=False)
+                                               need_input_grad=True, need_param_grads=False, workspace=q1_ws)
         d_action = dx[:, start:start + action.shape[-1]]
-        _, grads = manual_grad.backward_from_tape(self._actor_program, actor_tape, d_action)
+        _, grads = manual_grad.backward_from_tape(self._actor_program, actor_tape, d_action, workspace=actor_ws)
         manual_grad.accumulate_grads(actor_params, grads)
         return loss, {"state_action_value_actor": q1.reshape(batch_shape)}
 

@@ -19,10 +19,7 @@ Example:
     >>> import torch
     >>> from tensordict import TensorDict
     >>> from tensordict.nn import TensorDictModule
-    >>> import torch.nn.functional as F
-
-from td3_rl.fused_mlp import _INPLACE, MLPProgram, cast_operands
-from td3_rl.networks import ensemble_linear
+    >>> from td3_rl.fused_mlp import MLPProgram
     >>> net = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.ReLU(),
     ...                        torch.nn.Linear(4, 1)), in_keys=["x"], out_keys=["y"])
     >>> prog = MLPProgram.from_module(net)
@@ -47,6 +44,7 @@ import torch.nn.functional as F
 
 from td3_rl.fused_mlp import _INPLACE, MLPProgram, cast_operands
 from td3_rl.networks import ensemble_linear
+from td3_rl.workspace import Workspace
 
 __all__ = ["Tape", "supports", "forward_with_tape", "backward_from_tape", "small_loss_and_grad", "accumulate_grads"]
 
@@ -81,7 +79,7 @@ class Tape:
 
 def forward_with_tape(
     program: MLPProgram, x: torch.Tensor, tensors: Sequence[torch.Tensor | None], ensemble: bool = False,
-    dtype: torch.dtype | None = None,
+    dtype: torch.dtype | None = None, workspace: Workspace | None = None,
 ) -> tuple[torch.Tensor, Tape]:
     """Run ``program`` without autograd and record its tape.
 
@@ -96,13 +94,17 @@ def forward_with_tape(
             ``torch.bfloat16``) on casts of the parameters, as
             :meth:`MLPProgram.run` does; the backward then makes those layers'
             gradients in that dtype and returns them in the parameters' dtype.
+        workspace: write the hidden layers into its buffers instead of fresh
+            tensors. The tape then holds those buffers: it is valid until the next
+            pass that uses the same workspace. The output is always fresh.
 
     Returns:
         ``(output, tape)``; the output is detached from any graph.
     """
     tape = Tape(ensemble, [None if t is None else t.detach() for t in tensors], x.dtype)
     it = iter(tape.tensors)
-    last = program._last_linear() if dtype is not None else -1
+    output_layer = program._last_linear()
+    last = output_layer if dtype is not None else -1
     # owned: h is a fresh buffer that nothing saved, so an activation may overwrite it in place.
     h, owned = x.detach(), False
     with torch.no_grad():
@@ -111,7 +113,10 @@ def forward_with_tape(
                 h, w, b = cast_operands(h, next(it), next(it), dtype, i == last)
                 cast = w if dtype is not None and i != last else None  # the weight's cast, for the backward
                 tape.saved.append((h, cast))
-                h = ensemble_linear(h, w, b) if ensemble else F.linear(h, w, b)
+                if workspace is not None and i != output_layer:
+                    h = workspace.linear(("forward", i), h, w, b, ensemble)
+                else:
+                    h = ensemble_linear(h, w, b) if ensemble else F.linear(h, w, b)
                 owned = True
             elif op.kind == "act":
                 h = _INPLACE[op.fn](h) if owned else op.fn(h)
@@ -130,7 +135,7 @@ def forward_with_tape(
 
 def backward_from_tape(
     program: MLPProgram, tape: Tape, grad_output: torch.Tensor, need_input_grad: bool = False,
-    need_param_grads: bool = True,
+    need_param_grads: bool = True, workspace: Workspace | None = None,
 ) -> tuple[torch.Tensor | None, list[torch.Tensor | None]]:
     """The gradients of ``Σ grad_output · output`` w.r.t. the input and the tensors.
 
@@ -142,6 +147,8 @@ def backward_from_tape(
             ensemble input).
         need_param_grads: return the linear layers' weight and bias gradients
             (False: only the input gradient is made, e.g. through a frozen critic).
+        workspace: make the gradients between hidden layers in its buffers. The
+            returned gradients are always fresh tensors.
 
     Returns:
         ``(grad_x or None, grads)`` with ``grads`` in the tensors' order; None for the
@@ -184,7 +191,11 @@ def backward_from_tape(
                     grads[slot], grads[slot + 1] = gw.to(w.dtype), (None if gb is None else gb.to(b.dtype))
                 if i == first_linear and not need_input_grad:
                     return None, grads
-                g = _linear_input_grad(g, w if cast is None else cast, h, tape.ensemble)
+                w_used = w if cast is None else cast
+                if workspace is not None and i != first_linear:  # feeds the next activation's backward
+                    g = workspace.matmul(("backward", i), g, w_used)
+                else:
+                    g = _linear_input_grad(g, w_used, h, tape.ensemble)
                 owned = True
     return g.to(tape.input_dtype), grads
 

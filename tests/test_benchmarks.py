@@ -58,6 +58,28 @@ def test_stock_plumbing_probe_runs_the_same_update_and_restores_the_shortcuts():
     assert (fused._direct_leaves, LeanAdam.zero_grad) == kept
 
 
+def test_fresh_buffers_probe_runs_the_same_update_without_workspaces_and_restores_the_kernels():
+    import td3_rl.manual_grad as mg
+
+    kept = (mg._threshold_backward_into, mg._tanh_backward_into)
+    batches = bench_update.make_batches(4, 8)
+    torch.manual_seed(0)
+    shipped = bench_update.td3_rl_update((16, 16), 1e-3)
+    torch.manual_seed(0)
+    probe = bench_update.td3_rl_fresh_buffers_update((16, 16), 1e-3)
+    for i, batch in enumerate(batches):
+        torch.manual_seed(i)
+        a = shipped(batch.clone())
+        torch.manual_seed(i)
+        b = probe(batch.clone())
+        # equal up to the order of one bias-gradient sum (the gradient's memory layout differs)
+        assert torch.allclose(a["loss_qvalue"], b["loss_qvalue"], rtol=1e-5)
+        assert torch.allclose(a["loss_actor"], b["loss_actor"], rtol=1e-5)
+    assert (mg._threshold_backward_into, mg._tanh_backward_into) == kept
+    assert all(ws is None for ws in probe.loss._workspaces.values())
+    assert sum(ws.nbytes() for ws in shipped.__self__.loss_module._workspaces.values()) > 0
+
+
 def test_batched_linear_matches_autograd_bmm_with_contiguous_weight_grads():
     """What the autograd-bmm probe swaps out: the same gradients, in the weights' own layout."""
     from td3_rl.networks import _batched_linear, ensemble_linear

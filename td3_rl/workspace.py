@@ -1,0 +1,89 @@
+"""Buffers that an update reuses from one call to the next, so that it allocates less.
+
+A TD3 update on CPU makes the same hidden-layer activations and gradients every call
+(``[B, 400]``, ``[N, B, 300]``, ...). Allocating them afresh each time means that glibc's
+``malloc`` may give the freed MiB back to the OS at the end of an update and fault every
+4 KiB page in again on the next (docs/benchmarks.md, "An update that allocates less").
+A :class:`Workspace` keeps one buffer per *slot* instead and the linear layers write
+into it with ``out=``: the memory stays with the process and stays warm in cache.
+
+Only intermediates go into a workspace: a network's output, the gradients that
+become ``.grad`` and everything returned to a caller are fresh tensors. A buffer is
+valid until the same slot is written again, i.e. until the next call that uses the
+same workspace, so a workspace belongs to one call site and one thread.
+:class:`~td3_rl.loss.TD3Loss` keeps one per network pass of its hand-written update.
+
+Example:
+    >>> import torch
+    >>> ws = Workspace()
+    >>> h, w, b = torch.randn(4, 3), torch.randn(5, 3), torch.randn(5)
+    >>> y = ws.linear(0, h, w, b)
+    >>> torch.allclose(y, torch.nn.functional.linear(h, w, b))
+    True
+    >>> ws.linear(0, h, w, b).data_ptr() == y.data_ptr()  # the same memory, overwritten
+    True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["Workspace"]
+
+
+class Workspace:
+    """One reusable buffer per slot; a slot's buffer is replaced when its shape, dtype or device changes."""
+
+    def __init__(self) -> None:
+        self._buffers: dict[Hashable, torch.Tensor] = {}
+
+    def buffer(self, slot: Hashable, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+        """The slot's buffer of ``shape`` with ``like``'s dtype and device (contents undefined)."""
+        buf = self._buffers.get(slot)
+        if buf is None or buf.shape != shape or buf.dtype != like.dtype or buf.device != like.device:
+            buf = torch.empty(shape, dtype=like.dtype, device=like.device)
+            self._buffers[slot] = buf
+        return buf
+
+    def clear(self) -> None:
+        """Drop every buffer (they are made again on the next use)."""
+        self._buffers.clear()
+
+    def nbytes(self) -> int:
+        """Memory held, in bytes."""
+        return sum(b.numel() * b.element_size() for b in self._buffers.values())
+
+    def linear(self, slot: Hashable, h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None,
+               ensemble: bool = False) -> torch.Tensor:
+        """``F.linear`` (or, with ``ensemble``, :func:`~td3_rl.networks.ensemble_linear`) into the slot's buffer.
+
+        No autograd: call it on tensors that need no graph. Inputs of other ranks than
+        a ``[B, in]`` batch (or ``[N, B, in]`` for an ensemble) get a fresh result.
+        """
+        if not ensemble:
+            if h.dim() != 2:
+                return F.linear(h, w, b)
+            out = self.buffer(slot, (h.shape[0], w.shape[0]), h)
+            return torch.mm(h, w.t(), out=out) if b is None else torch.addmm(b, h, w.t(), out=out)
+        n, out_f, in_f = w.shape
+        if h.dim() == 2:  # shared input: one wide GEMM, as ensemble_linear
+            wide = w.reshape(n * out_f, in_f).t()
+            out = self.buffer(slot, (h.shape[0], n * out_f), h)
+            flat = torch.mm(h, wide, out=out) if b is None else torch.addmm(b.reshape(-1), h, wide, out=out)
+            return flat.view(h.shape[0], n, out_f).transpose(0, 1)
+        if h.dim() != 3:
+            raise ValueError(f"an ensemble layer's input must be [B, in] or [N, B, in], got {tuple(h.shape)}")
+        out = self.buffer(slot, (n, h.shape[1], out_f), h)
+        wt = w.transpose(1, 2)
+        return torch.bmm(h, wt, out=out) if b is None else torch.baddbmm(b.unsqueeze(1), h, wt, out=out)
+
+    def matmul(self, slot: Hashable, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """``a @ b`` into the slot's buffer for 2-D (``mm``) or 3-D (``bmm``) operands; fresh otherwise."""
+        if a.dim() == 2 and b.dim() == 2:
+            return torch.mm(a, b, out=self.buffer(slot, (a.shape[0], b.shape[1]), a))
+        if a.dim() == 3 and b.dim() == 3:
+            return torch.bmm(a, b, out=self.buffer(slot, (a.shape[0], a.shape[1], b.shape[2]), a))
+        return a @ b
