@@ -7,7 +7,6 @@ import torch
 import torch.nn.functional as F
 from test_loss import BOUNDS, build, make_batch
 
-from td3_rl.fused_mlp import MLPProgram
 from td3_rl.networks import ensemble_linear
 from td3_rl.workspace import Workspace
 
