@@ -631,7 +631,9 @@ class TD3Loss(LossModule):
         Adds ∂loss/∂θ to each critic parameter's ``.grad`` exactly where
         ``value_loss(td)[0].backward()`` would (up to float rounding), without building
         an autograd graph; on TD3's sizes this makes the update faster
-        (docs/benchmarks.md). Needs :attr:`has_manual_grads`.
+        (docs/benchmarks.md). Needs :attr:`has_manual_grads`. The hidden layers reuse
+        this loss's buffers from call to call (:mod:`td3_rl.workspace`); the loss,
+        metadata and gradients are fresh tensors that later calls leave alone.
 
         Returns:
             ``(loss, metadata)`` as :meth:`value_loss`, the loss detached.
