@@ -54,7 +54,7 @@ _tanh_backward = torch.ops.aten.tanh_backward
 # pass made: the activation's backward then allocates nothing. Those buffers are the
 # largest of a critic's backward ([N, B, hidden]); freeing and re-requesting them every
 # update is what made glibc hand memory back to the OS and fault it in again
-# (docs/benchmarks.md, "Page faults in the critic's backward").
+# (docs/benchmarks.md, "An update that allocates less").
 _threshold_backward_into = torch.ops.aten.threshold_backward.grad_input
 _tanh_backward_into = torch.ops.aten.tanh_backward.grad_input
 _ACTIVATIONS = (torch.relu, torch.tanh)  # the activations with a hand-written backward (all have an in-place form)
