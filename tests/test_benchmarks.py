@@ -39,22 +39,29 @@ def test_bench_update_prints_every_row_and_the_ratios():
     assert "malloc tuned" in out.getvalue()
 
 
+def _run_beside_td3_rl(make_probe, exact: bool):
+    """td3_rl's update and a probe on the same batches and smoothing noise; their losses agree."""
+    batches = bench_update.make_batches(4, 8)
+    torch.manual_seed(0)
+    shipped = bench_update.td3_rl_update((16, 16), 1e-3)
+    torch.manual_seed(0)
+    probe = make_probe((16, 16), 1e-3)
+    same = torch.equal if exact else (lambda x, y: torch.allclose(x, y, rtol=1e-5))
+    for i, batch in enumerate(batches):
+        torch.manual_seed(i)  # the same smoothing noise
+        a = shipped(batch.clone())
+        torch.manual_seed(i)
+        b = probe(batch.clone())
+        assert same(a["loss_qvalue"], b["loss_qvalue"]) and same(a["loss_actor"], b["loss_actor"])
+    return shipped, probe
+
+
 def test_stock_plumbing_probe_runs_the_same_update_and_restores_the_shortcuts():
     import td3_rl.fused_mlp as fused
     from td3_rl.optim import LeanAdam
 
     kept = (fused._direct_leaves, LeanAdam.zero_grad)
-    batches = bench_update.make_batches(4, 8)
-    torch.manual_seed(0)
-    shipped = bench_update.td3_rl_update((16, 16), 1e-3)
-    torch.manual_seed(0)
-    probe = bench_update.td3_rl_stock_plumbing_update((16, 16), 1e-3)
-    for i, batch in enumerate(batches):  # the same losses at every step: the same math
-        torch.manual_seed(i)  # the same smoothing noise
-        a = shipped(batch.clone())
-        torch.manual_seed(i)
-        b = probe(batch.clone())
-        assert torch.equal(a["loss_qvalue"], b["loss_qvalue"]) and torch.equal(a["loss_actor"], b["loss_actor"])
+    _run_beside_td3_rl(bench_update.td3_rl_stock_plumbing_update, exact=True)  # the same math, bit for bit
     assert (fused._direct_leaves, LeanAdam.zero_grad) == kept
 
 
@@ -62,19 +69,8 @@ def test_fresh_buffers_probe_runs_the_same_update_without_workspaces_and_restore
     import td3_rl.manual_grad as mg
 
     kept = (mg._threshold_backward_into, mg._tanh_backward_into)
-    batches = bench_update.make_batches(4, 8)
-    torch.manual_seed(0)
-    shipped = bench_update.td3_rl_update((16, 16), 1e-3)
-    torch.manual_seed(0)
-    probe = bench_update.td3_rl_fresh_buffers_update((16, 16), 1e-3)
-    for i, batch in enumerate(batches):
-        torch.manual_seed(i)
-        a = shipped(batch.clone())
-        torch.manual_seed(i)
-        b = probe(batch.clone())
-        # equal up to the order of one bias-gradient sum (the gradient's memory layout differs)
-        assert torch.allclose(a["loss_qvalue"], b["loss_qvalue"], rtol=1e-5)
-        assert torch.allclose(a["loss_actor"], b["loss_actor"], rtol=1e-5)
+    # equal up to the order of one bias-gradient sum (the gradient's memory layout differs)
+    shipped, probe = _run_beside_td3_rl(bench_update.td3_rl_fresh_buffers_update, exact=False)
     assert (mg._threshold_backward_into, mg._tanh_backward_into) == kept
     assert all(ws is None for ws in probe.loss._workspaces.values())
     assert sum(ws.nbytes() for ws in shipped.__self__.loss_module._workspaces.values()) > 0
