@@ -54,7 +54,7 @@ class LeanAdam(torch.optim.Adam):
     def __init__(self, params: Iterable[Any], lr: float = 1e-3, **kwargs: Any) -> None:
         kwargs.setdefault("fused", True)
         super().__init__(params, lr=lr, **kwargs)
-        self._lists: list[tuple[list, list, list, list]] | None = None
+        self._lists: list[tuple[list, list, list, list, torch.Tensor]] | None = None
 
     # State tensors are replaced by these: the cached lists must be rebuilt.
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -84,7 +84,7 @@ class LeanAdam(torch.optim.Adam):
                 return False
         return True
 
-    def _build_lists(self) -> list[tuple[list, list, list, list]] | None:
+    def _build_lists(self) -> list[tuple[list, list, list, list, torch.Tensor]] | None:
         out = []
         for g in self.param_groups:
             params = list(g["params"])
@@ -95,8 +95,15 @@ class LeanAdam(torch.optim.Adam):
             states = [self.state.get(p) for p in params]
             if any(not s for s in states):
                 return None  # state not created yet: the stock step creates it
+            if any(s["step"].dim() != 0 for s in states):
+                return None
+            steps = torch.stack([s["step"] for s in states])
+            for i, s in enumerate(states):
+                # Each parameter's step becomes a view into one tensor, so one add_ counts
+                # them all: on CPU _foreach_add_ is a loop of n dispatched add_ calls.
+                s["step"] = steps[i]
             out.append((params, [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states],
-                        [s["step"] for s in states]))
+                        [s["step"] for s in states], steps))
         return out
 
     def _stock_step(self, closure: Callable[[], float] | None = None) -> float | None:
@@ -113,7 +120,7 @@ class LeanAdam(torch.optim.Adam):
             self._lists = self._build_lists()
             if self._lists is None:
                 return self._stock_step()
-        for g, (params, exp_avgs, exp_avg_sqs, steps) in zip(
+        for g, (params, exp_avgs, exp_avg_sqs, steps, all_steps) in zip(
             [g for g in self.param_groups if g["params"]], self._lists
         ):
             grads = [p.grad for p in params]
@@ -121,7 +128,7 @@ class LeanAdam(torch.optim.Adam):
                 self._lists = None
                 return self._stock_step()
             beta1, beta2 = g["betas"]
-            torch._foreach_add_(steps, 1)
+            all_steps.add_(1)
             torch._fused_adam_(
                 params, grads, exp_avgs, exp_avg_sqs, [], steps,
                 lr=g["lr"], beta1=beta1, beta2=beta2, weight_decay=g["weight_decay"], eps=g["eps"],

@@ -1,6 +1,7 @@
 """LeanAdam: the same numbers as stock fused Adam on its short path and on every fallback."""
 
 import copy
+import io
 
 import pytest
 import torch
@@ -32,8 +33,13 @@ def test_bit_identical_to_fused_adam_with_scheduler_and_reload(kw):
         sched.step(), ref_sched.step()
         if i == 4:  # a reload swaps the state tensors: the cached lists must follow
             opt.load_state_dict(copy.deepcopy(opt.state_dict()))
+        if i == 6:  # through a file too: the step counts are views into one tensor
+            buf = io.BytesIO()
+            torch.save(opt.state_dict(), buf)
+            buf.seek(0)
+            opt.load_state_dict(torch.load(buf))
     assert all(torch.equal(a, b) for a, b in zip(net.parameters(), ref.parameters()))
-    assert opt.state_dict()["state"][0]["step"] == ref_opt.state_dict()["state"][0]["step"] == 9
+    assert _steps(opt) == _steps(ref_opt) == [9.0] * 4
     assert opt.param_groups[0]["lr"] == ref_opt.param_groups[0]["lr"]
 
 
@@ -52,7 +58,12 @@ def test_falls_back_when_a_gradient_is_missing_and_when_hooked():
             opt.register_step_post_hook(lambda *a: calls.append(1))
         _step(net, opt, x), _step(ref, ref_opt, x)
     assert all(torch.equal(a, b) for a, b in zip(net.parameters(), ref.parameters()))
+    assert _steps(opt) == _steps(ref_opt) == [6.0, 6.0, 5.0, 5.0]  # the last layer skipped a step
     assert calls == [1, 1]  # a hook runs once per step
+
+
+def _steps(opt) -> list[float]:
+    return [float(s["step"]) for s in opt.state_dict()["state"].values()]
 
 
 def test_zero_grad_clears_every_gradient_before_and_after_the_lists_exist():
