@@ -38,6 +38,9 @@ class LeanAdam(torch.optim.Adam):
     differentiable, decoupled weight decay, a tensor learning rate or a closure;
     otherwise (and on the first step, which creates the state) it is stock
     ``torch.optim.Adam.step``. Step hooks run either way (``Optimizer`` wraps ``step``).
+    On the short path each group's ``state[p]["step"]`` tensors are views into one
+    tensor, so that one ``add_`` counts every parameter's step (they hold the same
+    values as stock Adam's and save and load like them).
 
     Example:
         >>> import torch
