@@ -101,6 +101,8 @@ def forward_with_tape(
     Returns:
         ``(output, tape)``; the output is detached from any graph.
     """
+    if workspace is not None and torch.compiler.is_compiling():
+        workspace = None  # as in MLPProgram.run: no out= into Python-held buffers in a traced graph
     tape = Tape(ensemble, [None if t is None else t.detach() for t in tensors], x.dtype)
     it = iter(tape.tensors)
     output_layer = program._last_linear()
@@ -155,6 +157,8 @@ def backward_from_tape(
         squash's ``loc``/``scale``, a missing bias, or everything when
         ``need_param_grads`` is False.
     """
+    if workspace is not None and torch.compiler.is_compiling():
+        workspace = None
     tensors = tape.tensors
     grads: list[torch.Tensor | None] = [None] * len(tensors)
     slot = len(tensors)

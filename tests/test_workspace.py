@@ -104,3 +104,25 @@ def test_what_an_update_returns_survives_the_next_update(matmul_dtype):
     loss.actor_loss_with_grads(other)
     assert all(torch.equal(t, c) for t, c in zip(kept, copies))
     assert sum(ws.nbytes() for ws in loss._workspaces.values()) == held  # reused, not grown
+
+
+def test_a_compiled_hand_written_update_skips_the_workspaces():
+    """A user's torch.compile around the *_with_grads calls traces the fresh-tensor path."""
+    low, high = BOUNDS["unit"]
+    eager, compiled = build(low, high), build(low, high)
+    batch = make_batch(low, high)
+
+    def update(loss):
+        torch.manual_seed(0)
+        q_loss, _ = loss.value_loss_with_grads(batch.clone())
+        a_loss, _ = loss.actor_loss_with_grads(batch.clone())
+        return q_loss, a_loss
+
+    ref = update(eager)
+    got = torch.compile(update, backend="eager")(compiled)
+    assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-6) for a, b in zip(ref, got))
+    assert sum(ws.nbytes() for ws in compiled._workspaces.values()) == 0
+    for p, q in zip(eager.parameters(), compiled.parameters()):
+        assert (p.grad is None) == (q.grad is None)
+        if p.grad is not None:
+            assert torch.allclose(p.grad, q.grad, rtol=1e-4, atol=1e-6)
