@@ -35,7 +35,7 @@ from tensordict.nn import TensorDictModule, TensorDictParams
 from torch import nn
 
 from td3_rl.networks import MLP, ScaleToBounds, _Actor, ensemble_linear
-from td3_rl.workspace import Workspace
+from td3_rl.workspace import Workspace, eager_only
 
 __all__ = ["MLPProgram"]
 
@@ -183,11 +183,9 @@ class MLPProgram:
             out = [None if t is None else t.detach() for t in out]
         return out
 
-    def _last_linear(self) -> int:
-        return self._last_linear_index
-
     @cached_property
-    def _last_linear_index(self) -> int:
+    def _last_linear(self) -> int:
+        """Index of the output layer in :attr:`ops`."""
         return max(i for i, op in enumerate(self.ops) if op.kind == "linear")
 
     def _evaluate(self, x, tensors, linear, dtype, squash, workspace=None, ensemble=False) -> torch.Tensor:
@@ -200,9 +198,8 @@ class MLPProgram:
         buffers (the output is always a fresh tensor).
         """
         it = iter(tensors)
-        last = self._last_linear()
-        if workspace is not None and torch.compiler.is_compiling():
-            workspace = None  # out= into Python-held buffers has no place in a traced graph
+        last = self._last_linear
+        workspace = eager_only(workspace)
         h = x
         fresh = False  # h is a linear layer's new output that autograd does not track
         for i, op in enumerate(self.ops):

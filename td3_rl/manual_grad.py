@@ -44,7 +44,7 @@ import torch.nn.functional as F
 
 from td3_rl.fused_mlp import _INPLACE, MLPProgram, cast_operands
 from td3_rl.networks import ensemble_linear
-from td3_rl.workspace import Workspace
+from td3_rl.workspace import Workspace, eager_only
 
 __all__ = ["Tape", "supports", "forward_with_tape", "backward_from_tape", "small_loss_and_grad", "accumulate_grads"]
 
@@ -101,11 +101,10 @@ def forward_with_tape(
     Returns:
         ``(output, tape)``; the output is detached from any graph.
     """
-    if workspace is not None and torch.compiler.is_compiling():
-        workspace = None  # as in MLPProgram.run: no out= into Python-held buffers in a traced graph
+    workspace = eager_only(workspace)
     tape = Tape(ensemble, [None if t is None else t.detach() for t in tensors], x.dtype)
     it = iter(tape.tensors)
-    output_layer = program._last_linear()
+    output_layer = program._last_linear
     last = output_layer if dtype is not None else -1
     # owned: h is a fresh buffer that nothing saved, so an activation may overwrite it in place.
     h, owned = x.detach(), False
@@ -157,8 +156,7 @@ def backward_from_tape(
         squash's ``loc``/``scale``, a missing bias, or everything when
         ``need_param_grads`` is False.
     """
-    if workspace is not None and torch.compiler.is_compiling():
-        workspace = None
+    workspace = eager_only(workspace)
     tensors = tape.tensors
     grads: list[torch.Tensor | None] = [None] * len(tensors)
     slot = len(tensors)

@@ -31,7 +31,15 @@ from collections.abc import Hashable
 import torch
 import torch.nn.functional as F
 
-__all__ = ["Workspace"]
+from td3_rl.networks import ensemble_linear
+
+__all__ = ["Workspace", "eager_only"]
+
+
+def eager_only(workspace: Workspace | None) -> Workspace | None:
+    """``workspace``, or None while ``torch.compile`` traces: ``out=`` into buffers that
+    Python holds has no place in a traced graph (the fresh-tensor path is traced instead)."""
+    return None if workspace is None or torch.compiler.is_compiling() else workspace
 
 
 class Workspace:
@@ -68,17 +76,14 @@ class Workspace:
                 return F.linear(h, w, b)
             out = self.buffer(slot, (h.shape[0], w.shape[0]), h)
             return torch.mm(h, w.t(), out=out) if b is None else torch.addmm(b, h, w.t(), out=out)
-        n, out_f, in_f = w.shape
-        if h.dim() == 2:  # shared input: one wide GEMM, as ensemble_linear
-            wide = w.reshape(n * out_f, in_f).t()
-            out = self.buffer(slot, (h.shape[0], n * out_f), h)
-            flat = torch.mm(h, wide, out=out) if b is None else torch.addmm(b.reshape(-1), h, wide, out=out)
-            return flat.view(h.shape[0], n, out_f).transpose(0, 1)
-        if h.dim() != 3:
+        n, out_f, _ = w.shape
+        if h.dim() == 2:  # shared input: ensemble_linear's one wide GEMM, [B, N * out]
+            shape = (h.shape[0], n * out_f)
+        elif h.dim() == 3:
+            shape = (n, h.shape[1], out_f)
+        else:
             raise ValueError(f"an ensemble layer's input must be [B, in] or [N, B, in], got {tuple(h.shape)}")
-        out = self.buffer(slot, (n, h.shape[1], out_f), h)
-        wt = w.transpose(1, 2)
-        return torch.bmm(h, wt, out=out) if b is None else torch.baddbmm(b.unsqueeze(1), h, wt, out=out)
+        return ensemble_linear(h, w, b, out=self.buffer(slot, shape, h))
 
     def matmul(self, slot: Hashable, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         """``a @ b`` into the slot's buffer for 2-D (``mm``) or 3-D (``bmm``) operands; fresh otherwise."""
