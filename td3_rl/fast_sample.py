@@ -62,7 +62,8 @@ class UniformBatchReader:
         batch_size: transitions per batch; default the buffer's own.
 
     Calling it (or :meth:`sample`) returns a ``[batch_size]`` TensorDict with the
-    stored keys and ``"index"``, as ``buffer.sample()`` does.
+    stored keys, plus ``"index"`` for a ``TensorDictReplayBuffer``, as
+    ``buffer.sample()`` does.
     """
 
     def __init__(self, buffer: Any, batch_size: int | None = None) -> None:
@@ -108,7 +109,8 @@ class UniformBatchReader:
         # RandomSampler's draw, argument for argument: the same indices for the same RNG state.
         index = torch.randint(0, len(storage), (n,), generator=storage._rng, device=getattr(storage, "device", None))
         tree = _gather(source, index)
-        tree["index"] = index
+        if type(rb) is TensorDictReplayBuffer:  # a plain ReplayBuffer's sample() has no "index"
+            tree["index"] = index
         return TensorDict(tree, batch_size=[n], device=source.device)
 
 

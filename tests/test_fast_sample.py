@@ -73,10 +73,8 @@ def test_batch_size_override_and_a_plain_replay_buffer():
     torch.manual_seed(0)
     fast = read()
     torch.manual_seed(0)
-    stock = rb.sample(5)
     assert fast.shape == (5,)
-    for key in stock.keys(True, True):
-        assert torch.equal(fast.get(key), stock.get(key)), key
+    _assert_same(fast, rb.sample(5))
 
 
 def test_reads_what_load_state_dict_put_in():
@@ -127,10 +125,7 @@ def test_other_buffers_fall_back_to_sample(make, tmp_path):
     torch.manual_seed(2)
     fast = read()
     torch.manual_seed(2)
-    stock = rb.sample()
-    assert set(fast.keys(True, True)) == set(stock.keys(True, True))
-    for key in stock.keys(True, True):
-        assert torch.equal(fast.get(key), stock.get(key)), key
+    _assert_same(fast, rb.sample())
 
 
 @pytest.mark.needs_per
