@@ -27,6 +27,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from typing import Any
 from pathlib import Path
 
 import torch
@@ -112,15 +113,7 @@ def td3_rl_autograd_bmm_update(hidden: tuple[int, ...], lr: float) -> Callable[[
         apply = staticmethod(nets._batched_linear)
 
     step = td3_rl_update(hidden, lr, manual_grads=False)  # _BatchedLinear serves only autograd
-
-    def probe(batch: TensorDict) -> None:
-        kept, nets._BatchedLinear = nets._BatchedLinear, AutogradBmm
-        try:
-            step(batch)
-        finally:
-            nets._BatchedLinear = kept
-
-    return probe
+    return _patched_during(step, (nets, "_BatchedLinear", AutogradBmm))
 
 
 def td3_rl_stock_plumbing_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
@@ -133,17 +126,8 @@ def td3_rl_stock_plumbing_update(hidden: tuple[int, ...], lr: float) -> Callable
     from td3_rl.optim import LeanAdam
 
     step = td3_rl_update(hidden, lr)
-
-    def probe(batch: TensorDict) -> TensorDict:
-        kept_leaves, kept_zero = fused._direct_leaves, LeanAdam.zero_grad
-        fused._direct_leaves = lambda params, keys: None  # always the get() fallback
-        LeanAdam.zero_grad = torch.optim.Optimizer.zero_grad
-        try:
-            return step(batch)
-        finally:
-            fused._direct_leaves, LeanAdam.zero_grad = kept_leaves, kept_zero
-
-    return probe
+    return _patched_during(step, (fused, "_direct_leaves", lambda params, keys: None),  # always the get() fallback
+                           (LeanAdam, "zero_grad", torch.optim.Optimizer.zero_grad))
 
 
 def td3_rl_fresh_buffers_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
@@ -165,15 +149,23 @@ def td3_rl_fresh_buffers_update(hidden: tuple[int, ...], lr: float) -> Callable[
     def tanh_fresh(g, out, grad_input):
         return mg._tanh_backward(g, out)
 
+    probe = _patched_during(step, (mg, "_threshold_backward_into", relu_fresh), (mg, "_tanh_backward_into", tanh_fresh))
+    probe.loss = loss  # type: ignore[attr-defined]  # for tests
+    return probe
+
+
+def _patched_during(step: Callable[[TensorDict], TensorDict], *patches: tuple[Any, str, Any]) -> Callable[[TensorDict], TensorDict]:
+    """``step`` with each ``(owner, attribute, value)`` set for the call and restored after it."""
     def probe(batch: TensorDict) -> TensorDict:
-        kept = mg._threshold_backward_into, mg._tanh_backward_into
-        mg._threshold_backward_into, mg._tanh_backward_into = relu_fresh, tanh_fresh
+        kept = [getattr(owner, name) for owner, name, _ in patches]
+        for owner, name, value in patches:
+            setattr(owner, name, value)
         try:
             return step(batch)
         finally:
-            mg._threshold_backward_into, mg._tanh_backward_into = kept
+            for (owner, name, _), value in zip(patches, kept):
+                setattr(owner, name, value)
 
-    probe.loss = loss  # type: ignore[attr-defined]  # for tests
     return probe
 
 
