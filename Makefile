@@ -11,7 +11,7 @@ PY     := $(VENV)/bin/python
 TORCH  ?= torch==2.14.1
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup train demo test bench clean
+.PHONY: setup train demo lint test test-quick bench clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) (pybullet ships wheels for Python <= 3.11)"; exit 1; }
@@ -31,8 +31,17 @@ demo: $(STAMP)
 	$(PY) recipes/td3_inverted_pendulum.py --total-steps 6000 --eval-every 2000 --eval-episodes 5 --video --run-dir runs/demo $(ARGS)
 	$(VENV)/bin/td3-rl plot runs/demo -o runs/demo/curves.png
 
+# ruff: lint and format check (configured in pyproject.toml); CI runs it before the tests.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
 test: $(STAMP)
 	$(PY) -m pytest $(ARGS)
+
+# The suite without the tests marked slow (learning runs, fault injection, end-to-end).
+test-quick: $(STAMP)
+	$(PY) -m pytest -m "not slow" $(ARGS)
 
 bench: $(STAMP)
 	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,bench]"

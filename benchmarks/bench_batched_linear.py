@@ -1,4 +1,4 @@
-"""Forward + backward of one stacked layer: the three ways ``td3_rl.networks`` could run it.
+"""Forward + backward of one stacked layer: the three ways ``td3_rl.modules.networks`` could run it.
 
 Times, in one process, alternating, at tiny sizes (where the per-call overhead shows):
 
@@ -20,7 +20,7 @@ import time
 
 import torch
 
-from td3_rl.networks import _batched_linear, _BatchedLinear, _BatchedLinearVmap
+from td3_rl.modules.networks import _batched_linear, _BatchedLinear, _BatchedLinearVmap
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -52,7 +52,9 @@ def main(argv: list[str] | None = None) -> None:
         for name, fn in impls.items():
             times[name].append(block(fn))
     ref = statistics.median(times["_BatchedLinear (forward(ctx) form)"])
-    print(f"one stacked layer [2, 4, 8] x [2, 8, 8], forward + backward, 1 thread, {args.repeats} repeats x {args.calls} calls")
+    print(
+        f"one stacked layer [2, 4, 8] x [2, 8, 8], forward + backward, 1 thread, {args.repeats} repeats x {args.calls} calls"
+    )
     print(f"{'implementation':42s} {'us/call':>8s} {'this / first':>13s}")
     for name, ts in times.items():
         med = statistics.median(ts)

@@ -30,8 +30,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     from torchrl.collectors import Collector
 
     from td3_rl import AdditiveGaussianExploration, make_actor, make_env
-    from td3_rl.collector import TransitionCollector
-    from td3_rl.envs import resolve_env_id
+    from td3_rl._fast.collector import TransitionCollector
+    from td3_rl.envs.tasks import resolve_env_id
 
     probe = make_env(args.task)
     actor = make_actor(probe.action_spec, probe.observation_spec)
@@ -40,7 +40,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
 
     def ours() -> float:
         env = make_env(args.task, seed=0)
-        col = TransitionCollector(env, actor, frames_per_batch=50, total_frames=args.steps, exploration_noise=0.1, seed=0)
+        col = TransitionCollector(
+            env, actor, frames_per_batch=50, total_frames=args.steps, exploration_noise=0.1, seed=0
+        )
         t = time.perf_counter()
         for _ in col:
             pass
@@ -71,11 +73,15 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         env.close()
         return dt / args.steps * 1e3
 
-    impls = {"td3_rl TransitionCollector": ours, "torchrl Collector": torchrl, "raw gymnasium step (random actions)": raw}
+    impls = {
+        "td3_rl TransitionCollector": ours,
+        "torchrl Collector": torchrl,
+        "raw gymnasium step (random actions)": raw,
+    }
     times: dict[str, list[float]] = {k: [] for k in impls}
     names = list(impls)
     for r in range(args.repeats):
-        for name in names[r % len(names):] + names[: r % len(names)]:
+        for name in names[r % len(names) :] + names[: r % len(names)]:
             times[name].append(impls[name]())
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"{args.task}: ms per env step, median of {args.repeats} x {args.steps} steps, 1 thread")

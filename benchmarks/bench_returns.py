@@ -4,7 +4,7 @@ Same task, seeds, budget and hyperparameters on both sides; the same evaluation
 protocol: every ``--eval-every`` steps (and at the end), ``--eval-episodes``
 deterministic episodes on a separate env, reseeded with ``seed + 10000`` before
 each evaluation (one seeded reset, then one plain reset per episode: what
-``td3_rl.evaluate.evaluate_policy`` does through TorchRL's ``set_seed``).
+``td3_rl.trainers.evaluate.evaluate_policy`` does through TorchRL's ``set_seed``).
 
 | setting | value |
 |---|---|
@@ -57,15 +57,23 @@ from typing import Any
 
 import numpy as np
 
-from td3_rl.cli import _int
-from td3_rl.results import Curve, aggregate, load_curves, markdown_table, summarize
-from td3_rl.pool import Job, run_jobs
-from td3_rl.sweep import Sweep, SweepError, base_config, clear_run_dir, cpu_count, sweep_lock
+from td3_rl.cli.options import parse_int
+from td3_rl.cli.pool import Job, run_jobs
+from td3_rl.cli.results import Curve, aggregate, load_curves, markdown_table, summarize
+from td3_rl.cli.sweep import Sweep, SweepError, clear_run_dir, cpu_count, sweep_lock
+from td3_rl.trainers.config import TD3Config
 
 # The paper's values, both sides (not options: changing them is another benchmark).
-FIXED = {"gamma": 0.99, "tau": 0.005, "policy_noise": 0.2, "noise_clip": 0.5, "policy_delay": 2,
-         "exploration_noise": 0.1, "num_critics": 2}
-EVAL_SEED_OFFSET = 10_000  # as td3_rl.training
+FIXED = {
+    "gamma": 0.99,
+    "tau": 0.005,
+    "policy_noise": 0.2,
+    "noise_clip": 0.5,
+    "policy_delay": 2,
+    "exploration_noise": 0.1,
+    "num_critics": 2,
+}
+EVAL_SEED_OFFSET = 10_000  # as td3_rl.trainers.training
 LIBRARIES = ("ours", "sb3")
 LABELS = {"ours": "td3_rl", "sb3": "SB3"}
 # config.json fields of an SB3 run that may differ between invocations
@@ -74,33 +82,42 @@ SB3_NOT_IDENTITY = ("seed", "total_steps", "threads", "sb3_version")
 
 # --------------------------------------------------------------------------- settings
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--task", default="hopper", help="Task name or gymnasium id.")
-    p.add_argument("--seeds", type=_int, nargs="+", default=[0, 1, 2], metavar="N")
-    p.add_argument("--steps", type=_int, default=1_000_000, metavar="N", help="Env steps per run.")
+    p.add_argument("--seeds", type=parse_int, nargs="+", default=[0, 1, 2], metavar="N")
+    p.add_argument("--steps", type=parse_int, default=1_000_000, metavar="N", help="Env steps per run.")
     p.add_argument("--out", type=Path, help="Output folder (default: runs/bench_returns/<task>).")
-    p.add_argument("--workers", type=_int, metavar="N", help="Runs at a time (default: min(runs to do, CPUs)).")
-    p.add_argument("--threads", type=_int, metavar="N", help="Torch threads per run (default: CPUs // workers).")
+    p.add_argument("--workers", type=parse_int, metavar="N", help="Runs at a time (default: min(runs to do, CPUs)).")
+    p.add_argument("--threads", type=parse_int, metavar="N", help="Torch threads per run (default: CPUs // workers).")
     p.add_argument("--only", choices=LIBRARIES, help="Run one library only (tables show what exists).")
-    p.add_argument("--hidden", type=_int, nargs="+", default=[400, 300], metavar="N")
+    p.add_argument("--hidden", type=parse_int, nargs="+", default=[400, 300], metavar="N")
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--batch-size", type=_int, default=100)
-    p.add_argument("--init-random-steps", type=_int, metavar="N", help="Default: the task's recipe value.")
-    p.add_argument("--buffer-size", type=_int, default=1_000_000)
-    p.add_argument("--frames-per-batch", type=_int, metavar="N",
-                   help="td3_rl only: env steps between rounds of updates (default: the recipe's, 50; 1 = SB3's cadence).")
-    p.add_argument("--eval-every", type=_int, default=5_000)
-    p.add_argument("--eval-episodes", type=_int, default=10)
-    p.add_argument("--checkpoint-every", type=_int, default=50_000, help="td3_rl checkpoints (resume points).")
-    p.add_argument("--save-buffers", action=argparse.BooleanOptionalAction, default=True,
-                   help="Keep both replay buffers with the runs, so that a larger --steps continues them exactly.")
-    p.add_argument("--last", type=_int, default=10, help="Evaluations per seed in the last-N metric.")
+    p.add_argument("--batch-size", type=parse_int, default=100)
+    p.add_argument("--init-random-steps", type=parse_int, metavar="N", help="Default: the task's recipe value.")
+    p.add_argument("--buffer-size", type=parse_int, default=1_000_000)
+    p.add_argument(
+        "--frames-per-batch",
+        type=parse_int,
+        metavar="N",
+        help="td3_rl only: env steps between rounds of updates (default: the recipe's, 50; 1 = SB3's cadence).",
+    )
+    p.add_argument("--eval-every", type=parse_int, default=5_000)
+    p.add_argument("--eval-episodes", type=parse_int, default=10)
+    p.add_argument("--checkpoint-every", type=parse_int, default=50_000, help="td3_rl checkpoints (resume points).")
+    p.add_argument(
+        "--save-buffers",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="Keep both replay buffers with the runs, so that a larger --steps continues them exactly.",
+    )
+    p.add_argument("--last", type=parse_int, default=10, help="Evaluations per seed in the last-N metric.")
     p.add_argument("--progress-every", type=float, default=60.0, metavar="SECONDS")
     p.add_argument("--sb3-worker", type=Path, help=argparse.SUPPRESS)  # internal: one SB3 run
     args = p.parse_args(argv)
     if args.init_random_steps is None:
-        args.init_random_steps = base_config(args.task).init_random_steps
+        args.init_random_steps = TD3Config.for_task(args.task).init_random_steps
     if args.out is None:
         args.out = Path("runs") / "bench_returns" / args.task
     return args
@@ -108,18 +125,31 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def shared_settings(args: argparse.Namespace) -> dict[str, Any]:
     """The hyperparameters and protocol both libraries get."""
-    return {"hidden_sizes": list(args.hidden), "lr": args.lr, "batch_size": args.batch_size,
-            "init_random_steps": args.init_random_steps, "buffer_size": args.buffer_size,
-            "eval_every": args.eval_every, "eval_episodes": args.eval_episodes,
-            "save_buffer": args.save_buffers, **FIXED}
+    return {
+        "hidden_sizes": list(args.hidden),
+        "lr": args.lr,
+        "batch_size": args.batch_size,
+        "init_random_steps": args.init_random_steps,
+        "buffer_size": args.buffer_size,
+        "eval_every": args.eval_every,
+        "eval_episodes": args.eval_episodes,
+        "save_buffer": args.save_buffers,
+        **FIXED,
+    }
 
 
 def ours_sweep(args: argparse.Namespace) -> Sweep:
     """The td3_rl side: a sweep with the shared settings in ``<out>/ours``."""
     s = shared_settings(args)
     lr, hidden = s.pop("lr"), tuple(s.pop("hidden_sizes"))
-    overrides = {**s, "hidden_sizes": hidden, "lr_actor": lr, "lr_critic": lr,
-                 "total_steps": args.steps, "checkpoint_every": args.checkpoint_every}
+    overrides = {
+        **s,
+        "hidden_sizes": hidden,
+        "lr_actor": lr,
+        "lr_critic": lr,
+        "total_steps": args.steps,
+        "checkpoint_every": args.checkpoint_every,
+    }
     if args.frames_per_batch is not None:
         overrides["frames_per_batch"] = args.frames_per_batch
     return Sweep(args.task, list(args.seeds), overrides=overrides, sweep_dir=args.out / "ours")
@@ -153,9 +183,11 @@ def sb3_jobs(args: argparse.Namespace, threads: int) -> list[Job]:
         run_dir = args.out / "sb3" / f"seed{seed}"
         saved = _read_json(run_dir / "config.json")
         if saved is not None:
-            diffs = [f"{k}: saved {saved.get(k)!r}, given {settings.get(k)!r}"
-                     for k in sorted(set(saved) | set(settings))
-                     if k not in SB3_NOT_IDENTITY and saved.get(k) != settings.get(k)]
+            diffs = [
+                f"{k}: saved {saved.get(k)!r}, given {settings.get(k)!r}"
+                for k in sorted(set(saved) | set(settings))
+                if k not in SB3_NOT_IDENTITY and saved.get(k) != settings.get(k)
+            ]
             if diffs:
                 raise SweepError(f"{run_dir} was run with other settings ({'; '.join(diffs)}); use another --out")
         done = _sb3_done(run_dir)
@@ -184,17 +216,28 @@ def sb3_jobs(args: argparse.Namespace, threads: int) -> list[Job]:
 
             argv = [sys.executable, str(Path(__file__).resolve()), "--sb3-worker", str(run_dir)]
         n = str(config["threads"])
-        jobs.append(Job(f"sb3 seed {seed}", run_dir, args.steps, argv, status, finished, before,
-                        env={"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n}))
+        jobs.append(
+            Job(
+                f"sb3 seed {seed}",
+                run_dir,
+                args.steps,
+                argv,
+                status,
+                finished,
+                before,
+                env={"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n},
+            )
+        )
     return jobs
 
 
-def evaluate_gym(predict: Callable[[np.ndarray], np.ndarray], env: Any, episodes: int, seed: int,
-                 max_steps: int = 100_000) -> tuple[float, float]:
+def evaluate_gym(
+    predict: Callable[[np.ndarray], np.ndarray], env: Any, episodes: int, seed: int, max_steps: int = 100_000
+) -> tuple[float, float]:
     """Mean and (population) std of the returns of ``episodes`` episodes of a gymnasium env.
 
     The env gets one reset with ``seed``, then one plain reset per episode, which
-    gives the start states ``td3_rl.evaluate.evaluate_policy(..., seed=seed)`` sees.
+    gives the start states ``td3_rl.trainers.evaluate.evaluate_policy(..., seed=seed)`` sees.
 
     Example:
         >>> import gymnasium as gym
@@ -246,7 +289,7 @@ def run_sb3(run_dir: Path) -> None:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.noise import NormalActionNoise
 
-    from td3_rl.envs import resolve_env_id
+    from td3_rl.envs.tasks import resolve_env_id
 
     c = json.loads((run_dir / "config.json").read_text())
     torch.set_num_threads(int(c["threads"]))
@@ -269,13 +312,24 @@ def run_sb3(run_dir: Path) -> None:
         model.set_random_seed(int(c["seed"]) + done)
     else:
         model = TD3(
-            "MlpPolicy", env, learning_rate=c["lr"], buffer_size=c["buffer_size"],
-            learning_starts=c["init_random_steps"], batch_size=c["batch_size"], tau=c["tau"],
-            gamma=c["gamma"], train_freq=1, gradient_steps=1, action_noise=noise,
-            policy_delay=c["policy_delay"], target_policy_noise=c["policy_noise"],
+            "MlpPolicy",
+            env,
+            learning_rate=c["lr"],
+            buffer_size=c["buffer_size"],
+            learning_starts=c["init_random_steps"],
+            batch_size=c["batch_size"],
+            tau=c["tau"],
+            gamma=c["gamma"],
+            train_freq=1,
+            gradient_steps=1,
+            action_noise=noise,
+            policy_delay=c["policy_delay"],
+            target_policy_noise=c["policy_noise"],
             target_noise_clip=c["noise_clip"],
             policy_kwargs={"net_arch": list(c["hidden_sizes"]), "n_critics": c["num_critics"]},
-            device="cpu", seed=int(c["seed"]), verbose=0,
+            device="cpu",
+            seed=int(c["seed"]),
+            verbose=0,
         )
 
     class Evaluate(BaseCallback):
@@ -289,8 +343,12 @@ def run_sb3(run_dir: Path) -> None:
 
         def evaluate(self) -> None:
             t = self.model.num_timesteps
-            mean, std = evaluate_gym(lambda obs: self.model.predict(obs, deterministic=True)[0],
-                                     eval_env, int(c["eval_episodes"]), int(c["seed"]) + EVAL_SEED_OFFSET)
+            mean, std = evaluate_gym(
+                lambda obs: self.model.predict(obs, deterministic=True)[0],
+                eval_env,
+                int(c["eval_episodes"]),
+                int(c["seed"]) + EVAL_SEED_OFFSET,
+            )
             _append_row(evals, {"step": t, "mean_return": mean, "std_return": std})
             self.last = t
 
@@ -349,8 +407,12 @@ def comparison_table(out: Path, last: int = 10) -> str:
                 row.update({f"{lib}_{k}": r[k] for k in ("max_mean", "max_std", "last_mean", "last_std")})
         rows.append(row)
     columns = [("task", "task"), ("seeds td3_rl/SB3", "seeds"), ("steps td3_rl/SB3", "steps")]
-    columns += [(f"max avg return (Table 1), {LABELS[lib]}", (f"{lib}_max_mean", f"{lib}_max_std")) for lib in LIBRARIES]
-    columns += [(f"last-{last} avg return, {LABELS[lib]}", (f"{lib}_last_mean", f"{lib}_last_std")) for lib in LIBRARIES]
+    columns += [
+        (f"max avg return (Table 1), {LABELS[lib]}", (f"{lib}_max_mean", f"{lib}_max_std")) for lib in LIBRARIES
+    ]
+    columns += [
+        (f"last-{last} avg return, {LABELS[lib]}", (f"{lib}_last_mean", f"{lib}_last_std")) for lib in LIBRARIES
+    ]
     return markdown_table(rows, columns)
 
 
@@ -375,7 +437,13 @@ def plot_comparison(out: Path, png: Path) -> Path | None:
             for c in group:
                 ax.plot(c.steps, c.returns, lw=0.6, alpha=0.3, color=color)
             steps, mean, std = aggregate(group)
-            ax.plot(steps, mean, lw=1.8, color=color, label=f"{LABELS[lib]} ({len(group)} seed{'s' if len(group) != 1 else ''})")
+            ax.plot(
+                steps,
+                mean,
+                lw=1.8,
+                color=color,
+                label=f"{LABELS[lib]} ({len(group)} seed{'s' if len(group) != 1 else ''})",
+            )
             ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2)
         ax.set(title=task, xlabel="environment steps", ylabel="evaluation return (mean ± std across seeds)")
         ax.grid(alpha=0.3)
@@ -403,6 +471,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         with sweep_lock(args.out):
             if sweep:
                 sweep.record()  # refuses an ours/ folder of other settings
+
             # Threads depend on the worker count, which depends on the runs left to do.
             def plan(threads: int) -> list[Job]:
                 ours = sweep.jobs(threads) if sweep else []
@@ -412,8 +481,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             workers = args.workers or max(1, min(todo, cpu_count()))
             threads = args.threads or max(1, cpu_count() // workers)
             jobs = plan(threads)
-            print(f"bench_returns {args.out}: {args.task}, seeds {args.seeds}, {args.steps} steps, "
-                  f"{', '.join(LABELS[lib] for lib in libs)}; {workers} run(s) at a time, {threads} thread(s) each")
+            print(
+                f"bench_returns {args.out}: {args.task}, seeds {args.seeds}, {args.steps} steps, "
+                f"{', '.join(LABELS[lib] for lib in libs)}; {workers} run(s) at a time, {threads} thread(s) each"
+            )
             codes = run_jobs(jobs, workers, progress_every=args.progress_every)
     except SweepError as err:
         print(f"bench_returns: error: {err}", file=sys.stderr)

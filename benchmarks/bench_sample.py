@@ -21,8 +21,8 @@ from collections.abc import Callable
 import torch
 from tensordict import TensorDict
 
-from td3_rl.fast_sample import UniformBatchReader
-from td3_rl.replay import make_replay_buffer
+from td3_rl._fast.replay_reader import UniformBatchReader
+from td3_rl.data.replay import make_replay_buffer
 
 OBS, ACT = 26, 6
 
@@ -87,15 +87,20 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit("the reader does not read this buffer directly: nothing to compare")
     if not same_batch(rb, read):
         raise SystemExit("the reader's batch differs from sample()'s: the comparison would be meaningless")
-    rows: dict[str, Callable[[], object]] = {"td3_rl UniformBatchReader": read, "TensorDictReplayBuffer.sample()": rb.sample}
+    rows: dict[str, Callable[[], object]] = {
+        "td3_rl UniformBatchReader": read,
+        "TensorDictReplayBuffer.sample()": rb.sample,
+    }
     for fn in rows.values():  # warm-up
         time_per_call(fn, 100)
     times: dict[str, list[float]] = {name: [] for name in rows}
     for _ in range(args.repeats):
         for name, fn in rows.items():
             times[name].append(time_per_call(fn, args.calls))
-    print(f"batch {args.batch} from {args.filled} of {args.capacity} transitions, {args.threads} threads, "
-          f"{args.repeats} alternating repeats x {args.calls} samples; same batch for the same seed: yes")
+    print(
+        f"batch {args.batch} from {args.filled} of {args.capacity} transitions, {args.threads} threads, "
+        f"{args.repeats} alternating repeats x {args.calls} samples; same batch for the same seed: yes"
+    )
     print("| reader | µs / batch (median) | repeats |\n|---|---:|---|")
     med = {name: statistics.median(ts) for name, ts in times.items()}
     for name, ts in times.items():

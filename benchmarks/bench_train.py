@@ -9,7 +9,7 @@ medians over ``--repeats`` are reported with the ratios.
 
 Implementations:
 
-1. ``td3_rl``: ``td3_rl.training.build_trainer`` as the recipes run it;
+1. ``td3_rl``: ``td3_rl.trainers.training.build_trainer`` as the recipes run it;
 2. ``sb3``: Stable-Baselines3 TD3 with the same settings (``pip install .[bench]``);
 3. ``torchrl``: TorchRL's pieces as its docs assemble them: ``TD3Loss``,
    ``SoftUpdate``, ``Collector``, ``TensorDictReplayBuffer(LazyTensorStorage)``;
@@ -61,19 +61,40 @@ def _peak_rss_mib() -> float:
 
 
 # ---------------------------------------------------------------- td3_rl
-def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int, matmul_dtype: str = "float32",
-               compile_losses: bool = False, flush_denormal: bool = True, manual_grads: bool = True) -> dict:
+def run_td3_rl(
+    random_steps: int,
+    steps: int,
+    buffer: int,
+    frames_per_batch: int,
+    matmul_dtype: str = "float32",
+    compile_losses: bool = False,
+    flush_denormal: bool = True,
+    manual_grads: bool = True,
+) -> dict:
     from td3_rl import TD3Config
-    from td3_rl.training import build_trainer
+    from td3_rl.trainers.training import build_trainer
 
     marks: list[tuple[int, float]] = []
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TD3Config(
-            task="halfcheetah", total_steps=random_steps + steps, init_random_steps=random_steps,
-            batch_size=BATCH, hidden_sizes=HIDDEN, lr_actor=LR, lr_critic=LR, buffer_size=buffer,
-            frames_per_batch=frames_per_batch, eval_every=0, eval_episodes=1, checkpoint_every=0,
-            progress=False, run_dir=str(Path(tmp) / "run"), threads=2, matmul_dtype=matmul_dtype,
-            flush_denormal=flush_denormal, manual_grads=manual_grads,
+            task="halfcheetah",
+            total_steps=random_steps + steps,
+            init_random_steps=random_steps,
+            batch_size=BATCH,
+            hidden_sizes=HIDDEN,
+            lr_actor=LR,
+            lr_critic=LR,
+            buffer_size=buffer,
+            frames_per_batch=frames_per_batch,
+            eval_every=0,
+            eval_episodes=1,
+            checkpoint_every=0,
+            progress=False,
+            run_dir=str(Path(tmp) / "run"),
+            threads=2,
+            matmul_dtype=matmul_dtype,
+            flush_denormal=flush_denormal,
+            manual_grads=manual_grads,
         )
         trainer = build_trainer(cfg)
         if compile_losses:  # the hook calls the loss's methods, now compiled
@@ -115,11 +136,24 @@ def run_sb3(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -
             return True
 
     model = TD3(
-        "MlpPolicy", env, learning_rate=LR, buffer_size=buffer, learning_starts=random_steps,
-        batch_size=BATCH, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1,
+        "MlpPolicy",
+        env,
+        learning_rate=LR,
+        buffer_size=buffer,
+        learning_starts=random_steps,
+        batch_size=BATCH,
+        tau=0.005,
+        gamma=0.99,
+        train_freq=1,
+        gradient_steps=1,
         action_noise=NormalActionNoise(np.zeros(n_act), 0.1 * np.ones(n_act)),
-        policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5,
-        policy_kwargs={"net_arch": list(HIDDEN)}, device="cpu", seed=0, verbose=0,
+        policy_delay=2,
+        target_policy_noise=0.2,
+        target_noise_clip=0.5,
+        policy_kwargs={"net_arch": list(HIDDEN)},
+        device="cpu",
+        seed=0,
+        verbose=0,
     )
     model.learn(total_timesteps=random_steps + steps, callback=Mark())
     t1 = time.perf_counter()
@@ -144,8 +178,12 @@ def run_torchrl(random_steps: int, steps: int, buffer: int, frames_per_batch: in
         TensorDictModule(MLP(n_obs, n_act, num_cells=list(HIDDEN)), ["observation"], ["param"]),
         TanhModule(["param"], ["action"], spec=spec),
     )
-    critic = TensorDictModule(MLP(n_obs + n_act, 1, num_cells=list(HIDDEN)), ["observation", "action"], ["state_action_value"])
-    policy = TensorDictSequential(actor, AdditiveGaussianModule(spec, sigma_init=0.1, sigma_end=0.1, annealing_num_steps=1))
+    critic = TensorDictModule(
+        MLP(n_obs + n_act, 1, num_cells=list(HIDDEN)), ["observation", "action"], ["state_action_value"]
+    )
+    policy = TensorDictSequential(
+        actor, AdditiveGaussianModule(spec, sigma_init=0.1, sigma_end=0.1, annealing_num_steps=1)
+    )
     loss = TD3Loss(actor, critic, action_spec=spec, loss_function="l2")
     loss.make_value_estimator(gamma=0.99)
     updater = SoftUpdate(loss, tau=0.005)
@@ -153,7 +191,11 @@ def run_torchrl(random_steps: int, steps: int, buffer: int, frames_per_batch: in
     opt_pi = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=LR)
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(buffer), batch_size=BATCH)
     collector = Collector(
-        env, policy, frames_per_batch=frames_per_batch, total_frames=random_steps + steps, init_random_frames=random_steps
+        env,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=random_steps + steps,
+        init_random_frames=random_steps,
     )
     n_updates, t0, frames = 0, None, 0
     for batch in collector:
@@ -218,7 +260,13 @@ def run_plain(random_steps: int, steps: int, buffer: int, frames_per_batch: int)
                 a_t = torch.tanh(actor(torch.as_tensor(obs)))
                 a = (a_t + 0.1 * torch.randn(n_act)).clamp(-1, 1).numpy()
         obs2, r, term, trunc, _ = env.step(a)
-        S[ptr], A[ptr], R[ptr, 0], S2[ptr], ND[ptr, 0] = torch.as_tensor(obs), torch.as_tensor(a), r, torch.as_tensor(obs2), 1.0 - float(term)
+        S[ptr], A[ptr], R[ptr, 0], S2[ptr], ND[ptr, 0] = (
+            torch.as_tensor(obs),
+            torch.as_tensor(a),
+            r,
+            torch.as_tensor(obs2),
+            1.0 - float(term),
+        )
         ptr, size = (ptr + 1) % buffer, min(size + 1, buffer)
         obs = obs2
         if term or trunc:
@@ -269,9 +317,16 @@ def run_td3_rl_autograd(random_steps: int, steps: int, buffer: int, frames_per_b
     return run_td3_rl(random_steps, steps, buffer, frames_per_batch, manual_grads=False)
 
 
-RUNNERS = {"td3_rl": run_td3_rl, "sb3": run_sb3, "torchrl": run_torchrl, "plain": run_plain,
-           "td3_rl_bf16": run_td3_rl_bf16, "td3_rl_compile": run_td3_rl_compile,
-           "td3_rl_no_flush": run_td3_rl_no_flush, "td3_rl_autograd": run_td3_rl_autograd}
+RUNNERS = {
+    "td3_rl": run_td3_rl,
+    "sb3": run_sb3,
+    "torchrl": run_torchrl,
+    "plain": run_plain,
+    "td3_rl_bf16": run_td3_rl_bf16,
+    "td3_rl_compile": run_td3_rl_compile,
+    "td3_rl_no_flush": run_td3_rl_no_flush,
+    "td3_rl_autograd": run_td3_rl_autograd,
+}
 
 
 def _child(args: argparse.Namespace) -> None:
@@ -288,14 +343,24 @@ def child_result(cmd: list[str], what: str) -> dict:
     proc = subprocess.run(cmd, capture_output=True, text=True)
     for line in proc.stdout.splitlines():
         if line.startswith("RESULT "):
-            return json.loads(line[len("RESULT "):])
+            return json.loads(line[len("RESULT ") :])
     raise RuntimeError(f"{what} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
 
 
 def measure(impl: str, args: argparse.Namespace, buffer: int | None = None) -> dict:
     cmd = [
-        sys.executable, __file__, "--child", impl, "--random", str(args.random), "--steps", str(args.steps),
-        "--buffer", str(buffer or args.buffer), "--frames-per-batch", str(args.frames_per_batch),
+        sys.executable,
+        __file__,
+        "--child",
+        impl,
+        "--random",
+        str(args.random),
+        "--steps",
+        str(args.steps),
+        "--buffer",
+        str(buffer or args.buffer),
+        "--frames-per-batch",
+        str(args.frames_per_batch),
     ]
     return child_result(cmd, impl)
 
@@ -305,12 +370,19 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--random", type=int, default=1000, help="untimed uniform-random warm-up steps (default 1000)")
     p.add_argument("--steps", type=int, default=2000, help="timed training steps per measurement (default 2000)")
     p.add_argument("--buffer", type=int, default=1_000_000, help="replay capacity (default 1M)")
-    p.add_argument("--frames-per-batch", type=int, default=50, help="collection batch of the TorchRL-based loops (default 50)")
+    p.add_argument(
+        "--frames-per-batch", type=int, default=50, help="collection batch of the TorchRL-based loops (default 50)"
+    )
     p.add_argument("--repeats", type=int, default=3, help="alternating repeats; medians reported (default 3)")
-    p.add_argument("--only", nargs="+", choices=IMPLS, default=list(DEFAULT_IMPLS),
-                   help="implementations to run (default: the four fp32 ones; add td3_rl_bf16 for config matmul_dtype='bfloat16', "
-                        "td3_rl_compile for TD3Loss.compile_losses(), td3_rl_no_flush for flush_denormal=False, "
-                        "td3_rl_autograd for manual_grads=False)")
+    p.add_argument(
+        "--only",
+        nargs="+",
+        choices=IMPLS,
+        default=list(DEFAULT_IMPLS),
+        help="implementations to run (default: the four fp32 ones; add td3_rl_bf16 for config matmul_dtype='bfloat16', "
+        "td3_rl_compile for TD3Loss.compile_losses(), td3_rl_no_flush for flush_denormal=False, "
+        "td3_rl_autograd for manual_grads=False)",
+    )
     p.add_argument("--buffer-sweep", action="store_true", help="td3_rl at buffer 10k vs 1M instead")
     p.add_argument("--child", choices=IMPLS, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -323,26 +395,37 @@ def main(argv: list[str] | None = None) -> None:
         variants = [(impl, args.buffer) for impl in args.only]
     results: dict[tuple[str, int], list[dict]] = {v: [] for v in variants}
     for r in range(args.repeats):
-        order = variants[r % len(variants):] + variants[: r % len(variants)]
+        order = variants[r % len(variants) :] + variants[: r % len(variants)]
         for impl, buf in order:
             res = measure(impl, args, buf)
             results[(impl, buf)].append(res)
             extra = f", storage {res['buffer_mib']:.0f} MiB" if "buffer_mib" in res else ""
-            print(f"  repeat {r + 1}: {impl:11s} buffer {buf:>9,d}: {res['steps_per_s']:7.1f} steps/s, peak RSS {res['peak_rss_mib']:.0f} MiB{extra}", flush=True)
+            print(
+                f"  repeat {r + 1}: {impl:11s} buffer {buf:>9,d}: {res['steps_per_s']:7.1f} steps/s, peak RSS {res['peak_rss_mib']:.0f} MiB{extra}",
+                flush=True,
+            )
     med = {v: statistics.median(x["steps_per_s"] for x in rs) for v, rs in results.items()}
     rss = {v: max(x["peak_rss_mib"] for x in rs) for v, rs in results.items()}
     ref = ("td3_rl", args.buffer) if ("td3_rl", args.buffer) in results else next(iter(results))
     # The VM's speed drifts within a run; a ratio inside one repeat (all rows back to back)
     # cancels most of it, so the median of those is printed next to the ratio of medians.
-    per_repeat = {v: statistics.median(a["steps_per_s"] / b["steps_per_s"] for a, b in zip(results[ref], rs))
-                  for v, rs in results.items()}
+    per_repeat = {
+        v: statistics.median(a["steps_per_s"] / b["steps_per_s"] for a, b in zip(results[ref], rs))
+        for v, rs in results.items()
+    }
     print()
-    print(f"{TASK_ID}, hidden {HIDDEN}, batch {BATCH}, UTD 1, CPU, 2 threads; "
-          f"{args.random} random + {args.steps} timed steps; median of {args.repeats}")
-    print(f"| implementation | buffer | env steps/s | peak RSS (MiB) | {ref[0]} / this | same, median of per-repeat ratios |")
+    print(
+        f"{TASK_ID}, hidden {HIDDEN}, batch {BATCH}, UTD 1, CPU, 2 threads; "
+        f"{args.random} random + {args.steps} timed steps; median of {args.repeats}"
+    )
+    print(
+        f"| implementation | buffer | env steps/s | peak RSS (MiB) | {ref[0]} / this | same, median of per-repeat ratios |"
+    )
     print("|---|---:|---:|---:|---:|---:|")
     for (impl, buf), v in med.items():
-        print(f"| {impl} | {buf:,d} | {v:.1f} | {rss[(impl, buf)]:.0f} | {med[ref] / v:.2f} | {per_repeat[(impl, buf)]:.2f} |")
+        print(
+            f"| {impl} | {buf:,d} | {v:.1f} | {rss[(impl, buf)]:.0f} | {med[ref] / v:.2f} | {per_repeat[(impl, buf)]:.2f} |"
+        )
 
 
 if __name__ == "__main__":

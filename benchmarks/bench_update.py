@@ -27,8 +27,8 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
-from typing import Any
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -65,20 +65,31 @@ def make_batches(n: int, batch: int, seed: int = 0) -> list[TensorDict]:
 
 
 # ------------------------------------------------------------------ td3_rl
-def td3_rl_update(hidden: tuple[int, ...], lr: float, *, adam: str = "lean", compile_losses: bool = False,
-                  matmul_dtype: torch.dtype | None = None, manual_grads: bool | None = None) -> Callable[[TensorDict], None]:
+def td3_rl_update(
+    hidden: tuple[int, ...],
+    lr: float,
+    *,
+    adam: str = "lean",
+    compile_losses: bool = False,
+    matmul_dtype: torch.dtype | None = None,
+    manual_grads: bool | None = None,
+) -> Callable[[TensorDict], None]:
     """td3_rl's update as the trainer runs it (hand-written gradients).
 
     ``manual_grads=False`` (autograd's backward), ``adam="fused"|"foreach"`` (stock
     Adam) and ``compile_losses`` are the alternatives.
     """
-    from td3_rl import TD3Loss, TargetUpdater, make_actor, make_critic
-    from td3_rl.hooks import DelayedUpdateHook
-    from td3_rl.optim import make_optimizers
+    from td3_rl import TargetUpdater, TD3Loss, make_actor, make_critic
+    from td3_rl._fast.optim import make_optimizers
+    from td3_rl.trainers.hook import DelayedUpdateHook
 
     spec = Bounded(-1.0, 1.0, shape=(ACT,))
-    loss = TD3Loss(make_actor(spec, OBS, hidden_sizes=hidden), make_critic(spec, OBS, hidden_sizes=hidden),
-                   action_spec=spec, matmul_dtype=matmul_dtype)
+    loss = TD3Loss(
+        make_actor(spec, OBS, hidden_sizes=hidden),
+        make_critic(spec, OBS, hidden_sizes=hidden),
+        action_spec=spec,
+        matmul_dtype=matmul_dtype,
+    )
     if adam == "lean":
         opt_q, opt_pi = make_optimizers(loss, lr_critic=lr, lr_actor=lr)
     else:  # stock torch.optim.Adam, "fused" or "foreach"
@@ -87,8 +98,9 @@ def td3_rl_update(hidden: tuple[int, ...], lr: float, *, adam: str = "lean", com
         opt_pi = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=lr, **kw)
     if compile_losses:
         loss.compile_losses()
-    hook = DelayedUpdateHook(loss, opt_q, opt_pi, TargetUpdater(loss, tau=0.005), policy_delay=2,
-                             manual_grads=manual_grads)
+    hook = DelayedUpdateHook(
+        loss, opt_q, opt_pi, TargetUpdater(loss, tau=0.005), policy_delay=2, manual_grads=manual_grads
+    )
     return hook.step
 
 
@@ -107,7 +119,7 @@ def td3_rl_autograd_bmm_update(hidden: tuple[int, ...], lr: float) -> Callable[[
     Autograd makes each stacked weight gradient as ``(hᵀ g)ᵀ``, a transposed layout
     that costs a strided copy when it is accumulated; ``_BatchedLinear`` makes it as ``gᵀ h``.
     """
-    import td3_rl.networks as nets
+    import td3_rl.modules.networks as nets
 
     class AutogradBmm:
         apply = staticmethod(nets._batched_linear)
@@ -122,12 +134,15 @@ def td3_rl_stock_plumbing_update(hidden: tuple[int, ...], lr: float) -> Callable
     Parameters are read with ``TensorDictParams.get`` (not ``fused_mlp._direct_leaves``)
     and gradients cleared with the stock ``Optimizer.zero_grad`` (not ``LeanAdam``'s loop).
     """
-    import td3_rl.fused_mlp as fused
-    from td3_rl.optim import LeanAdam
+    import td3_rl._fast.fused_mlp as fused
+    from td3_rl._fast.optim import LeanAdam
 
     step = td3_rl_update(hidden, lr)
-    return _patched_during(step, (fused, "_direct_leaves", lambda params, keys: None),  # always the get() fallback
-                           (LeanAdam, "zero_grad", torch.optim.Optimizer.zero_grad))
+    return _patched_during(
+        step,
+        (fused, "_direct_leaves", lambda params, keys: None),  # always the get() fallback
+        (LeanAdam, "zero_grad", torch.optim.Optimizer.zero_grad),
+    )
 
 
 def td3_rl_fresh_buffers_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
@@ -137,11 +152,11 @@ def td3_rl_fresh_buffers_update(hidden: tuple[int, ...], lr: float) -> Callable[
     the activations' backward out of place (``threshold_backward`` / ``tanh_backward``
     allocating their result) instead of into the incoming gradient.
     """
-    import td3_rl.manual_grad as mg
+    import td3_rl._fast.manual_grad as mg
 
     step = td3_rl_update(hidden, lr)
     loss = step.__self__.loss_module
-    loss._workspaces = dict.fromkeys(loss._workspaces)  # None: the fresh-tensor path everywhere
+    loss._fused_calls.workspaces = dict.fromkeys(loss._fused_calls.workspaces)  # None: the fresh-tensor path everywhere
 
     def relu_fresh(g, out, threshold, grad_input):
         return mg._threshold_backward(g, out, threshold)
@@ -154,8 +169,11 @@ def td3_rl_fresh_buffers_update(hidden: tuple[int, ...], lr: float) -> Callable[
     return probe
 
 
-def _patched_during(step: Callable[[TensorDict], TensorDict], *patches: tuple[Any, str, Any]) -> Callable[[TensorDict], TensorDict]:
+def _patched_during(
+    step: Callable[[TensorDict], TensorDict], *patches: tuple[Any, str, Any]
+) -> Callable[[TensorDict], TensorDict]:
     """``step`` with each ``(owner, attribute, value)`` set for the call and restored after it."""
+
     def probe(batch: TensorDict) -> TensorDict:
         kept = [getattr(owner, name) for owner, name, _ in patches]
         for owner, name, value in patches:
@@ -177,8 +195,10 @@ def torchrl_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict],
 
     spec = Bounded(-1.0, 1.0, shape=(ACT,))
     loss = TD3Loss(
-        make_actor(spec, OBS, hidden_sizes=hidden), make_critic(spec, OBS, hidden_sizes=hidden),
-        action_spec=spec, loss_function="l2",
+        make_actor(spec, OBS, hidden_sizes=hidden),
+        make_critic(spec, OBS, hidden_sizes=hidden),
+        action_spec=spec,
+        loss_function="l2",
     )
     updater = SoftUpdate(loss, tau=0.005)
     opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=lr)
@@ -316,7 +336,8 @@ def implementations(args: argparse.Namespace, hidden: tuple[int, ...]) -> dict[s
     if args.bf16:
         rows["td3_rl, matmul_dtype=bfloat16"] = lambda: td3_rl_bf16_update(hidden, 1e-3)
         rows["td3_rl, bfloat16, autograd backward"] = lambda: td3_rl_update(
-            hidden, 1e-3, matmul_dtype=torch.bfloat16, manual_grads=False)
+            hidden, 1e-3, matmul_dtype=torch.bfloat16, manual_grads=False
+        )
     if args.probes:
         rows["td3_rl autograd, bmm backward (probe)"] = lambda: td3_rl_autograd_bmm_update(hidden, 1e-3)
         rows["td3_rl, stock fused Adam (probe)"] = lambda: td3_rl_update(hidden, 1e-3, adam="fused")
@@ -341,8 +362,22 @@ def _child(args: argparse.Namespace, make: Callable[[], Callable]) -> dict[str, 
 
 def _isolated(args: argparse.Namespace, name: str) -> tuple[float, float]:
     """One measurement of row ``name`` in a fresh process (its own heap and caches)."""
-    cmd = [sys.executable, __file__, "--child", name, "--hidden", *map(str, args.hidden), "--batch", str(args.batch),
-           "--threads", str(args.threads), "--updates", str(args.updates), "--warmup", str(args.warmup)]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--child",
+        name,
+        "--hidden",
+        *map(str, args.hidden),
+        "--batch",
+        str(args.batch),
+        "--threads",
+        str(args.threads),
+        "--updates",
+        str(args.updates),
+        "--warmup",
+        str(args.warmup),
+    ]
     cmd += ["--tune-malloc"] * args.tune_malloc + ["--bf16"] * args.bf16 + ["--probes"] * args.probes
     out = child_result(cmd, name)
     return out["ms"], out["faults"]
@@ -356,15 +391,28 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--updates", type=int, default=100, help="updates per timed block (default 100)")
     p.add_argument("--repeats", type=int, default=7, help="alternating repeats; medians are reported (default 7)")
     p.add_argument("--warmup", type=int, default=30, help="untimed updates per implementation first (default 30)")
-    p.add_argument("--bf16", action="store_true", help="also time td3_rl with bf16 hidden-layer matrix products (matmul_dtype=bfloat16), "
-                        "with hand-written gradients and with autograd")
-    p.add_argument("--probes", action="store_true",
-                   help="also time td3_rl's autograd path with autograd's bmm backward, td3_rl with stock fused / foreach Adam, "
-                        "and with torch.compile'd losses (which run on autograd): the alternatives")
-    p.add_argument("--tune-malloc", action="store_true",
-                   help="call td3_rl.tune_malloc() first: glibc keeps freed memory, for every row alike (no page-fault cycles)")
-    p.add_argument("--isolate", action="store_true",
-                   help="run every measurement in its own process (each row with its own heap), still alternating")
+    p.add_argument(
+        "--bf16",
+        action="store_true",
+        help="also time td3_rl with bf16 hidden-layer matrix products (matmul_dtype=bfloat16), "
+        "with hand-written gradients and with autograd",
+    )
+    p.add_argument(
+        "--probes",
+        action="store_true",
+        help="also time td3_rl's autograd path with autograd's bmm backward, td3_rl with stock fused / foreach Adam, "
+        "and with torch.compile'd losses (which run on autograd): the alternatives",
+    )
+    p.add_argument(
+        "--tune-malloc",
+        action="store_true",
+        help="call td3_rl.tune_malloc() first: glibc keeps freed memory, for every row alike (no page-fault cycles)",
+    )
+    p.add_argument(
+        "--isolate",
+        action="store_true",
+        help="run every measurement in its own process (each row with its own heap), still alternating",
+    )
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.tune_malloc:
@@ -390,15 +438,17 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
             time_updates(step, batches, args.warmup)
         measure = lambda name: time_and_count(impls[name], batches, args.updates)  # noqa: E731
     for r in range(args.repeats):
-        order = names[r % len(names):] + names[: r % len(names)]  # rotate who goes first
+        order = names[r % len(names) :] + names[: r % len(names)]  # rotate who goes first
         for name in order:
             ms, pf = measure(name)
             times[name].append(ms)
             faults[name].append(pf)
     med = {k: statistics.median(v) for k, v in times.items()}
-    print(f"TD3 update, CPU, {args.threads} threads, hidden {hidden}, batch {args.batch}, obs {OBS}, act {ACT}, "
-          f"malloc {'tuned (td3_rl.tune_malloc)' if args.tune_malloc else 'glibc defaults'}"
-          f"{', each measurement in its own process' if args.isolate else ''}")
+    print(
+        f"TD3 update, CPU, {args.threads} threads, hidden {hidden}, batch {args.batch}, obs {OBS}, act {ACT}, "
+        f"malloc {'tuned (td3_rl.tune_malloc)' if args.tune_malloc else 'glibc defaults'}"
+        f"{', each measurement in its own process' if args.isolate else ''}"
+    )
     print(f"{args.repeats} alternating repeats x {args.updates} updates; median ms/update (min-max)")
     print(f"{'implementation':40s} {'ms/update':>10s} {'range':>15s} {'td3_rl / this':>14s} {'faults/update':>14s}")
     for k in names:

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).parents[1]))
-from td3_rl.checkpoint import load_latest  # noqa: E402
+from td3_rl.trainers.checkpoint import load_latest  # noqa: E402
 
 TINY = torch.finfo(torch.float32).tiny
 
@@ -47,7 +47,9 @@ def main(argv: list[str] | None = None) -> None:
     for run, payload in zip(args.runs, payloads):
         print(f"{run} (step {payload['step']}):")
         for name, (sub, zero, total) in moment_shares(payload).items():
-            print(f"  {name:18s} subnormal {100 * sub / max(total, 1):5.1f}%, zero {100 * zero / max(total, 1):5.1f}% of {total}")
+            print(
+                f"  {name:18s} subnormal {100 * sub / max(total, 1):5.1f}%, zero {100 * zero / max(total, 1):5.1f}% of {total}"
+            )
     if args.compare:
         a, b = (pl["loss"] for pl in payloads)
         same = a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

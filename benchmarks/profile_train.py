@@ -41,10 +41,13 @@ import sys
 import tempfile
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
+
+from td3_rl._fast import manual_update
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_train import child_result  # noqa: E402
@@ -79,24 +82,42 @@ class PhaseTimer:
                 self.seconds[name] += time.perf_counter() - start
                 self.calls[name] += 1
 
+        timed.__wrapped_by_profile__ = fn  # so a second profile in this process wraps the original
         return timed
 
 
-def profile(random_steps: int, steps: int, buffer: int, threads: int,
-            flush_denormal: bool = True, manual_grads: bool = True,
-            interleave_grads: bool = False, interleave_sample: bool = False) -> tuple[PhaseTimer, float, int]:
+def profile(
+    random_steps: int,
+    steps: int,
+    buffer: int,
+    threads: int,
+    flush_denormal: bool = True,
+    manual_grads: bool = True,
+    interleave_grads: bool = False,
+    interleave_sample: bool = False,
+) -> tuple[PhaseTimer, float, int]:
     """Train once; return the timer, the timed window's seconds and its env steps."""
     from td3_rl import TD3Config
-    from td3_rl.training import build_trainer
+    from td3_rl.trainers.training import build_trainer
 
     timer = PhaseTimer()
     window: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TD3Config(
-            task="halfcheetah", total_steps=random_steps + steps, init_random_steps=random_steps,
-            batch_size=BATCH, hidden_sizes=HIDDEN, buffer_size=buffer, eval_every=0, eval_episodes=1,
-            checkpoint_every=0, progress=False, run_dir=str(Path(tmp) / "run"), threads=threads,
-            flush_denormal=flush_denormal, manual_grads=manual_grads,
+            task="halfcheetah",
+            total_steps=random_steps + steps,
+            init_random_steps=random_steps,
+            batch_size=BATCH,
+            hidden_sizes=HIDDEN,
+            buffer_size=buffer,
+            eval_every=0,
+            eval_episodes=1,
+            checkpoint_every=0,
+            progress=False,
+            run_dir=str(Path(tmp) / "run"),
+            threads=threads,
+            flush_denormal=flush_denormal,
+            manual_grads=manual_grads,
         )
         trainer = build_trainer(cfg)
         run = trainer.td3
@@ -105,23 +126,33 @@ def profile(random_steps: int, steps: int, buffer: int, threads: int,
         rb.extend = timer.wrap("replay extend", rb.extend)
         reader = run.batch_reader  # the trainer's training batches (its fallback is rb.sample)
         if interleave_sample:  # each reader under its own name
-            reads = {"UniformBatchReader": timer.wrap("replay sample, UniformBatchReader", reader.sample),
-                     "sample()": timer.wrap("replay sample, sample()", rb.sample)}
+            reads = {
+                "UniformBatchReader": timer.wrap("replay sample, UniformBatchReader", reader.sample),
+                "sample()": timer.wrap("replay sample, sample()", rb.sample),
+            }
             use = {"reader": "UniformBatchReader"}
             reader.sample = lambda: reads[use["reader"]]()
         else:
             reader.sample = timer.wrap("replay sample", reader.sample)
         if interleave_grads:  # the updates of each path under their own name
             timed = {mode: timer.wrap(f"update, {mode}", hook.step) for mode in ("hand-written gradients", "autograd")}
-            hook.step = lambda *a, **k: timed["autograd" if hook.manual_grads is False else "hand-written gradients"](*a, **k)
+            hook.step = lambda *a, **k: timed["autograd" if hook.manual_grads is False else "hand-written gradients"](
+                *a, **k
+            )
         else:
             hook.step = timer.wrap("update", hook.step)
         loss.value_loss = timer.wrap("update: critic loss forward", loss.value_loss)
         loss.actor_loss = timer.wrap("update: actor loss forward", loss.actor_loss)
-        loss.value_loss_with_grads = timer.wrap("update: critic loss and its gradients (hand-written)",
-                                                loss.value_loss_with_grads)
-        loss.actor_loss_with_grads = timer.wrap("update: actor loss and its gradients (hand-written)",
-                                                loss.actor_loss_with_grads)
+        for name in ("value", "actor"):  # the hook looks these up at every step
+            fn = getattr(manual_update, f"{name}_loss_with_grads")
+            setattr(
+                manual_update,
+                f"{name}_loss_with_grads",
+                timer.wrap(
+                    f"update: {'critic' if name == 'value' else 'actor'} loss and its gradients (hand-written)",
+                    getattr(fn, "__wrapped_by_profile__", fn),
+                ),
+            )
         hook.critic_optimizer.step = timer.wrap("update: critic Adam", hook.critic_optimizer.step)
         hook.actor_optimizer.step = timer.wrap("update: actor Adam", hook.actor_optimizer.step)
         hook.target_updater.step = timer.wrap("update: soft update", hook.target_updater.step)
@@ -164,8 +195,19 @@ COMPARISONS = {
 
 
 def _child_ms(args: argparse.Namespace, flag: str) -> dict[str, float]:
-    cmd = [sys.executable, __file__, "--json", "--random", str(args.random), "--steps", str(args.steps),
-           "--buffer", str(args.buffer), "--threads", str(args.threads)] + ([flag] if flag else [])
+    cmd = [
+        sys.executable,
+        __file__,
+        "--json",
+        "--random",
+        str(args.random),
+        "--steps",
+        str(args.steps),
+        "--buffer",
+        str(args.buffer),
+        "--threads",
+        str(args.threads),
+    ] + ([flag] if flag else [])
     return child_result(cmd, "profile child")
 
 
@@ -174,14 +216,16 @@ def compare(args: argparse.Namespace, what: str) -> None:
     settings = COMPARISONS[what]
     runs: dict[int, list[dict[str, float]]] = {0: [], 1: []}
     for r in range(args.repeats):
-        for i in ((0, 1) if r % 2 == 0 else (1, 0)):
+        for i in (0, 1) if r % 2 == 0 else (1, 0):
             ms = _child_ms(args, settings[i][0])
             runs[i].append(ms)
             print(f"  repeat {r + 1}, {settings[i][1]}: {1e3 / ms['total']:.1f} steps/s", flush=True)
     names = list(dict.fromkeys([*runs[0][0], *runs[1][0]]))  # phases of either setting
     med = {i: {n: statistics.median(m.get(n, 0.0) for m in ms) for n in names} for i, ms in runs.items()}
-    print(f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
-          f"{args.steps} steps after {args.random} random; median of {args.repeats}")
+    print(
+        f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
+        f"{args.steps} steps after {args.random} random; median of {args.repeats}"
+    )
     print(f"| phase | ms / env step, {settings[0][1]} | {settings[1][1]} | {settings[1][1]} / {settings[0][1]} |")
     print("|---|---:|---:|---:|")
     for name in names:
@@ -193,8 +237,11 @@ def compare(args: argparse.Namespace, what: str) -> None:
 # What --interleave-* alternates batch by batch: (profile() keyword, what switches, the two timed names).
 INTERLEAVED = {
     "grads": ("interleave_grads", "the gradient path", ("update, hand-written gradients", "update, autograd")),
-    "sample": ("interleave_sample", "the replay reader (both draw the same batch)",
-               ("replay sample, UniformBatchReader", "replay sample, sample()")),
+    "sample": (
+        "interleave_sample",
+        "the replay reader (both draw the same batch)",
+        ("replay sample, UniformBatchReader", "replay sample, sample()"),
+    ),
 }
 
 
@@ -209,35 +256,62 @@ def interleave(args: argparse.Namespace, what: str) -> None:
     timer, elapsed, n = profile(args.random, args.steps, args.buffer, args.threads, **{keyword: True})
     per_call = {k: 1e3 * timer.seconds[k] / timer.calls[k] for k in names}
     step_ms = 1e3 * elapsed / n
-    print(f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
-          f"{args.steps} steps after {args.random} random, {switched} switched at every batch; "
-          f"a training step took {step_ms:.3f} ms")
+    print(
+        f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
+        f"{args.steps} steps after {args.random} random, {switched} switched at every batch; "
+        f"a training step took {step_ms:.3f} ms"
+    )
     print("| setting | calls | ms / call |\n|---|---:|---:|")
     for k in names:
         print(f"| {_setting(k)} | {timer.calls[k]} | {per_call[k]:.3f} |")
     first, second = (per_call[k] for k in names)
-    print(f"{_setting(names[0])} / {_setting(names[1])}: {first / second:.3f}; the difference is "
-          f"{100 * (second - first) / step_ms:.1f}% of a training step")
+    print(
+        f"{_setting(names[0])} / {_setting(names[1])}: {first / second:.3f}; the difference is "
+        f"{100 * (second - first) / step_ms:.1f}% of a training step"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--random", type=int, default=1000, help="untimed uniform-random warm-up steps (default 1000)")
-    p.add_argument("--steps", type=int, default=2000, help="training steps (default 2000; the first batch's collection and the last batch's updates are untimed)")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=2000,
+        help="training steps (default 2000; the first batch's collection and the last batch's updates are untimed)",
+    )
     p.add_argument("--buffer", type=int, default=1_000_000, help="replay capacity (default 1M)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-    p.add_argument("--no-flush", action="store_true", help="flush_denormal=False: compute on subnormal floats (PyTorch's default)")
-    p.add_argument("--autograd", action="store_true", help="manual_grads=False: autograd's backward instead of the hand-written one")
-    p.add_argument("--compare-flush", action="store_true",
-                   help="run both flush settings in fresh processes, alternating, and print the ratios")
-    p.add_argument("--compare-grads", action="store_true",
-                   help="the same for hand-written gradients (the default) against autograd")
-    p.add_argument("--interleave-grads", action="store_true",
-                   help="one run, switching between hand-written gradients and autograd at every batch; "
-                        "prints the ms per update of each")
-    p.add_argument("--interleave-sample", action="store_true",
-                   help="one run, switching between td3_rl's UniformBatchReader and the buffer's sample() at "
-                        "every batch (the same batches); prints the µs per batch of each")
+    p.add_argument(
+        "--no-flush", action="store_true", help="flush_denormal=False: compute on subnormal floats (PyTorch's default)"
+    )
+    p.add_argument(
+        "--autograd",
+        action="store_true",
+        help="manual_grads=False: autograd's backward instead of the hand-written one",
+    )
+    p.add_argument(
+        "--compare-flush",
+        action="store_true",
+        help="run both flush settings in fresh processes, alternating, and print the ratios",
+    )
+    p.add_argument(
+        "--compare-grads",
+        action="store_true",
+        help="the same for hand-written gradients (the default) against autograd",
+    )
+    p.add_argument(
+        "--interleave-grads",
+        action="store_true",
+        help="one run, switching between hand-written gradients and autograd at every batch; "
+        "prints the ms per update of each",
+    )
+    p.add_argument(
+        "--interleave-sample",
+        action="store_true",
+        help="one run, switching between td3_rl's UniformBatchReader and the buffer's sample() at "
+        "every batch (the same batches); prints the µs per batch of each",
+    )
     p.add_argument("--repeats", type=int, default=3, help="repeats of --compare-flush / --compare-grads (default 3)")
     p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -248,16 +322,24 @@ def main(argv: list[str] | None = None) -> None:
     if args.interleave_grads or args.interleave_sample:
         return interleave(args, "grads" if args.interleave_grads else "sample")
     torch.manual_seed(0)
-    timer, elapsed, n = profile(args.random, args.steps, args.buffer, args.threads, flush_denormal=not args.no_flush,
-                                manual_grads=not args.autograd)
+    timer, elapsed, n = profile(
+        args.random,
+        args.steps,
+        args.buffer,
+        args.threads,
+        flush_denormal=not args.no_flush,
+        manual_grads=not args.autograd,
+    )
     ms = phase_ms(timer, elapsed, n)
     if args.json:
         print("RESULT " + json.dumps(ms), flush=True)
         return
-    print(f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
-          f"subnormals {'computed' if args.no_flush else 'flushed'}, "
-          f"{'autograd' if args.autograd else 'hand-written gradients'}: "
-          f"{n} timed env steps, {n / elapsed:.1f} steps/s (profiling wrappers included)")
+    print(
+        f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
+        f"subnormals {'computed' if args.no_flush else 'flushed'}, "
+        f"{'autograd' if args.autograd else 'hand-written gradients'}: "
+        f"{n} timed env steps, {n / elapsed:.1f} steps/s (profiling wrappers included)"
+    )
     print("| phase | ms / env step | share |")
     print("|---|---:|---:|")
     total = ms.pop("total")

@@ -9,8 +9,8 @@ An episode ends when the torso falls (terminal) or after 1000 steps (truncation)
 Results go to runs/ant/seed<seed>/ (config.json, evaluations.csv, checkpoints/).
 """
 
+from td3_rl import TD3Config
 from td3_rl.cli import run_recipe
-from td3_rl.config import TD3Config
 
 CONFIG = TD3Config(
     task="ant",

@@ -10,8 +10,8 @@ the TD3 target bootstraps through (a truncation, not a terminal state).
 Results go to runs/halfcheetah/seed<seed>/ (config.json, evaluations.csv, checkpoints/).
 """
 
+from td3_rl import TD3Config
 from td3_rl.cli import run_recipe
-from td3_rl.config import TD3Config
 
 CONFIG = TD3Config(
     task="halfcheetah",

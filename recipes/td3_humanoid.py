@@ -10,8 +10,8 @@ is a first look, a real attempt needs several million (--total-steps 5e6).
 Results go to runs/humanoid/seed<seed>/ (config.json, evaluations.csv, checkpoints/).
 """
 
+from td3_rl import TD3Config
 from td3_rl.cli import run_recipe
-from td3_rl.config import TD3Config
 
 CONFIG = TD3Config(
     task="humanoid",

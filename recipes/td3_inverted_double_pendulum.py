@@ -9,8 +9,8 @@ The maximum return is about 9350 (the SB2 zoo model reaches 9358).
 Results go to runs/inverted_double_pendulum/seed<seed>/ (config.json, evaluations.csv, checkpoints/).
 """
 
+from td3_rl import TD3Config
 from td3_rl.cli import run_recipe
-from td3_rl.config import TD3Config
 
 CONFIG = TD3Config(
     task="inverted_double_pendulum",

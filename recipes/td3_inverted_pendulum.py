@@ -10,8 +10,8 @@ The task is usually solved well before 1M steps; --total-steps 100000 is plenty 
 Results go to runs/inverted_pendulum/seed<seed>/ (config.json, evaluations.csv, checkpoints/).
 """
 
+from td3_rl import TD3Config
 from td3_rl.cli import run_recipe
-from td3_rl.config import TD3Config
 
 CONFIG = TD3Config(
     task="inverted_pendulum",

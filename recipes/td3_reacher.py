@@ -9,8 +9,8 @@ Episodes are 150 steps (time limit, a truncation); returns are small (18 counts 
 Results go to runs/reacher/seed<seed>/ (config.json, evaluations.csv, checkpoints/).
 """
 
+from td3_rl import TD3Config
 from td3_rl.cli import run_recipe
-from td3_rl.config import TD3Config
 
 CONFIG = TD3Config(
     task="reacher",

@@ -1,42 +1,70 @@
 """td3_rl: TD3 (Twin Delayed DDPG) as reusable TorchRL components.
 
-Pieces are imported lazily so that ``import td3_rl`` stays cheap and a worker
-process that only needs an env does not pay for the rest.
+The tiers, each a subpackage:
+
+* :mod:`td3_rl.objectives` - the algorithm: :class:`TD3Loss`, soft/hard target updates;
+* :mod:`td3_rl.modules` - actor, critic and critic-ensemble builders, exploration noise;
+* :mod:`td3_rl.trainers` - :class:`DelayedUpdateHook`, :class:`TD3Config`, :func:`train`,
+  checkpoints, evaluation;
+* :mod:`td3_rl.envs` - the task table and :func:`make_env`;
+* :mod:`td3_rl.data` - replay buffers;
+* :mod:`td3_rl.cli` - the ``td3-rl`` command, sweeps, tables and plots;
+* ``td3_rl._fast`` - private pieces that exist only for speed.
+
+Names are imported lazily, so ``import td3_rl`` stays cheap and a worker process that
+only needs an env does not pay for the rest.
 """
 
 from __future__ import annotations
 
 import importlib
+import warnings
 from typing import Any
+
+from td3_rl._lazy import lazy_exports
 
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "TD3Loss": "td3_rl.loss",
-    "make_actor": "td3_rl.networks",
-    "make_critic": "td3_rl.networks",
-    "make_critic_ensemble": "td3_rl.networks",
-    "AdditiveGaussianExploration": "td3_rl.exploration",
-    "soft_update_": "td3_rl.target",
-    "hard_update_": "td3_rl.target",
-    "TargetUpdater": "td3_rl.target",
-    "LeanAdam": "td3_rl.optim",
-    "make_optimizers": "td3_rl.optim",
-    "UniformBatchReader": "td3_rl.fast_sample",
-    "tune_malloc": "td3_rl.allocator",
-    "set_flush_denormal": "td3_rl.denormal",
-    "DelayedUpdateHook": "td3_rl.hooks",
-    "TD3Config": "td3_rl.config",
-    "train": "td3_rl.training",
-    "build_trainer": "td3_rl.training",
-    "make_env": "td3_rl.envs",
-    "TASKS": "td3_rl.envs",
+    "TD3Loss": "td3_rl.objectives.td3",
+    "soft_update_": "td3_rl.objectives.target_update",
+    "hard_update_": "td3_rl.objectives.target_update",
+    "TargetUpdater": "td3_rl.objectives.target_update",
+    "make_actor": "td3_rl.modules.networks",
+    "make_critic": "td3_rl.modules.networks",
+    "make_critic_ensemble": "td3_rl.modules.networks",
+    "AdditiveGaussianExploration": "td3_rl.modules.exploration",
+    "DelayedUpdateHook": "td3_rl.trainers.hook",
+    "TD3Config": "td3_rl.trainers.config",
+    "train": "td3_rl.trainers.training",
+    "build_trainer": "td3_rl.trainers.training",
+    "load_policy": "td3_rl.trainers.checkpoint",
+    "make_env": "td3_rl.envs.tasks",
+    "TASKS": "td3_rl.envs.tasks",
+    "make_replay_buffer": "td3_rl.data.replay",
+}
+
+# Speed internals that the top level once exported: still importable from here, with a
+# warning, since they are private now (td3_rl._fast) and may change without notice.
+_INTERNALS = {
+    "LeanAdam": "td3_rl._fast.optim",
+    "make_optimizers": "td3_rl._fast.optim",
+    "UniformBatchReader": "td3_rl._fast.replay_reader",
+    "tune_malloc": "td3_rl._fast.allocator",
+    "set_flush_denormal": "td3_rl._fast.denormal",
 }
 
 __all__ = [*_EXPORTS, "__version__"]
+_public_getattr, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 
 def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module 'td3_rl' has no attribute {name!r}")
+    if name in _INTERNALS:
+        warnings.warn(
+            f"td3_rl.{name} is a private speed internal; import it from {_INTERNALS[name]} "
+            "(it may change without notice)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return getattr(importlib.import_module(_INTERNALS[name]), name)
+    return _public_getattr(name)

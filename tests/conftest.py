@@ -16,7 +16,7 @@ def pytest_configure(config: pytest.Config) -> None:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    from td3_rl.replay import prioritized_available
+    from td3_rl.data.replay import prioritized_available
 
     if prioritized_available():
         return

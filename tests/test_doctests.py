@@ -11,7 +11,7 @@ import pytest
 
 import td3_rl
 
-MODULES = sorted(m.name for m in pkgutil.iter_modules(td3_rl.__path__, "td3_rl."))
+MODULES = sorted(m.name for m in pkgutil.walk_packages(td3_rl.__path__, "td3_rl.") if m.name != "td3_rl.cli.__main__")
 
 
 @pytest.mark.parametrize("name", MODULES)

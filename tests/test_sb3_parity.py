@@ -20,11 +20,11 @@ from tensordict import TensorDict
 sb3 = pytest.importorskip("stable_baselines3")
 from stable_baselines3.common.logger import configure  # noqa: E402
 from stable_baselines3.common.type_aliases import ReplayBufferSamples  # noqa: E402
-
-from td3_rl import TD3Loss, TargetUpdater, make_actor, make_critic, make_optimizers  # noqa: E402
-from td3_rl.hooks import DelayedUpdateHook  # noqa: E402
 from torchrl.data import Bounded  # noqa: E402
 from torchrl.objectives import ValueEstimators  # noqa: E402
+
+from td3_rl import TargetUpdater, TD3Loss, make_actor, make_critic, make_optimizers  # noqa: E402
+from td3_rl.trainers.hook import DelayedUpdateHook  # noqa: E402
 
 OBS, ACT, HIDDEN, BATCH, UPDATES = 7, 3, (32, 24), 16, 6
 
@@ -47,8 +47,11 @@ class _FixedBatches:
         self.i += 1
         assert batch_size == b.shape[0]
         return ReplayBufferSamples(
-            observations=b["observation"], actions=b["action"], next_observations=b["next", "observation"],
-            dones=b["next", "terminated"].float(), rewards=b["next", "reward"],
+            observations=b["observation"],
+            actions=b["action"],
+            next_observations=b["next", "observation"],
+            dones=b["next", "terminated"].float(),
+            rewards=b["next", "reward"],
         )
 
 
@@ -58,15 +61,22 @@ def _batches(n: int) -> list[TensorDict]:
     for _ in range(n):
         terminated = torch.rand(BATCH, 1, generator=g) < 0.2
         truncated = ~terminated & (torch.rand(BATCH, 1, generator=g) < 0.2)
-        out.append(TensorDict({
-            "observation": torch.randn(BATCH, OBS, generator=g),
-            "action": torch.rand(BATCH, ACT, generator=g) * 2 - 1,
-            "next": {
-                "observation": torch.randn(BATCH, OBS, generator=g),
-                "reward": torch.randn(BATCH, 1, generator=g),
-                "terminated": terminated, "truncated": truncated, "done": terminated | truncated,
-            },
-        }, [BATCH]))
+        out.append(
+            TensorDict(
+                {
+                    "observation": torch.randn(BATCH, OBS, generator=g),
+                    "action": torch.rand(BATCH, ACT, generator=g) * 2 - 1,
+                    "next": {
+                        "observation": torch.randn(BATCH, OBS, generator=g),
+                        "reward": torch.randn(BATCH, 1, generator=g),
+                        "terminated": terminated,
+                        "truncated": truncated,
+                        "done": terminated | truncated,
+                    },
+                },
+                [BATCH],
+            )
+        )
     return out
 
 
@@ -87,8 +97,15 @@ def _ours_from(model) -> tuple[TD3Loss, DelayedUpdateHook]:
     for ours, theirs in zip(critics, model.critic.q_networks):
         _copy_linears(theirs, ours.module)
     # The loss copies the online weights into its targets here, as SB3 does at init.
-    loss = TD3Loss(actor, critics, action_spec=spec, num_qvalue_nets=2, policy_noise=model.target_policy_noise,
-                   noise_clip=model.target_noise_clip, loss_function="l2")
+    loss = TD3Loss(
+        actor,
+        critics,
+        action_spec=spec,
+        num_qvalue_nets=2,
+        policy_noise=model.target_policy_noise,
+        noise_clip=model.target_noise_clip,
+        loss_function="l2",
+    )
     loss.make_value_estimator(ValueEstimators.TD0, gamma=model.gamma)
     critic_opt, actor_opt = make_optimizers(loss, lr_critic=1e-3, lr_actor=1e-3)
     hook = DelayedUpdateHook(loss, critic_opt, actor_opt, TargetUpdater(loss, tau=model.tau), policy_delay=2)
@@ -104,25 +121,48 @@ def _assert_same(loss: TD3Loss, model, step: int) -> None:
         for i in (0, 2, 4):
             for kind in ("weight", "bias"):
                 ours = params["module", "0", str(i), kind]
-                torch.testing.assert_close(ours, getattr(mu[i], kind), rtol=1e-5, atol=1e-6,
-                                           msg=lambda m: f"{name} layer {i} {kind} after update {step}: {m}")
-    for params, nets, name in [(loss.qvalue_network_params, model.critic.q_networks, "critic"),
-                               (loss.target_qvalue_network_params, model.critic_target.q_networks, "target critic")]:
+                torch.testing.assert_close(
+                    ours,
+                    getattr(mu[i], kind),
+                    rtol=1e-5,
+                    atol=1e-6,
+                    msg=lambda m: f"{name} layer {i} {kind} after update {step}: {m}",
+                )
+    for params, nets, name in [
+        (loss.qvalue_network_params, model.critic.q_networks, "critic"),
+        (loss.target_qvalue_network_params, model.critic_target.q_networks, "target critic"),
+    ]:
         for c, net in enumerate(nets):
             for i in (0, 2, 4):
                 for kind in ("weight", "bias"):
                     ours = params["module", str(i), kind][c]
-                    torch.testing.assert_close(ours, getattr(net[i], kind), rtol=1e-5, atol=1e-6,
-                                               msg=lambda m: f"{name} {c} layer {i} {kind} after update {step}: {m}")
+                    torch.testing.assert_close(
+                        ours,
+                        getattr(net[i], kind),
+                        rtol=1e-5,
+                        atol=1e-6,
+                        msg=lambda m: f"{name} {c} layer {i} {kind} after update {step}: {m}",
+                    )
 
 
 def test_update_matches_stable_baselines3_step_for_step():
     from stable_baselines3 import TD3
 
     torch.manual_seed(0)
-    model = TD3("MlpPolicy", _Spaces(), learning_rate=1e-3, batch_size=BATCH, tau=0.005, gamma=0.99,
-                policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5,
-                policy_kwargs={"net_arch": list(HIDDEN), "n_critics": 2}, device="cpu", seed=0)
+    model = TD3(
+        "MlpPolicy",
+        _Spaces(),
+        learning_rate=1e-3,
+        batch_size=BATCH,
+        tau=0.005,
+        gamma=0.99,
+        policy_delay=2,
+        target_policy_noise=0.2,
+        target_noise_clip=0.5,
+        policy_kwargs={"net_arch": list(HIDDEN), "n_critics": 2},
+        device="cpu",
+        seed=0,
+    )
     model.set_logger(configure(None, []))
     loss, hook = _ours_from(model)
     batches = _batches(UPDATES)
@@ -138,7 +178,9 @@ def test_update_matches_stable_baselines3_step_for_step():
         _assert_same(loss, model, k)
     assert hook.num_actor_updates == UPDATES // 2 and model._n_updates == UPDATES
     # The comparison covered updates that moved the networks.
-    assert (loss.actor_network_params["module", "0", "0", "weight"] - start["module", "0", "0", "weight"]).abs().max() > 1e-4
+    assert (
+        loss.actor_network_params["module", "0", "0", "weight"] - start["module", "0", "0", "weight"]
+    ).abs().max() > 1e-4
 
 
 def test_collected_transitions_match_stable_baselines3():
@@ -151,16 +193,23 @@ def test_collected_transitions_match_stable_baselines3():
     """
     from stable_baselines3 import TD3
 
-    from td3_rl.collector import TransitionCollector
-    from td3_rl.envs import make_env, register_pybullet, resolve_env_id
+    from td3_rl._fast.collector import TransitionCollector
+    from td3_rl.envs.tasks import make_env, register_pybullet, resolve_env_id
 
     steps, limit, seed = 400, 12, 3
     actions = np.random.default_rng(0).uniform(-1, 1, (steps, 3)).astype(np.float32)
 
     env = make_env("hopper", seed=seed, max_episode_steps=limit)
     actor = make_actor(env.action_spec, env.observation_spec, hidden_sizes=(8,))
-    collector = TransitionCollector(env, actor, frames_per_batch=steps, total_frames=steps,
-                                    init_random_frames=steps, exploration_noise=0.1, seed=seed)
+    collector = TransitionCollector(
+        env,
+        actor,
+        frames_per_batch=steps,
+        total_frames=steps,
+        init_random_frames=steps,
+        exploration_noise=0.1,
+        seed=seed,
+    )
     queue = iter(actions)
     collector._random_action = lambda: next(queue)  # the warm-up draw, replaced by our sequence
     ours = collector.collect(steps)
@@ -171,8 +220,16 @@ def test_collected_transitions_match_stable_baselines3():
     # PyBullet's first reset loads the robot and leaves the potential behind the first
     # step's reward term; make_env's seeding already reset our env once, so reset SB3's once.
     sb3_env.reset(seed=seed)
-    model = TD3("MlpPolicy", sb3_env, learning_starts=steps + 1, buffer_size=steps, action_noise=None,
-                policy_kwargs={"net_arch": [8]}, device="cpu", seed=seed)
+    model = TD3(
+        "MlpPolicy",
+        sb3_env,
+        learning_starts=steps + 1,
+        buffer_size=steps,
+        action_noise=None,
+        policy_kwargs={"net_arch": [8]},
+        device="cpu",
+        seed=seed,
+    )
     queue_sb3 = iter(actions)
     model.action_space.sample = lambda: next(queue_sb3)
     model.learn(total_timesteps=steps)

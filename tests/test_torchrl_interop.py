@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded, LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
@@ -50,7 +49,10 @@ class _TrainerView:
 def test_torchrl_stepper_softupdate_and_prioritized_buffer_drive_our_loss():
     loss, data = _loss_and_data()
     rb = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(100), sampler=PrioritizedSampler(100, alpha=0.6, beta=0.4), batch_size=16, priority_key="td_error"
+        storage=LazyTensorStorage(100),
+        sampler=PrioritizedSampler(100, alpha=0.6, beta=0.4),
+        batch_size=16,
+        priority_key="td_error",
     )
     rb.extend(data)
     opt_pi = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-3)
@@ -85,8 +87,13 @@ def test_real_torchrl_trainer_runs_our_loss():
     opt_pi = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-3)
     opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=1e-3)
     trainer = Trainer(
-        collector=collector, total_frames=150, frame_skip=1, optim_steps_per_batch=3, loss_module=loss,
-        optimization_stepper=TD3OptimizationStepper(opt_pi, opt_q), target_net_updater=SoftUpdate(loss, tau=0.01),
+        collector=collector,
+        total_frames=150,
+        frame_skip=1,
+        optim_steps_per_batch=3,
+        loss_module=loss,
+        optimization_stepper=TD3OptimizationStepper(opt_pi, opt_q),
+        target_net_updater=SoftUpdate(loss, tau=0.01),
         progress_bar=False,
     )
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=32)

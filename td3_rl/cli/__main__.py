@@ -1,0 +1,7 @@
+"""``python -m td3_rl.cli`` runs the ``td3-rl`` command."""
+
+import sys
+
+from td3_rl.cli.app import main
+
+sys.exit(main())

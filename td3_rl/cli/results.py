@@ -1,0 +1,317 @@
+"""Learning curves of finished or running runs: load, aggregate, tabulate, plot.
+
+A run folder holds ``config.json`` and ``evaluations.csv`` (columns
+``step,mean_return,std_return``: one row per periodic deterministic evaluation).
+Runs are grouped by a config field (the task by default) and aggregated across
+seeds the way the TD3 paper reports them:
+
+* Table 1 ("max average return"): at every evaluation point take the mean return
+  across seeds; report the maximum over points, with the std across seeds there.
+* Table 2 ("last 10"): each seed's mean over its last 10 evaluations; report the
+  mean and std of that across seeds.
+
+Stds across seeds are population stds (``ddof=0``), as ``numpy.std``.
+
+Example:
+    >>> import tempfile, json, pathlib
+    >>> root = pathlib.Path(tempfile.mkdtemp())
+    >>> for seed, offset in enumerate([0.0, 10.0]):
+    ...     run = root / f"seed{seed}"
+    ...     run.mkdir()
+    ...     _ = (run / "config.json").write_text(json.dumps({"task": "hopper", "seed": seed}))
+    ...     rows = "".join(f"{s},{r + offset},1.0\\n" for s, r in [(0, 5), (5000, 30), (10000, 20)])
+    ...     _ = (run / "evaluations.csv").write_text("step,mean_return,std_return\\n" + rows)
+    >>> row = summarize([root])[0]
+    >>> row["task"], row["runs"], row["max_mean"], row["max_std"], row["max_step"]
+    ('hopper', 2, 35.0, 5.0, 5000)
+    >>> print(markdown_table([row]))
+    | task | runs | steps | max avg return | step of max | last-10 avg return |
+    |---|---|---|---|---|---|
+    | hopper | 2 | 10000 | 35.0 ± 5.0 | 5000 | 23.3 ± 5.0 |
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "EVALUATIONS_FILE",
+    "Curve",
+    "find_runs",
+    "load_curve",
+    "load_curves",
+    "aggregate",
+    "max_average_return",
+    "last_evaluations_return",
+    "summarize",
+    "markdown_table",
+    "plot_runs",
+]
+
+EVALUATIONS_FILE = "evaluations.csv"
+
+
+@dataclass(frozen=True)
+class Curve:
+    """The evaluation curve of one run.
+
+    Attributes:
+        run_dir: the run folder.
+        config: the run's ``config.json`` as a dict (empty if missing).
+        steps: env steps of each evaluation (int array, increasing).
+        returns: mean evaluation return at each step.
+        stds: std of the episode returns within each evaluation.
+    """
+
+    run_dir: Path
+    config: dict[str, Any]
+    steps: np.ndarray = field(repr=False)
+    returns: np.ndarray = field(repr=False)
+    stds: np.ndarray = field(repr=False)
+
+    @property
+    def task(self) -> str:
+        """The task from the config, or the folder name when there is no config."""
+        return str(self.config.get("task", self.run_dir.name))
+
+
+def find_runs(paths: Iterable[str | Path]) -> list[Path]:
+    """Expand paths into run folders: a folder with ``evaluations.csv`` is a run;
+    any other folder stands for the runs found below it (e.g. ``runs/hopper``).
+
+    Raises:
+        FileNotFoundError: a path does not exist, or holds no run at all.
+    """
+    runs: list[Path] = []
+    for p in map(Path, paths):
+        if not p.is_dir():
+            raise FileNotFoundError(f"run folder not found: {p}")
+        if (p / EVALUATIONS_FILE).is_file():
+            runs.append(p)
+            continue
+        below = sorted(f.parent for f in p.rglob(EVALUATIONS_FILE))
+        if not below:
+            raise FileNotFoundError(f"no {EVALUATIONS_FILE} in {p} or below it (has the run evaluated yet?)")
+        runs.extend(below)
+    return runs
+
+
+def load_curve(run_dir: str | Path) -> Curve:
+    """Read one run's ``evaluations.csv`` (and ``config.json`` if present).
+
+    Raises:
+        FileNotFoundError: the folder or its ``evaluations.csv`` is missing.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / EVALUATIONS_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"no {EVALUATIONS_FILE} in {run_dir}")
+    with path.open(newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r.get("step")]
+    rows.sort(key=lambda r: int(float(r["step"])))
+    cfg_path = run_dir / "config.json"
+    config = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
+    return Curve(
+        run_dir=run_dir,
+        config=config,
+        steps=np.array([int(float(r["step"])) for r in rows], dtype=np.int64),
+        returns=np.array([float(r["mean_return"]) for r in rows], dtype=np.float64),
+        stds=np.array([float(r.get("std_return") or "nan") for r in rows], dtype=np.float64),
+    )
+
+
+def load_curves(run_dirs: Iterable[str | Path], key: str | Callable[[Curve], str] = "task") -> dict[str, list[Curve]]:
+    """Load runs (see :func:`find_runs`) and group them by a config field or a function.
+
+    Runs without any evaluation yet are left out. Groups keep first-seen order.
+    """
+    if callable(key):
+        group_of = key
+    else:
+        from td3_rl.trainers.config import TD3Config
+
+        default = TD3Config.fill_defaults({}).get(key)  # once, not per run
+        group_of = lambda c: c.task if key == "task" else str(c.config.get(key, default))  # noqa: E731
+    groups: dict[str, list[Curve]] = {}
+    for run in find_runs(run_dirs):
+        curve = load_curve(run)
+        if len(curve.steps):
+            groups.setdefault(group_of(curve), []).append(curve)
+    return groups
+
+
+def aggregate(curves: Sequence[Curve]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(steps, mean, std)`` across runs at the evaluation steps all runs share.
+
+    Runs of one protocol evaluate at the same steps; a run still in progress only
+    shortens the common range. Runs whose steps never coincide are interpolated
+    onto the first run's steps within the range they all cover.
+
+    Raises:
+        ValueError: no curves, or curves that do not overlap at all.
+    """
+    if not curves:
+        raise ValueError("no curves to aggregate")
+    common = curves[0].steps
+    for c in curves[1:]:
+        common = np.intersect1d(common, c.steps)
+    if len(common):
+        values = np.stack([c.returns[np.searchsorted(c.steps, common)] for c in curves])
+    else:
+        lo, hi = max(c.steps[0] for c in curves), min(c.steps[-1] for c in curves)
+        common = curves[0].steps[(curves[0].steps >= lo) & (curves[0].steps <= hi)]
+        if not len(common):
+            raise ValueError("the runs' evaluation steps do not overlap")
+        values = np.stack([np.interp(common, c.steps, c.returns) for c in curves])
+    return common, values.mean(axis=0), values.std(axis=0)
+
+
+def max_average_return(curves: Sequence[Curve]) -> tuple[float, float, int]:
+    """Table 1 metric: ``(max over steps of the mean across runs, std there, that step)``."""
+    steps, mean, std = aggregate(curves)
+    i = int(np.argmax(mean))
+    return float(mean[i]), float(std[i]), int(steps[i])
+
+
+def last_evaluations_return(curves: Sequence[Curve], last: int = 10) -> tuple[float, float]:
+    """Table 2 metric: mean and std across runs of each run's mean over its last ``last`` evaluations."""
+    per_run = np.array([c.returns[-last:].mean() for c in curves])
+    return float(per_run.mean()), float(per_run.std())
+
+
+def summarize(
+    run_dirs: Iterable[str | Path], key: str | Callable[[Curve], str] = "task", last: int = 10
+) -> list[dict[str, Any]]:
+    """One row per group: ``task`` (the group), ``runs``, ``steps`` (last common step),
+    ``max_mean``, ``max_std``, ``max_step`` (Table 1) and ``last_mean``, ``last_std`` (Table 2).
+
+    Raises:
+        FileNotFoundError: see :func:`find_runs`.
+        ValueError: no run has evaluated yet.
+    """
+    groups = load_curves(run_dirs, key)
+    if not groups:
+        raise ValueError("no run has any evaluation yet")
+    rows = []
+    for name, curves in groups.items():
+        steps, _, _ = aggregate(curves)
+        max_mean, max_std, max_step = max_average_return(curves)
+        last_mean, last_std = last_evaluations_return(curves, last)
+        rows.append(
+            {
+                "task": name,
+                "runs": len(curves),
+                "steps": int(steps[-1]),
+                "max_mean": max_mean,
+                "max_std": max_std,
+                "max_step": max_step,
+                "last_mean": last_mean,
+                "last_std": last_std,
+            }
+        )
+    return rows
+
+
+# header, then how to print a row: a key, or a (mean key, std key) pair printed as "m ± s"
+_COLUMNS: list[tuple[str, str | tuple[str, str]]] = [
+    ("task", "task"),
+    ("runs", "runs"),
+    ("steps", "steps"),
+    ("max avg return", ("max_mean", "max_std")),
+    ("step of max", "max_step"),
+    ("last-10 avg return", ("last_mean", "last_std")),
+]
+
+
+def _cell(value: Any, digits: int) -> str:
+    return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
+
+
+def markdown_table(
+    rows: Sequence[dict[str, Any]],
+    columns: Sequence[tuple[str, str | tuple[str, str]]] | None = None,
+    digits: int = 1,
+) -> str:
+    """A GitHub-Markdown table of :func:`summarize` rows (or any dicts, given ``columns``).
+
+    Args:
+        rows: the rows.
+        columns: ``(header, key)`` or ``(header, (mean_key, std_key))`` pairs; the
+            default shows the :func:`summarize` fields. Missing keys print empty.
+        digits: decimals of float values.
+    """
+    columns = list(columns or _COLUMNS)
+    lines = ["| " + " | ".join(h for h, _ in columns) + " |", "|" + "---|" * len(columns)]
+    for row in rows:
+        cells = []
+        for _, spec in columns:
+            if isinstance(spec, tuple):
+                m, s = row.get(spec[0]), row.get(spec[1])
+                cells.append("" if m is None else f"{_cell(float(m), digits)} ± {_cell(float(s or 0.0), digits)}")
+            else:
+                cells.append("" if row.get(spec) is None else _cell(row[spec], digits))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_runs(
+    run_dirs: Iterable[str | Path],
+    out_png: str | Path,
+    *,
+    key: str | Callable[[Curve], str] = "task",
+    title: str | None = None,
+) -> Path:
+    """Plot evaluation return vs env steps, one panel per group, mean ± std band across runs.
+
+    Each run is drawn as a thin line under its group's mean. Uses matplotlib's Agg
+    canvas directly, so it works headless and leaves pyplot's backend alone.
+
+    Returns:
+        The path of the written PNG.
+
+    Raises:
+        FileNotFoundError: see :func:`find_runs`.
+        ValueError: no run has evaluated yet.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import FuncFormatter
+
+    steps_fmt = FuncFormatter(lambda x, _: f"{x / 1e6:g}M" if abs(x) >= 1e6 else f"{x / 1e3:g}k" if x else "0")
+
+    groups = load_curves(run_dirs, key)
+    if not groups:
+        raise ValueError("no run has any evaluation yet")
+    n = len(groups)
+    ncols = min(n, 3)
+    nrows = -(-n // ncols)
+    fig = Figure(figsize=(5.0 * ncols, 3.6 * nrows), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
+    for ax, (name, curves) in zip(axes, groups.items()):
+        for c in curves:
+            ax.plot(c.steps, c.returns, lw=0.7, alpha=0.35, color="C0")
+        steps, mean, std = aggregate(curves)
+        ax.plot(steps, mean, lw=1.8, color="C0", label=f"mean of {len(curves)} run(s)")
+        ax.fill_between(steps, mean - std, mean + std, color="C0", alpha=0.2, label="± std across runs")
+        ax.set_title(name)
+        ax.set_xlabel("environment steps")
+        ax.xaxis.set_major_formatter(steps_fmt)
+        ax.set_ylabel("evaluation return")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize="small")
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    if title:
+        fig.suptitle(title)
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    return out

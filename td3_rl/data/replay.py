@@ -1,0 +1,151 @@
+"""Replay-buffer factory: flat transitions in a TorchRL ``TensorDictReplayBuffer``.
+
+Storage is in memory (``LazyTensorStorage``, the default) or memory-mapped on disk
+(``LazyMemmapStorage`` under the run folder); sampling is uniform or prioritized
+(``PrioritizedSampler``, priorities from the critics' TD error under
+``"td_error"``). Samplers draw from torch's global generator, so
+``torch.manual_seed`` makes the sampled indices reproducible, and a checkpoint's
+torch RNG state carries them across a resume.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from td3_rl.data.replay import make_replay_buffer
+    >>> rb = make_replay_buffer(capacity=100, batch_size=4)
+    >>> _ = rb.extend(TensorDict({"x": torch.arange(10.0)}, [10]))
+    >>> _ = torch.manual_seed(0); a = rb.sample()["x"]
+    >>> _ = torch.manual_seed(0); b = rb.sample()["x"]
+    >>> bool(torch.equal(a, b)), len(rb)
+    (True, 10)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import PrioritizedSampler, RandomSampler
+
+if TYPE_CHECKING:
+    from td3_rl.trainers.config import TD3Config
+
+__all__ = ["make_replay_buffer", "prioritized_available", "TorchSeededPrioritizedSampler", "PRIORITY_KEY"]
+
+PRIORITY_KEY = "td_error"
+
+
+def prioritized_available() -> bool:
+    """Whether torchrl's compiled segment trees (needed by PrioritizedSampler) load."""
+    try:
+        from torchrl._torchrl import MinSegmentTreeFp32, SumSegmentTreeFp32  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class TorchSeededPrioritizedSampler(PrioritizedSampler):
+    """A ``PrioritizedSampler`` whose CPU draws come from torch's global generator.
+
+    Without a generator, torchrl's sampler draws its CPU sampling mass from numpy's
+    global RNG, which ``torch.manual_seed`` does not touch. Handing it
+    ``torch.default_generator`` through ``ReplayBuffer.set_rng`` would not last (the
+    buffer's ``load_state_dict`` swaps in a private copy), so the default is
+    resolved here, at every draw. An explicit generator still wins.
+    """
+
+    _explicit_rng: torch.Generator | None = None
+
+    @property
+    def _rng(self) -> torch.Generator | None:  # type: ignore[override]
+        if self._explicit_rng is not None:
+            return self._explicit_rng
+        # CUDA trees draw with torch.rand on their device: already torch-seeded.
+        return torch.default_generator if self.device.type == "cpu" else None
+
+    @_rng.setter
+    def _rng(self, value: torch.Generator | None) -> None:
+        self._explicit_rng = value
+
+
+def make_replay_buffer(
+    config: TD3Config | None = None,
+    *,
+    capacity: int | None = None,
+    batch_size: int | None = None,
+    storage: str | None = None,
+    prioritized: bool | None = None,
+    alpha: float | None = None,
+    beta: float | None = None,
+    scratch_dir: str | Path | None = None,
+    device: str | torch.device | None = None,
+) -> TensorDictReplayBuffer:
+    """A replay buffer for flat ``[N]`` transitions.
+
+    Every keyword overrides the matching config field; without a config the
+    defaults of :class:`~td3_rl.trainers.config.TD3Config` apply.
+
+    Args:
+        config: a TD3 config (fields ``buffer_size``, ``batch_size``,
+            ``buffer_storage``, ``prioritized``, ``priority_alpha``,
+            ``priority_beta``, ``device``, ``resolved_run_dir``).
+        capacity: maximum number of transitions (``buffer_size``).
+        batch_size: transitions per ``sample()`` (``batch_size``).
+        storage: ``"memory"`` or ``"memmap"`` (``buffer_storage``).
+        prioritized: prioritized replay with priorities from ``"td_error"``.
+        alpha: priority exponent (``priority_alpha``).
+        beta: importance-sampling exponent (``priority_beta``).
+        scratch_dir: folder of the memmap files; default ``<run_dir>/replay``.
+        device: device of in-memory storage (``device``); memmap stays on CPU.
+
+    Returns:
+        A ``TensorDictReplayBuffer`` whose ``sample()`` adds ``"index"`` (and, when
+        prioritized, ``"priority_weight"``) to each batch.
+
+    Raises:
+        ValueError: an out-of-range capacity, batch size or storage name.
+        RuntimeError: prioritized replay asked for but torchrl's compiled extension
+            does not load against the installed torch.
+    """
+    from td3_rl.trainers.config import TD3Config
+
+    cfg = config if config is not None else TD3Config()
+    capacity = int(cfg.buffer_size if capacity is None else capacity)
+    batch_size = int(cfg.batch_size if batch_size is None else batch_size)
+    storage = cfg.buffer_storage if storage is None else storage
+    prioritized = cfg.prioritized if prioritized is None else bool(prioritized)
+    alpha = cfg.priority_alpha if alpha is None else float(alpha)
+    beta = cfg.priority_beta if beta is None else float(beta)
+    device = cfg.device if device is None else device
+
+    if capacity < 1:
+        raise ValueError(f"replay capacity must be >= 1, got {capacity}")
+    if not 1 <= batch_size <= capacity:
+        raise ValueError(f"batch_size must lie in [1, capacity={capacity}], got {batch_size}")
+    if storage == "memory":
+        store = LazyTensorStorage(capacity, device=device)
+    elif storage == "memmap":
+        folder = Path(scratch_dir) if scratch_dir is not None else cfg.resolved_run_dir / "replay"
+        folder.mkdir(parents=True, exist_ok=True)
+        # existsok: a resumed run reopens the same scratch folder.
+        store = LazyMemmapStorage(capacity, scratch_dir=str(folder), existsok=True)
+    else:
+        raise ValueError(f"storage must be 'memory' or 'memmap', got {storage!r}")
+
+    if prioritized:
+        if not prioritized_available():
+            raise RuntimeError(
+                "prioritized replay needs torchrl's compiled extension (segment trees), which "
+                f"does not load against torch {torch.__version__}; install the torch build "
+                "torchrl was compiled for (see the Makefile: torch==2.14.1) or set prioritized=False"
+            )
+        sampler = TorchSeededPrioritizedSampler(capacity, alpha=alpha, beta=beta)
+    else:
+        sampler = RandomSampler()
+    return TensorDictReplayBuffer(
+        storage=store,
+        sampler=sampler,
+        batch_size=batch_size,
+        priority_key=PRIORITY_KEY,
+    )

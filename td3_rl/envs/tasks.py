@@ -1,0 +1,307 @@
+"""The PyBullet task table and :func:`make_env`.
+
+:data:`TASKS` maps a short task name (``"halfcheetah"``) to its gymnasium id,
+its observation and action sizes and a few notes; :func:`make_env` turns a task
+name, or any registered gymnasium id with a continuous action space, into a
+TorchRL env with the transforms every part of td3_rl expects::
+
+    TransformedEnv(GymWrapper(gymnasium env),
+                   Compose([DoubleToFloat]  (only if some spec is float64),
+                           StepCounter, RewardSum, InitTracker))
+
+Time limits come from gymnasium's ``TimeLimit`` and arrive as ``truncated``,
+never as ``terminated``, so the TD3 target bootstraps through them.
+
+Example:
+    >>> from td3_rl.envs.tasks import TASKS, make_env
+    >>> TASKS["hopper"].env_id, TASKS["hopper"].obs_dim, TASKS["hopper"].act_dim
+    ('HopperBulletEnv-v0', 15, 3)
+    >>> env = make_env("hopper", seed=0, max_episode_steps=5)
+    >>> td = env.rollout(10)
+    >>> td["next", "truncated"].squeeze(-1).tolist()
+    [False, False, False, False, True]
+    >>> td["next", "step_count"][-1].item(), td["next", "observation"].dtype
+    (5, torch.float32)
+    >>> env.close()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torchrl.envs import (
+    Compose,
+    DoubleToFloat,
+    EnvBase,
+    GymWrapper,
+    InitTracker,
+    RewardSum,
+    StepCounter,
+    TransformedEnv,
+)
+
+__all__ = ["TaskSpec", "TASKS", "register_pybullet", "resolve_env_id", "make_env", "render_frame"]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One row of the task table.
+
+    Attributes:
+        name: short name used on the command line and in run folders.
+        env_id: the gymnasium id registered by ``pybullet_envs_gymnasium``.
+        obs_dim: size of the flat observation vector.
+        act_dim: size of the action vector (every action lies in [-1, 1]).
+        max_episode_steps: the registered time limit (reported as truncation).
+        init_random_steps: suggested steps of uniform random actions before the
+            policy acts (TD3 paper: 1e4 for HalfCheetah and Ant, 1e3 otherwise).
+        notes: anything a user should know about the task.
+    """
+
+    name: str
+    env_id: str
+    obs_dim: int
+    act_dim: int
+    max_episode_steps: int = 1000
+    init_random_steps: int = 1_000
+    notes: str = ""
+
+
+TASKS: dict[str, TaskSpec] = {
+    t.name: t
+    for t in (
+        TaskSpec(
+            "halfcheetah",
+            "HalfCheetahBulletEnv-v0",
+            26,
+            6,
+            init_random_steps=10_000,
+            notes="Never terminates; every episode ends by the 1000-step time limit.",
+        ),
+        TaskSpec("ant", "AntBulletEnv-v0", 28, 8, init_random_steps=10_000, notes="Terminates when the torso falls."),
+        TaskSpec("walker2d", "Walker2DBulletEnv-v0", 22, 6, notes="Terminates when the walker falls."),
+        TaskSpec(
+            "hopper", "HopperBulletEnv-v0", 15, 3, notes="Terminates when the hopper falls; early episodes are short."
+        ),
+        # Not in the paper's table; 1e4 random steps as for the other large bodies.
+        TaskSpec(
+            "humanoid",
+            "HumanoidBulletEnv-v0",
+            44,
+            17,
+            init_random_steps=10_000,
+            notes="Hardest task; needs long runs (several million steps).",
+        ),
+        TaskSpec(
+            "inverted_pendulum",
+            "InvertedPendulumBulletEnv-v0",
+            5,
+            1,
+            notes="Reward 1 per balanced step: the maximum return is 1000.",
+        ),
+        TaskSpec(
+            "inverted_double_pendulum",
+            "InvertedDoublePendulumBulletEnv-v0",
+            9,
+            1,
+            notes="Maximum return about 9350 (SB2 zoo: 9358).",
+        ),
+        TaskSpec(
+            "reacher",
+            "ReacherBulletEnv-v0",
+            9,
+            2,
+            max_episode_steps=150,
+            notes="150-step time limit; returns are small (threshold 18).",
+        ),
+    )
+}
+
+
+# --------------------------------------------------------------------------
+# Quiet pybullet: its C library writes "pybullet build time: ..." to fd 2 when
+# imported and "argv[0]=" (twice) to fd 1 when an env connects to its server.
+# --------------------------------------------------------------------------
+def _libc_fflush() -> None:
+    """Flush C stdio buffers so buffered pybullet text lands while the fds point at /dev/null."""
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError, TypeError):  # no libc symbol table (e.g. Windows)
+        pass
+
+
+@contextlib.contextmanager
+def _quiet_fds(*fds: int) -> Iterator[None]:
+    """Point the given file descriptors (1 = stdout, 2 = stderr) at /dev/null in the block.
+
+    C code writes to fd 1 and 2 whatever ``sys.stdout`` is (pytest swaps
+    ``sys.stdout`` for an object whose ``fileno()`` raises), so the redirect targets
+    the descriptors themselves. A descriptor that cannot be duplicated (closed,
+    sandboxed) is left alone. Other threads' output is lost while the block runs,
+    so keep blocks short.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()  # Python text written before must not go to /dev/null
+        except (AttributeError, OSError, ValueError):
+            pass
+    saved: dict[int, int] = {}
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            for fd in fds:
+                try:
+                    saved[fd] = os.dup(fd)
+                    os.dup2(devnull, fd)
+                except OSError:
+                    saved.pop(fd, None)
+        finally:
+            os.close(devnull)
+        yield
+    finally:
+        _libc_fflush()
+        for fd, copy in saved.items():
+            os.dup2(copy, fd)
+            os.close(copy)
+
+
+class _QuietConnect(gym.Wrapper):
+    """Silence the reset that makes a pybullet env connect to its physics server.
+
+    pybullet envs connect lazily, on their first ``reset``, which may happen far
+    from :func:`make_env` (in a collector, in a worker process).
+    """
+
+    def reset(self, **kwargs):  # type: ignore[override]
+        if getattr(self.env.unwrapped, "physicsClientId", 0) < 0:
+            with _quiet_fds(1):
+                return self.env.reset(**kwargs)
+        return self.env.reset(**kwargs)
+
+
+def register_pybullet() -> None:
+    """Register the PyBullet tasks with gymnasium (idempotent, quiet).
+
+    ``pybullet_envs_gymnasium`` registers its ids as an import side effect; every
+    process that builds an env (ParallelEnv workers included) must run this, which
+    :func:`make_env` does. The old gym-based ``pybullet_envs`` is never imported.
+    """
+    if "pybullet_envs_gymnasium" in sys.modules:
+        return
+    with _quiet_fds(1, 2):  # only the build-time banner is printed here
+        import pybullet  # noqa: F401
+    import pybullet_envs_gymnasium  # noqa: F401  (registration side effect)
+
+
+def resolve_env_id(task: str) -> str:
+    """The gymnasium id of a task name from :data:`TASKS` or of a registered id.
+
+    Raises:
+        ValueError: ``task`` is neither a known task name nor a registered id.
+
+    Example:
+        >>> resolve_env_id("halfcheetah"), resolve_env_id("Pendulum-v1")
+        ('HalfCheetahBulletEnv-v0', 'Pendulum-v1')
+    """
+    register_pybullet()  # here, so that it runs in every process that builds an env
+    if task in TASKS:
+        return TASKS[task].env_id
+    if task in gym.registry:
+        return task
+    raise ValueError(f"unknown task {task!r}: use one of {', '.join(TASKS)} or a registered gymnasium id")
+
+
+def _float64_keys(env: EnvBase) -> list:
+    """Observation and reward keys whose spec is float64 (what DoubleToFloat must cast)."""
+    keys = [k for k, s in env.observation_spec.items(True, True) if s.dtype == torch.float64]
+    keys += [k for k in env.reward_keys if env.output_spec["full_reward_spec"][k].dtype == torch.float64]
+    return keys
+
+
+def make_env(
+    task: str,
+    *,
+    seed: int | None = None,
+    device: str | torch.device = "cpu",
+    from_pixels: bool = False,
+    pixels_only: bool = False,
+    max_episode_steps: int | None = None,
+    render: bool = False,
+) -> TransformedEnv:
+    """Build the TorchRL env of a task, with td3_rl's standard transforms.
+
+    Args:
+        task: a name from :data:`TASKS` (``"hopper"``) or any registered gymnasium
+            id with a continuous ``Box`` action space (``"Pendulum-v1"``).
+        seed: seed of the env (``None`` leaves it unseeded).
+        device: device of the env's output tensors.
+        from_pixels: add the rendered RGB frame as ``"pixels"`` to every observation.
+        pixels_only: with ``from_pixels``, drop the state observation.
+        max_episode_steps: override the registered time limit (still a truncation).
+        render: create the env with ``render_mode="rgb_array"`` so that
+            :func:`render_frame` can grab frames (for videos) without putting them
+            in the observation.
+
+    Returns:
+        ``TransformedEnv(GymWrapper(...), Compose(...))`` with ``step_count``,
+        ``episode_reward`` and ``is_init`` entries; float64 specs cast to float32.
+
+    Raises:
+        ValueError: unknown task, or an action space that is not continuous.
+
+    Example:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> env = make_env("inverted_pendulum", seed=1)
+        >>> check_env_specs(env)  # doctest: +ELLIPSIS
+        >>> env.action_spec.shape, env.observation_spec["observation"].shape
+        (torch.Size([1]), torch.Size([5]))
+        >>> env.close()
+    """
+    env_id = resolve_env_id(task)
+    kwargs: dict = {"disable_env_checker": True}
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = int(max_episode_steps)
+    if from_pixels or render:
+        kwargs["render_mode"] = "rgb_array"
+    gym_env = gym.make(env_id, **kwargs)
+    space = gym_env.action_space
+    if not (isinstance(space, gym.spaces.Box) and np.issubdtype(space.dtype, np.floating)):
+        gym_env.close()
+        raise ValueError(f"task {task!r} has a {type(space).__name__} action space; TD3 needs a continuous Box")
+    base = GymWrapper(_QuietConnect(gym_env), from_pixels=from_pixels, pixels_only=pixels_only, device=device)
+    transforms = [StepCounter(), RewardSum(), InitTracker()]
+    doubles = _float64_keys(base)
+    if doubles:
+        transforms.insert(0, DoubleToFloat(in_keys=doubles))
+    env = TransformedEnv(base, Compose(*transforms))
+    if seed is not None:
+        env.set_seed(int(seed))
+    return env
+
+
+def render_frame(env: EnvBase) -> np.ndarray:
+    """An RGB frame (``H x W x 3`` uint8) of the current state of an env from :func:`make_env`.
+
+    The env must have been made with ``render=True`` or ``from_pixels=True``.
+    PyBullet renders in software when headless (no display needed).
+
+    Example:
+        >>> env = make_env("reacher", render=True)
+        >>> _ = env.reset()
+        >>> render_frame(env).shape
+        (240, 320, 3)
+        >>> env.close()
+    """
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    gym_env = getattr(base, "_env", None)
+    if gym_env is None or getattr(gym_env, "render_mode", None) != "rgb_array":
+        raise ValueError("render_frame needs an env made with make_env(..., render=True)")
+    return np.asarray(gym_env.render(), dtype=np.uint8)

@@ -1,0 +1,352 @@
+"""Actor, critic and critic-ensemble builders for continuous control.
+
+The builders return :class:`tensordict.nn.TensorDictModule` objects with TorchRL's
+standard keys, so they plug into TorchRL losses, collectors and our
+:class:`~td3_rl.objectives.td3.TD3Loss` alike:
+
+* actor: ``"observation" -> "action"`` — an MLP with ReLU, a tanh output rescaled
+  to the action bounds;
+* critic: ``("observation", "action") -> "state_action_value"`` — an MLP on the
+  concatenated inputs;
+* critic ensemble: the same, with ``N`` critics held as stacked parameters and
+  evaluated in one batched pass (output ``[..., N]``), for reuse in other agents.
+
+Example:
+    >>> import torch
+    >>> from torchrl.data import Bounded
+    >>> from td3_rl.modules.networks import make_actor, make_critic
+    >>> spec = Bounded(low=-2.0, high=2.0, shape=(3,))
+    >>> actor = make_actor(spec, obs_dim=5, hidden_sizes=(32, 32))
+    >>> critic = make_critic(spec, obs_dim=5, hidden_sizes=(32, 32))
+    >>> from tensordict import TensorDict
+    >>> td = TensorDict({"observation": torch.randn(4, 5)}, batch_size=[4])
+    >>> td = critic(actor(td))
+    >>> td["action"].shape, td["state_action_value"].shape
+    (torch.Size([4, 3]), torch.Size([4, 1]))
+    >>> bool(td["action"].abs().max() <= 2.0)
+    True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Bounded, Composite, TensorSpec
+
+__all__ = [
+    "MLP",
+    "ScaleToBounds",
+    "ActorNet",
+    "EnsembleMLP",
+    "action_bounds",
+    "make_actor",
+    "make_critic",
+    "make_critic_ensemble",
+]
+
+
+def action_bounds(action_spec: TensorSpec, action_key="action") -> tuple[torch.Tensor, torch.Tensor]:
+    """``(low, high)`` float tensors of a Bounded action spec (or a Composite holding one).
+
+    Raises:
+        ValueError: the spec is not Bounded or has non-finite bounds.
+    """
+    if isinstance(action_spec, Composite):
+        action_spec = action_spec[action_key]
+    if not isinstance(action_spec, Bounded):
+        raise ValueError(f"TD3 needs a Bounded continuous action spec, got {type(action_spec).__name__}")
+    low = action_spec.space.low.detach().clone().float()
+    high = action_spec.space.high.detach().clone().float()
+    # A batched env spec repeats the bounds along the batch dims: keep one row.
+    while low.ndim > 1:
+        low, high = low[0], high[0]
+    if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+        raise ValueError("action bounds must be finite")
+    if (low > high).any():
+        raise ValueError("action spec has low > high")
+    return low, high
+
+
+def _feature_size(spec_or_size: int | TensorSpec, key="observation") -> int:
+    if isinstance(spec_or_size, int):
+        if spec_or_size < 1:
+            raise ValueError(f"obs_dim must be >= 1, got {spec_or_size}")
+        return spec_or_size
+    if isinstance(spec_or_size, Composite):
+        spec_or_size = spec_or_size[key]
+    if isinstance(spec_or_size, TensorSpec):
+        return int(spec_or_size.shape[-1])
+    raise TypeError(f"expected an int or a TensorSpec, got {type(spec_or_size).__name__}")
+
+
+class MLP(nn.Sequential):
+    """Linear layers with an activation between them; several inputs are concatenated.
+
+    A plain ``nn.Sequential`` underneath (layers ``0, 1, 2, ...``), which is what lets
+    :class:`~td3_rl.objectives.td3.TD3Loss` run it through its fused fast path.
+
+    Example:
+        >>> import torch
+        >>> net = MLP(5, 1, hidden_sizes=(8,))
+        >>> net(torch.randn(2, 3), torch.randn(2, 2)).shape
+        torch.Size([2, 1])
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        hidden_sizes: Sequence[int] = (400, 300),
+        activation: type[nn.Module] = nn.ReLU,
+    ) -> None:
+        sizes = [in_features, *hidden_sizes, out_features]
+        if any(int(s) < 1 for s in sizes):
+            raise ValueError(f"all layer sizes must be >= 1, got {sizes}")
+        layers: list[nn.Module] = []
+        for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+            layers.append(nn.Linear(n_in, n_out))
+            if i < len(sizes) - 2:
+                layers.append(activation())
+        super().__init__(*layers)
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, dim=-1)
+        return super().forward(x)
+
+
+class ScaleToBounds(nn.Module):
+    """Maps a tanh output in [-1, 1] onto ``[low, high]`` per dimension."""
+
+    def __init__(self, low: torch.Tensor, high: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("loc", (high + low) / 2)
+        self.register_buffer("scale", (high - low) / 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.addcmul(self.loc, torch.tanh(x), self.scale)
+
+
+class ActorNet(nn.Sequential):
+    """MLP followed by :class:`ScaleToBounds` (kept as a named pair for the fast path)."""
+
+    def __init__(self, mlp: MLP, squash: ScaleToBounds) -> None:
+        super().__init__(mlp, squash)
+
+
+def make_actor(
+    action_spec: TensorSpec,
+    obs_dim: int | TensorSpec,
+    *,
+    hidden_sizes: Sequence[int] = (400, 300),
+    observation_key="observation",
+    action_key="action",
+) -> TensorDictModule:
+    """A deterministic actor ``observation -> action`` within the spec's bounds."""
+    low, high = action_bounds(action_spec)
+    n_obs = _feature_size(obs_dim, observation_key)
+    net = ActorNet(MLP(n_obs, low.numel(), hidden_sizes), ScaleToBounds(low, high))
+    return TensorDictModule(net, in_keys=[observation_key], out_keys=[action_key])
+
+
+def make_critic(
+    action_spec: TensorSpec,
+    obs_dim: int | TensorSpec,
+    *,
+    hidden_sizes: Sequence[int] = (400, 300),
+    observation_key="observation",
+    action_key="action",
+    value_key="state_action_value",
+) -> TensorDictModule:
+    """One critic ``(observation, action) -> state_action_value`` (shape ``[..., 1]``)."""
+    low, _ = action_bounds(action_spec)
+    n_in = _feature_size(obs_dim, observation_key) + low.numel()
+    return TensorDictModule(
+        MLP(n_in, 1, hidden_sizes),
+        in_keys=[observation_key, action_key],
+        out_keys=[value_key],
+    )
+
+
+def ensemble_linear(
+    h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, out: torch.Tensor | None = None
+) -> torch.Tensor:
+    """One linear layer of ``N`` stacked networks: ``[B, in]`` (shared) or ``[N, B, in]`` -> ``[N, B, out]``.
+
+    Args:
+        h: the layer input, shared by all members (2-D) or one per member (3-D).
+        w: ``[N, out, in]`` (``nn.Linear`` layout, stacked).
+        b: ``[N, out]`` or None.
+        out: write the result here (no autograd): ``[B, N * out]`` for a shared
+            input, ``[N, B, out]`` otherwise (see :class:`~td3_rl._fast.workspace.Workspace`).
+
+    On a shared input this is one wide GEMM over the members' concatenated weights;
+    otherwise a batched GEMM.
+    """
+    n, out_f, in_f = w.shape
+    if h.dim() == 2:
+        wide = w.reshape(n * out_f, in_f).t()
+        flat = torch.mm(h, wide, out=out) if b is None else torch.addmm(b.reshape(-1), h, wide, out=out)
+        return flat.view(h.shape[0], n, out_f).transpose(0, 1)
+    if (
+        out is None
+        and torch.is_grad_enabled()
+        and (h.requires_grad or w.requires_grad or (b is not None and b.requires_grad))
+    ):
+        if torch._C._are_functorch_transforms_active():
+            return _BatchedLinearVmap.apply(h, w, b)
+        return _BatchedLinear.apply(h, w, b)
+    return _batched_linear(h, w, b, out)
+
+
+def _batched_linear(
+    h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, out: torch.Tensor | None = None
+) -> torch.Tensor:
+    if b is None:
+        return torch.bmm(h, w.transpose(1, 2), out=out)
+    return torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2), out=out)
+
+
+def _batched_linear_grads(ctx, g: torch.Tensor):
+    h, w = ctx.saved_tensors
+    need_h, need_w, need_b = ctx.needs_input_grad
+    grad_h = torch.bmm(g, w) if need_h else None
+    grad_w = torch.bmm(g.transpose(1, 2), h) if need_w else None
+    grad_b = g.sum(1) if need_b else None
+    return grad_h, grad_w, grad_b
+
+
+class _BatchedLinear(torch.autograd.Function):
+    """``h @ wᵀ + b`` over a stack of layers, with the weight gradient made in ``w``'s own layout.
+
+    Autograd's bmm backward yields ``∂L/∂wᵀ = hᵀ g`` and transposes it, which costs a
+    strided copy of every weight gradient when it is accumulated (≈ 5% of a TD3
+    update); ``gᵀ h`` gives the ``[N, out, in]`` gradient directly.
+
+    The ``forward(ctx, ...)`` form on purpose: with a separate ``setup_context``,
+    ``Function.apply`` binds the arguments through ``inspect.signature`` on every
+    call (1.64x the cost of a tiny layer's forward + backward here,
+    ``benchmarks/bench_batched_linear.py``). That form is kept in
+    :class:`_BatchedLinearVmap` for calls under ``torch.vmap``, which needs it.
+    """
+
+    @staticmethod
+    def forward(ctx, h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+        ctx.save_for_backward(h, w)
+        return _batched_linear(h, w, b)
+
+    backward = staticmethod(_batched_linear_grads)
+
+
+class _BatchedLinearVmap(torch.autograd.Function):
+    """:class:`_BatchedLinear` in the form ``torch.vmap`` accepts (``setup_context``)."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+        return _batched_linear(h, w, b)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        h, w, _ = inputs
+        ctx.save_for_backward(h, w)
+
+    backward = staticmethod(_batched_linear_grads)
+
+
+def ensemble_mlp(
+    x: torch.Tensor,
+    weights: Sequence[torch.Tensor],
+    biases: Sequence[torch.Tensor],
+    activation=torch.relu,
+) -> torch.Tensor:
+    """Evaluate ``N`` MLPs with stacked parameters on one shared input in one pass.
+
+    Args:
+        x: input of shape ``[B, in]`` shared by all members, or ``[N, B, in]``.
+        weights: per layer, ``[N, out, in]`` (``nn.Linear`` layout, stacked).
+        biases: per layer, ``[N, out]``.
+
+    Returns:
+        ``[N, B, out]``.
+    """
+    h = ensemble_linear(x, weights[0], biases[0])
+    for w, b in zip(weights[1:], biases[1:]):
+        h = ensemble_linear(activation(h), w, b)
+    return h
+
+
+class EnsembleMLP(nn.Module):
+    """``N`` MLPs of one shape with stacked parameters, evaluated in one batched pass.
+
+    ``forward(*inputs)`` concatenates its inputs and returns ``[..., N]`` (one value
+    per member), the layout TorchRL's ensemble critics use.
+
+    Example:
+        >>> import torch
+        >>> ens = EnsembleMLP(4, num_members=3, hidden_sizes=(16,))
+        >>> ens(torch.randn(7, 4)).shape
+        torch.Size([7, 3])
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        num_members: int = 2,
+        hidden_sizes: Sequence[int] = (400, 300),
+    ) -> None:
+        super().__init__()
+        if num_members < 1:
+            raise ValueError(f"num_members must be >= 1, got {num_members}")
+        members = [MLP(in_features, 1, hidden_sizes) for _ in range(num_members)]
+        linears = [[m for m in net if isinstance(m, nn.Linear)] for net in members]
+        self.weights = nn.ParameterList(
+            [nn.Parameter(torch.stack([ls[i].weight.detach() for ls in linears])) for i in range(len(linears[0]))]
+        )
+        self.biases = nn.ParameterList(
+            [nn.Parameter(torch.stack([ls[i].bias.detach() for ls in linears])) for i in range(len(linears[0]))]
+        )
+        self.num_members = num_members
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, dim=-1)
+        lead = x.shape[:-1]
+        flat = x.reshape(-1, x.shape[-1])
+        out = ensemble_mlp(flat, list(self.weights), list(self.biases))  # [N, B, 1]
+        return out.squeeze(-1).transpose(0, 1).reshape(*lead, self.num_members)
+
+
+def make_critic_ensemble(
+    action_spec: TensorSpec,
+    obs_dim: int | TensorSpec,
+    *,
+    num_critics: int = 2,
+    hidden_sizes: Sequence[int] = (400, 300),
+    observation_key="observation",
+    action_key="action",
+    value_key="state_action_value",
+) -> TensorDictModule:
+    """A twin (or N-) critic ensemble ``(observation, action) -> [..., N]`` values.
+
+    Each member is initialised independently with PyTorch's default Linear init.
+
+    Example:
+        >>> import torch
+        >>> from torchrl.data import Bounded
+        >>> from tensordict import TensorDict
+        >>> spec = Bounded(low=-1.0, high=1.0, shape=(2,))
+        >>> twin = make_critic_ensemble(spec, obs_dim=3, hidden_sizes=(8,))
+        >>> td = TensorDict({"observation": torch.randn(5, 3), "action": torch.zeros(5, 2)}, [5])
+        >>> twin(td)["state_action_value"].shape
+        torch.Size([5, 2])
+    """
+    low, _ = action_bounds(action_spec)
+    n_in = _feature_size(obs_dim, observation_key) + low.numel()
+    return TensorDictModule(
+        EnsembleMLP(n_in, num_critics, hidden_sizes),
+        in_keys=[observation_key, action_key],
+        out_keys=[value_key],
+    )

@@ -1,0 +1,81 @@
+"""How :class:`~td3_rl.objectives.td3.TD3Loss` calls its networks: the reference way.
+
+The loss writes its math once against three calls, and a *calls* object supplies
+them. :class:`TensorDictCalls` runs the TensorDict modules themselves, with the
+loss's parameters swapped in (``TensorDictParams.to_module``) and ``torch.vmap``
+over the stacked critics, so any module works and its hooks, parametrizations and
+transforms run as written. The private fast backend (``td3_rl._fast.fused_calls``)
+offers the same three calls on plain MLPs and computes the same numbers.
+
+The three calls (``td`` is the batch, or its ``"next"`` sub-TensorDict):
+
+* ``actor(params, td, pass_name) -> [B, act]``;
+* ``critics(params, td, action, pass_name) -> [N, B, 1]``, all N critics;
+* ``first_critic(params, td, action) -> [B, 1]``, Q_1 on a detached *copy* of its
+  parameters (the critic optimizer may step before the actor loss is
+  backpropagated, and the critics must get no gradient from it).
+
+``pass_name`` names the network pass (``"target_actor"``, ``"target_q"``, ``"q"``,
+``"actor"``) for backends that keep per-pass buffers; this one ignores it.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl.data import Bounded
+    >>> from td3_rl import TD3Loss, make_actor, make_critic
+    >>> spec = Bounded(-1.0, 1.0, shape=(1,))
+    >>> loss = TD3Loss(make_actor(spec, 3, hidden_sizes=(8,)), make_critic(spec, 3, hidden_sizes=(8,)),
+    ...                action_spec=spec, fast_path=False)
+    >>> calls = TensorDictCalls(loss)
+    >>> td = TensorDict({"observation": torch.randn(4, 3)}, [4])
+    >>> a = calls.actor(loss.actor_network_params, td, "actor")
+    >>> calls.critics(loss.qvalue_network_params, td, a, "q").shape
+    torch.Size([2, 4, 1])
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+__all__ = ["TensorDictCalls"]
+
+
+class TensorDictCalls:
+    """The loss's networks called as TensorDict modules (any module, hooks honoured).
+
+    Args:
+        loss: the :class:`~td3_rl.objectives.td3.TD3Loss` whose networks, keys and
+            ``deactivate_vmap`` setting to use. Keys are read at each call, so
+            ``set_keys`` takes effect at once.
+    """
+
+    def __init__(self, loss: Any) -> None:
+        self.loss = loss
+
+    def actor(self, params: TensorDictBase, td: TensorDictBase, pass_name: str) -> torch.Tensor:
+        module = self.loss.actor_network
+        td = td.select(*module.in_keys, strict=False)
+        with params.to_module(module):
+            td = module(td)
+        a = td.get(self.loss.tensor_keys.action)
+        return a.reshape(-1, a.shape[-1])
+
+    def critics(self, params: TensorDictBase, td: TensorDictBase, action: torch.Tensor, pass_name: str) -> torch.Tensor:
+        module, keys = self.loss.qvalue_network, self.loss.tensor_keys
+        td = td.select(*module.in_keys, strict=False)
+        td = td.reshape(-1) if td.batch_dims != 1 else td
+        td.set(keys.action, action)
+
+        def call(p: TensorDictBase, t: TensorDictBase) -> torch.Tensor:
+            with p.to_module(module):
+                return module(t.copy()).get(keys.state_action_value)
+
+        if self.loss.deactivate_vmap:
+            return torch.stack([call(params[i], td) for i in range(params.batch_size[0])])
+        return torch.vmap(call, (0, None), randomness="different")(params, td)
+
+    def first_critic(self, params: TensorDictBase, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        return self.critics(params[:1].detach().clone(), td, action, "q1")[0]

@@ -1,0 +1,537 @@
+"""The TD3 loss as a TorchRL ``LossModule``: clipped double-Q targets, target smoothing.
+
+A drop-in for ``torchrl.objectives.TD3Loss`` (torchrl 0.15): same constructor, same
+methods (``value_loss``, ``actor_loss``, ``forward``, ``make_value_estimator``,
+``set_keys``), same parameter attributes (``actor_network_params``,
+``qvalue_network_params``, ``target_*_params``) and output keys, so TorchRL's
+``SoftUpdate``, ``TD3OptimizationStepper`` and prioritized replay buffers work with
+it unchanged. Where TorchRL departs from the paper, we follow the paper:
+
+* the critic loss defaults to ``"l2"`` (the paper's MSE; TorchRL: ``"smooth_l1"``);
+* the smoothing noise is scaled per dimension by the action half-range
+  ``(high − low) / 2`` (TorchRL adds it unscaled), so any Bounded action space works;
+* the extra critics are initialised like fresh ``nn.Linear`` layers (TorchRL
+  resamples them uniformly between the min and max of the first critic's weights);
+* the actor loss evaluates only ``Q1`` (TorchRL evaluates all N and keeps the first).
+
+The math (Fujimoto et al., 2018), with ``scale = (high − low) / 2``::
+
+    ã = clip(π'(s') + clip(σ·ε, −c, c)·scale, low, high),   ε ~ N(0, I)
+    y = r + γ·(1 − terminated)·min_i Q'_i(s', ã)             (no gradient through y)
+    loss_qvalue = Σ_i mean_batch (Q_i(s, a) − y)²
+    loss_actor  = −mean_batch Q_1(s, π(s))                   (gradient into the actor only)
+
+Truncation (a time limit) is not terminal: only ``("next", "terminated")`` stops
+the bootstrap.
+
+How the networks are called is chosen at construction, and is the only thing that
+differs between the two backends: the reference calls
+(:class:`~td3_rl.objectives.network_calls.TensorDictCalls`: the TensorDict modules
+with the loss's parameters swapped in, ``torch.vmap`` over the critics) and, when
+both networks are plain MLPs and carry no hooks, private fused programs that
+compute the same numbers faster. The hand-written gradients of the update hook
+live with the fast backend (``td3_rl._fast.manual_update``), not here.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl.data import Bounded
+    >>> from td3_rl import TD3Loss, make_actor, make_critic
+    >>> spec = Bounded(low=-1.0, high=1.0, shape=(2,))
+    >>> actor, critic = make_actor(spec, 4, hidden_sizes=(16,)), make_critic(spec, 4, hidden_sizes=(16,))
+    >>> loss = TD3Loss(actor, critic, action_spec=spec)
+    >>> batch = TensorDict({
+    ...     "observation": torch.randn(8, 4), "action": torch.rand(8, 2) * 2 - 1,
+    ...     "next": {"observation": torch.randn(8, 4), "reward": torch.randn(8, 1),
+    ...              "done": torch.zeros(8, 1, dtype=torch.bool),
+    ...              "terminated": torch.zeros(8, 1, dtype=torch.bool)},
+    ... }, batch_size=[8])
+    >>> loss_q, meta = loss.value_loss(batch)
+    >>> meta["td_error"].shape
+    torch.Size([2, 8])
+    >>> loss_pi, _ = loss.actor_loss(batch)
+    >>> out = loss(batch)
+    >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+    ['loss_actor', 'loss_qvalue']
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule, dispatch
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data import TensorSpec
+from torchrl.objectives.common import LossModule
+from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
+from torchrl.objectives.value import TD0Estimator
+
+from td3_rl._fast.fused_calls import FusedCalls
+from td3_rl.modules.networks import action_bounds
+from td3_rl.objectives.network_calls import TensorDictCalls
+
+__all__ = ["TD3Loss", "distance"]
+
+_LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
+
+
+def distance(pred: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    """Element-wise critic loss term: ``"l2"`` (squared), ``"l1"`` or ``"smooth_l1"``."""
+    if kind == "l2":
+        return (pred - target).square()
+    if kind == "l1":
+        return (pred - target).abs()
+    return F.smooth_l1_loss(pred, target.expand_as(pred), reduction="none")
+
+
+def _fresh_copy(module: nn.Module) -> nn.Module:
+    """A deep copy with every layer re-initialised by its own ``reset_parameters``."""
+    clone = copy.deepcopy(module)
+    for m in clone.modules():
+        reset = getattr(m, "reset_parameters", None)
+        if callable(reset) and m is not clone:
+            reset()
+    return clone
+
+
+class TD3Loss(LossModule):
+    """TD3's critic and actor losses over a batch of flat transitions.
+
+    Args:
+        actor_network: deterministic policy; reads its ``in_keys`` and writes the
+            action key (``set_keys(action=...)`` if it is not ``"action"``).
+        qvalue_network: one critic ``(observation, action) -> state_action_value``,
+            copied ``num_qvalue_nets`` times (copy 0 keeps its weights, the others
+            are freshly initialised), or a list of ``num_qvalue_nets`` critics.
+
+    Keyword Args:
+        action_spec: a Bounded action spec giving the bounds. Exactly one of
+            ``action_spec`` and ``bounds`` is required.
+        bounds: ``(low, high)``, scalars or per-dimension sequences/tensors.
+        num_qvalue_nets: number of critics N >= 1 (2 = TD3; 1 = DDPG-style target).
+            The target takes the min over all N; the actor uses the first.
+        policy_noise: σ of the target smoothing noise, in half-ranges (paper 0.2).
+        noise_clip: c, the clip of that noise, in half-ranges (paper 0.5).
+        loss_function: ``"l2"`` (default, the paper's MSE), ``"l1"`` or ``"smooth_l1"``.
+        delay_actor: keep a target actor (default True).
+        delay_qvalue: keep target critics (default True).
+        gamma: discount; shorthand for ``make_value_estimator(TD0, gamma=gamma)``.
+            Default TD(0) with γ = 0.99.
+        priority_key: deprecated alias of ``set_keys(priority=...)``.
+        separate_losses: when actor and critic share parameters, keep the shared
+            ones out of the critic loss (as in TorchRL).
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``.
+        deactivate_vmap: reference calls only: loop over the critics instead of ``torch.vmap``.
+        use_prioritized_weights: ``"auto"`` (default) weights the critic loss by
+            ``priority_weight`` when the batch carries it; ``False`` never does.
+        fast_path: use the fused MLP backend when the networks allow it (default True).
+        matmul_dtype: ``None``/``torch.float32`` (default): everything in fp32.
+            ``torch.bfloat16``: the hidden layers' matrix products run in bf16 on casts
+            of the fp32 parameters, which stay the optimizer's master weights; output
+            layers, the target and the losses stay fp32. Needs the fast backend.
+
+    Raises:
+        ValueError: on missing or contradictory bounds, ``noise_clip < 0``,
+            ``policy_noise < 0``, ``num_qvalue_nets < 1``, an unknown loss function or
+            reduction; a ``matmul_dtype`` other than fp32/bf16/fp16, or one that the
+            networks cannot run with.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys the loss reads and writes; change them with ``set_keys``.
+
+        Attributes:
+            action: the action in the batch (and written by the actor). ``"action"``.
+            state_action_value: written by the critic. ``"state_action_value"``.
+            priority: where ``forward`` writes the TD error for prioritized replay.
+                ``"td_error"``.
+            reward: under ``"next"``. ``"reward"``.
+            done: under ``"next"``. ``"done"``.
+            terminated: under ``"next"``; stops the bootstrap. ``"terminated"``.
+            priority_weight: importance weights from a prioritized sampler.
+                ``"priority_weight"``.
+        """
+
+        action: NestedKey = "action"
+        state_action_value: NestedKey = "state_action_value"
+        priority: NestedKey = "td_error"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+        priority_weight: NestedKey = "priority_weight"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    default_value_estimator = ValueEstimators.TD0
+    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0, ValueEstimators.TD1, ValueEstimators.TDLambda)
+    out_keys = [
+        "loss_actor",
+        "loss_qvalue",
+        "pred_value",
+        "state_action_value_actor",
+        "next_state_value",
+        "target_value",
+    ]
+
+    actor_network: TensorDictModule
+    qvalue_network: TensorDictModule
+    actor_network_params: TensorDictParams
+    qvalue_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    target_qvalue_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: TensorDictModule,
+        qvalue_network: TensorDictModule | list[TensorDictModule],
+        *,
+        action_spec: TensorSpec | None = None,
+        bounds: tuple[Any, Any] | None = None,
+        num_qvalue_nets: int = 2,
+        policy_noise: float = 0.2,
+        noise_clip: float = 0.5,
+        loss_function: str = "l2",
+        delay_actor: bool = True,
+        delay_qvalue: bool = True,
+        gamma: float | None = None,
+        priority_key: str | None = None,
+        separate_losses: bool = False,
+        reduction: str | None = None,
+        deactivate_vmap: bool = False,
+        use_prioritized_weights: str | bool = "auto",
+        fast_path: bool = True,
+        matmul_dtype: torch.dtype | None = None,
+    ) -> None:
+        reduction = "mean" if reduction is None else reduction
+        _check_arguments(num_qvalue_nets, policy_noise, noise_clip, loss_function, reduction, matmul_dtype)
+        if (action_spec is None) == (bounds is None):
+            raise ValueError(
+                "TD3Loss needs the action bounds: pass exactly one of action_spec= or bounds= "
+                f"(got action_spec={action_spec!r}, bounds={bounds!r})"
+            )
+        if not isinstance(actor_network, TensorDictModule) and not hasattr(actor_network, "out_keys"):
+            raise TypeError("actor_network must be a TensorDictModule (with in_keys/out_keys)")
+        super().__init__()
+        self.use_prioritized_weights = use_prioritized_weights
+        self._in_keys = None
+        self._set_deprecated_ctor_keys(priority=priority_key)
+        low, high = _bounds(action_spec, bounds, self.tensor_keys.action)
+        self.delay_actor, self.delay_qvalue = delay_actor, delay_qvalue
+        self.deactivate_vmap = deactivate_vmap
+        self.num_qvalue_nets = num_qvalue_nets
+        self.policy_noise, self.noise_clip = float(policy_noise), float(noise_clip)
+        self.loss_function, self.reduction = loss_function, reduction
+
+        self.convert_to_functional(actor_network, "actor_network", create_target_params=delay_actor)
+        if isinstance(qvalue_network, (list, tuple)):
+            critics = list(qvalue_network)
+            if len(critics) != num_qvalue_nets:
+                raise ValueError(f"got {len(critics)} critics but num_qvalue_nets={num_qvalue_nets}")
+        else:
+            critics = [qvalue_network] + [_fresh_copy(qvalue_network) for _ in range(num_qvalue_nets - 1)]
+        compare = list(actor_network.parameters()) if separate_losses else None
+        self.convert_to_functional(
+            critics, "qvalue_network", num_qvalue_nets, create_target_params=delay_qvalue, compare_against=compare
+        )
+        self._make_critic_params_leaves()
+        device = next(iter(self.actor_network_params.values(True, True))).device
+        self.register_buffer("max_action", high.to(device))
+        self.register_buffer("min_action", low.to(device))
+        self.register_buffer("action_scale", ((high - low) / 2).to(device))
+
+        # The backends: reference calls always, fused programs when the networks allow.
+        self._matmul_dtype = None if matmul_dtype in (None, torch.float32) else matmul_dtype
+        self._reference_calls = TensorDictCalls(self)
+        self._fused_calls = FusedCalls.build(self, self._matmul_dtype) if fast_path else None
+        if self._matmul_dtype is not None and self._fused_calls is None:
+            raise ValueError(
+                f"matmul_dtype={matmul_dtype} needs the fast backend: plain MLP actor and critic "
+                "(td3_rl.make_actor / make_critic, torchrl.modules.MLP or nn.Sequential of Linear layers) "
+                "and fast_path=True"
+            )
+        if gamma is not None:
+            self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+
+    # ------------------------------------------------------------ the math
+    def td_target(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``y = r + γ (1 − terminated) min_i Q'_i(s', ã)``, ã the smoothed target action.
+
+        Returns:
+            ``(y, min_i Q'_i(s', ã))``, both ``[*batch]`` and without a graph.
+        """
+        calls, keys, next_td = self.calls, self.tensor_keys, tensordict.get("next")
+        act = tensordict.get(keys.action)
+        # Drawn first, with the action's shape, so a seeded run is reproducible.
+        eps = torch.randn(act.reshape(-1, act.shape[-1]).shape, dtype=self.action_scale.dtype, device=act.device)
+        with torch.no_grad():
+            # Target policy smoothing: clipped noise, scaled to the action range.
+            noise = (eps * self.policy_noise).clamp_(-self.noise_clip, self.noise_clip).mul_(self.action_scale)
+            next_action = calls.actor(self.target_actor_network_params, next_td, "target_actor")
+            next_action = torch.clamp(next_action + noise, self.min_action, self.max_action)
+            # Clipped double-Q: the min over every target critic.
+            q_next = calls.critics(self.target_qvalue_network_params, next_td, next_action, "target_q")
+            next_value = q_next.min(0).values if q_next.shape[0] > 1 else q_next[0]  # [B, 1]
+            return self._bootstrap(tensordict, next_value), next_value.reshape(tensordict.batch_size)
+
+    def _bootstrap(self, tensordict: TensorDictBase, next_value: torch.Tensor) -> torch.Tensor:
+        """``r + γ (1 − terminated) next_value``; truncation (a time limit) bootstraps."""
+        reward = tensordict.get(("next", self.tensor_keys.reward))
+        gamma = self._plain_td0_gamma(tensordict)
+        if gamma is None:  # TD(λ), TD(1), or a TD(0) with options: the value estimator
+            td = tensordict.clone(False)
+            td.set(("next", self.tensor_keys.state_action_value), next_value.reshape(*reward.shape[:-1], 1))
+            return self.value_estimator.value_estimate(td).reshape(reward.shape[:-1])
+        terminated = tensordict.get(("next", self.tensor_keys.terminated), None)
+        if terminated is None:
+            terminated = tensordict.get(("next", self.tensor_keys.done))
+        not_term = (~terminated.bool()).reshape(next_value.shape)
+        return (reward.reshape(next_value.shape) + (gamma * not_term) * next_value).reshape(reward.shape[:-1])
+
+    def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Critic loss ``Σ_i mean (Q_i(s, a) − y)²`` and metadata.
+
+        Returns:
+            ``(loss, metadata)`` with ``td_error`` ``[N, *batch]`` (squared error per
+            critic, TorchRL's convention), ``pred_value`` ``[N, *batch]``,
+            ``target_value`` and ``next_state_value`` ``[*batch]``.
+        """
+        batch_shape = tensordict.batch_size
+        target, next_value = self.td_target(tensordict)
+        target = target.reshape(-1)
+        act = tensordict.get(self.tensor_keys.action)
+        q = self.calls.critics(self.qvalue_network_params, tensordict, act.reshape(-1, act.shape[-1]), "q")
+        q = q.squeeze(-1)  # [N, B]
+        loss = self.critic_loss(q, target, tensordict)
+        with torch.no_grad():
+            td_error = (q - target).square()
+        return loss, self.value_metadata(q.detach(), td_error, target, next_value, batch_shape)
+
+    def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Actor loss ``−mean Q_1(s, π(s))``; the critics get no gradient.
+
+        Returns:
+            ``(loss, metadata)`` with ``state_action_value_actor`` ``[*batch]`` (Q_1).
+        """
+        action = self.calls.actor(self.actor_network_params, tensordict, "actor")
+        q1 = self.calls.first_critic(self.qvalue_network_params, tensordict, action)
+        q1 = q1.squeeze(-1).reshape(tensordict.batch_size)
+        return self.reduce(-q1, tensordict), {"state_action_value_actor": q1.detach()}
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Both losses; writes the max-over-critics TD error to the priority key."""
+        loss_actor, meta_actor = self.actor_loss(tensordict)
+        loss_qvalue, meta_value = self.value_loss(tensordict)
+        tensordict.set(self.tensor_keys.priority, meta_value.pop("td_error").max(0).values)
+        return TensorDict(loss_actor=loss_actor, loss_qvalue=loss_qvalue, **meta_actor, **meta_value)
+
+    # ------------------------------------------------- shared by the backends
+    @property
+    def calls(self) -> TensorDictCalls | FusedCalls:
+        """The network calls this loss uses now: fused when usable, else the reference."""
+        fused = self._fused_calls
+        if fused is not None and fused.usable():
+            return fused
+        if self._matmul_dtype is not None:
+            raise RuntimeError(
+                f"matmul_dtype={self._matmul_dtype} needs the fast backend, which these networks rule out now "
+                "(hooks or parametrizations on a module, or an actor that writes more than the action key)"
+            )
+        self._check_action_key()
+        return self._reference_calls
+
+    def _check_action_key(self) -> None:
+        if self.tensor_keys.action not in self.actor_network.out_keys:
+            raise KeyError(
+                f"the actor writes {self.actor_network.out_keys}, not the loss's action key "
+                f"{self.tensor_keys.action!r}: call loss.set_keys(action=<the actor's action key>)"
+            )
+
+    def critic_loss(self, q: torch.Tensor, target: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
+        """``Σ_i`` of the distance between ``q`` ``[N, B]`` and ``target`` ``[B]``, reduced."""
+        return self.reduce(distance(q, target, self.loss_function).sum(0).reshape(tensordict.batch_size), tensordict)
+
+    def reduce(self, per_sample: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
+        """Weight ``per_sample`` ``[*batch]`` by priority weights (if any), mask, and reduce."""
+        weights = self._maybe_get_priority_weight(tensordict)
+        return self._reduce_loss(per_sample, tensordict=tensordict, weights=weights)
+
+    def plain_reduction_scale(self, tensordict: TensorDictBase) -> float | None:
+        """``1/B`` (mean) or 1 (sum) when :meth:`reduce` is a plain mean or sum, else None."""
+        if self.reduction == "none" or self._maybe_get_priority_weight(tensordict) is not None:
+            return None
+        if any(tensordict.get(k, None) is not None for k in self._loss_mask_keys()):
+            return None
+        return 1.0 / tensordict.numel() if self.reduction == "mean" else 1.0
+
+    @staticmethod
+    def value_metadata(q, td_error, target, next_value, batch_shape) -> dict[str, torch.Tensor]:
+        """:meth:`value_loss`'s metadata from ``[N, B]`` predictions and errors."""
+        n = q.shape[0]
+        return {
+            "td_error": td_error.reshape(n, *batch_shape),
+            "next_state_value": next_value.reshape(batch_shape),
+            "pred_value": q.reshape(n, *batch_shape),
+            "target_value": target.reshape(batch_shape),
+        }
+
+    @property
+    def matmul_dtype(self) -> torch.dtype:
+        """The dtype of the hidden layers' matrix products (``torch.float32`` unless set)."""
+        return torch.float32 if self._matmul_dtype is None else self._matmul_dtype
+
+    # ------------------------------------------------------------------ keys
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(
+                value=self.tensor_keys.state_action_value,
+                reward=self.tensor_keys.reward,
+                done=self.tensor_keys.done,
+                terminated=self.tensor_keys.terminated,
+            )
+        self._in_keys = None
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        if self._in_keys is None:
+            keys = [
+                self.tensor_keys.action,
+                ("next", self.tensor_keys.reward),
+                ("next", self.tensor_keys.done),
+                ("next", self.tensor_keys.terminated),
+                *self.actor_network.in_keys,
+                *[("next", *((k,) if isinstance(k, str) else k)) for k in self.actor_network.in_keys],
+                *self.qvalue_network.in_keys,
+            ]
+            self._in_keys = list(dict.fromkeys(keys))
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values: list[NestedKey]) -> None:
+        self._in_keys = values
+
+    # -------------------------------------------------------- value estimator
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> TD3Loss:
+        """Choose how targets are built: TD0 (default, γ = 0.99), TD1 or TDLambda."""
+        value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
+        if value_type is None:
+            return self
+        keys = self.tensor_keys
+        dispatch_value_estimator(
+            self,
+            value_type,
+            supported=self.SUPPORTED_VALUE_ESTIMATORS,
+            value_network=None,
+            tensor_keys={
+                "value": keys.state_action_value,
+                "reward": keys.reward,
+                "done": keys.done,
+                "terminated": keys.terminated,
+            },
+            **hp,
+        )
+        return self
+
+    def _plain_td0_gamma(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """γ when the target is plain TD(0), computed inline; None for the value estimator."""
+        est = self.value_estimator
+        if type(est) is not TD0Estimator or est.average_rewards:
+            return None
+        if est.tensor_keys.steps_to_next_obs in tensordict.keys(True):
+            return None
+        return est.gamma
+
+    # ---------------------------------------------------------------- misc
+    def _make_critic_params_leaves(self) -> None:
+        """With ``num_qvalue_nets=1``, ``TensorDict.from_modules`` returns ``unsqueeze``
+        views that an optimizer refuses; make them leaves (N >= 2 already are)."""
+        params = self.qvalue_network_params
+        if all(t.is_leaf or not t.requires_grad for t in params.values(True, True)):
+            return
+        leaves = params.apply(
+            lambda t: nn.Parameter(t.detach().clone()) if t.requires_grad else t.detach().clone(),
+            filter_empty=False,
+        )
+        self.qvalue_network_params = TensorDictParams(leaves, no_convert=True)
+
+    def compile_losses(self, **compile_kwargs: Any) -> TD3Loss:
+        """``torch.compile`` :meth:`value_loss` and :meth:`actor_loss` of this loss, in place.
+
+        For a user's own loop; the trainer does not use it (docs/benchmarks.md has its
+        figure). The smoothing noise is drawn by torch's own generator (inductor's
+        ``fallback_random``), so a seeded compiled run draws eager's noise.
+
+        Args:
+            compile_kwargs: passed to ``torch.compile`` (default ``dynamic=False``;
+                ``options`` are merged with ``fallback_random=True``).
+
+        Example:
+            >>> import torch
+            >>> from torchrl.data import Bounded
+            >>> from td3_rl import make_actor, make_critic
+            >>> spec = Bounded(-1.0, 1.0, shape=(1,))
+            >>> loss = TD3Loss(make_actor(spec, 3, hidden_sizes=(8,)), make_critic(spec, 3, hidden_sizes=(8,)),
+            ...                action_spec=spec).compile_losses()
+            >>> loss.is_compiled
+            True
+        """
+        options = {"fallback_random": True, **compile_kwargs.pop("options", {})}
+        compile_kwargs.setdefault("dynamic", False)
+        # The class's methods, not self.value_loss: a second call must not compile a compiled function.
+        eager_value, eager_actor = type(self).value_loss.__get__(self), type(self).actor_loss.__get__(self)
+        self.value_loss = torch.compile(eager_value, options=options, **compile_kwargs)
+        self.actor_loss = torch.compile(eager_actor, options=options, **compile_kwargs)
+        self._losses_compiled = True
+        return self
+
+    @property
+    def is_compiled(self) -> bool:
+        """Whether :meth:`compile_losses` was called."""
+        return getattr(self, "_losses_compiled", False)
+
+    @property
+    def losses_are_reference(self) -> bool:
+        """Whether :meth:`value_loss` and :meth:`actor_loss` are this class's own, uncompiled.
+
+        A subclass that changes either, or :meth:`compile_losses`, makes this False, so
+        a fast path that reproduces the reference losses (the update hook's
+        hand-written gradients) is never used in their place.
+        """
+        cls = type(self)
+        return not self.is_compiled and cls.value_loss is TD3Loss.value_loss and cls.actor_loss is TD3Loss.actor_loss
+
+
+def _check_arguments(num_qvalue_nets, policy_noise, noise_clip, loss_function, reduction, matmul_dtype) -> None:
+    if isinstance(num_qvalue_nets, bool) or not isinstance(num_qvalue_nets, int) or num_qvalue_nets < 1:
+        raise ValueError(f"num_qvalue_nets must be an int >= 1, got {num_qvalue_nets!r}")
+    for name, value in (("noise_clip", noise_clip), ("policy_noise", policy_noise)):
+        if not (value >= 0 and value < float("inf")):
+            raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+    if loss_function not in _LOSS_FUNCTIONS:
+        raise ValueError(f"loss_function must be one of {_LOSS_FUNCTIONS}, got {loss_function!r}")
+    if reduction not in ("mean", "sum", "none"):
+        raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
+    if matmul_dtype not in (None, torch.float32, torch.bfloat16, torch.float16):
+        raise ValueError(
+            f"matmul_dtype must be None, torch.float32, torch.bfloat16 or torch.float16, got {matmul_dtype!r}"
+        )
+
+
+def _bounds(action_spec: TensorSpec | None, bounds: tuple[Any, Any] | None, action_key: NestedKey):
+    """``(low, high)`` float tensors from a spec or from explicit bounds."""
+    if action_spec is not None:
+        return action_bounds(action_spec, action_key)
+    low, high = (torch.as_tensor(b, dtype=torch.float32) for b in bounds)
+    low, high = torch.broadcast_tensors(low, high)
+    if (low > high).any():
+        raise ValueError("bounds: low must be <= high")
+    if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+        raise ValueError("bounds must be finite")
+    return low, high

@@ -1,0 +1,459 @@
+"""Checkpoints of a TD3 run: atomic writes, rotation, validation, resume and policy loading.
+
+A checkpoint is one ``torch.save`` file ``<run_dir>/checkpoints/step_<N>.pt``
+holding a dict (see :func:`make_payload`): the loss module's state (online *and*
+target networks), the hook's state (delay counter and both optimizers), the
+collector's and trainer's frame counters, the config, the RNG states of torch,
+numpy and ``random``, what is needed to rebuild the actor on its own, and
+optionally the replay buffer.
+
+Writes go to a temporary file in the same folder, are flushed to disk, then
+``os.replace``-d into place, so a crash never leaves a half-written checkpoint
+under a checkpoint's name; older checkpoints are deleted only after the new one
+is in place (the last ``keep`` stay). Files are read with ``weights_only=True``:
+a foreign or tampered file cannot run code, it raises :class:`CheckpointError`.
+
+Example:
+    >>> import tempfile, torch
+    >>> run = tempfile.mkdtemp()
+    >>> for step in (100, 200, 300):
+    ...     _ = save_checkpoint(run, {"format": FORMAT, "version": VERSION, "step": step}, step, keep=2)
+    >>> [p.name for p in list_checkpoints(run)]
+    ['step_000000200.pt', 'step_000000300.pt']
+    >>> load_latest(run)["step"]
+    300
+    >>> _ = open(list_checkpoints(run)[-1], "wb").write(b"garbage")
+    >>> try:
+    ...     load_latest(run)
+    ... except CheckpointError as err:
+    ...     print("truncated or corrupt" in str(err))
+    True
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import random
+import re
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.envs import EnvBase, TransformedEnv
+
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "CheckpointError",
+    "checkpoint_dir",
+    "list_checkpoints",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_latest",
+    "load_policy",
+    "make_payload",
+    "rng_state",
+    "set_rng_state",
+    "env_state",
+    "restore_env_state",
+    "buffer_state",
+    "load_buffer_state",
+]
+
+FORMAT = "td3_rl.trainers.checkpoint"
+VERSION = 1
+_NAME = re.compile(r"^step_(\d+)\.pt$")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is truncated, corrupt, foreign or from an incompatible version."""
+
+
+# --------------------------------------------------------------------------- files
+def checkpoint_dir(run_dir: str | Path) -> Path:
+    """``<run_dir>/checkpoints``."""
+    return Path(run_dir) / "checkpoints"
+
+
+def list_checkpoints(run_dir: str | Path) -> list[Path]:
+    """The run's checkpoint files, oldest (lowest step) first; temp files are ignored."""
+    folder = checkpoint_dir(run_dir)
+    if not folder.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in folder.iterdir() if (m := _NAME.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+def save_checkpoint(run_dir: str | Path, payload: dict[str, Any], step: int, *, keep: int = 2) -> Path:
+    """Atomically write ``payload`` as the checkpoint of ``step``, then rotate.
+
+    Args:
+        run_dir: the run folder; ``checkpoints/`` is created inside.
+        payload: the dict to save (see :func:`make_payload`).
+        step: env steps so far; names the file.
+        keep: how many of the newest checkpoints to keep (>= 1).
+
+    Returns:
+        The path written.
+    """
+    if keep < 1:
+        raise ValueError(f"keep must be >= 1, got {keep}")
+    folder = checkpoint_dir(run_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"step_{int(step):09d}.pt"
+    tmp = folder / f".{path.name}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    # Rotate only once the new file is in place: a failure above keeps the old ones.
+    for old in list_checkpoints(run_dir)[:-keep]:
+        if old != path:
+            old.unlink(missing_ok=True)
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read and validate one checkpoint file.
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointError: truncated/corrupt, not a td3_rl checkpoint, or a newer format.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint file at {path}")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # zip/pickle errors differ by torch version and damage
+        raise CheckpointError(
+            f"checkpoint {path} is truncated or corrupt, or not a td3_rl checkpoint "
+            f"(torch.load raised {type(err).__name__}); delete or move it to fall back "
+            f"on an older checkpoint of {path.parent}"
+        ) from err
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a td3_rl checkpoint (no format tag {FORMAT!r})")
+    version = payload.get("version")
+    if not isinstance(version, int) or version > VERSION:
+        raise CheckpointError(f"{path} has checkpoint format version {version!r}; this td3_rl reads <= {VERSION}")
+    payload["path"] = str(path)
+    return payload
+
+
+def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """The newest checkpoint of a run folder, validated (``payload["path"]`` says which).
+
+    Raises:
+        FileNotFoundError: the folder does not exist or holds no checkpoint.
+        CheckpointError: the newest checkpoint is damaged or foreign (it is not
+            skipped silently: delete it to fall back on the previous one).
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"run folder {run_dir} does not exist")
+    files = list_checkpoints(run_dir)
+    if not files:
+        raise FileNotFoundError(
+            f"run folder {run_dir} holds no checkpoint (looked for {checkpoint_dir(run_dir)}/step_*.pt)"
+        )
+    return load_checkpoint(files[-1], map_location=map_location)
+
+
+# --------------------------------------------------------------------------- RNG
+def rng_state() -> dict[str, Any]:
+    """The global RNG states of torch (CPU, and CUDA when in use), numpy and ``random``."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    version, internal, gauss = random.getstate()
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        # Plain ints and lists: loadable with weights_only=True.
+        "numpy": {
+            "kind": kind,
+            "keys": keys.tolist(),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached": float(cached),
+        },
+        "python": {"version": version, "internal": list(internal), "gauss": gauss},
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore :func:`rng_state` output."""
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n["kind"], np.asarray(n["keys"], dtype=np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["internal"]), p["gauss"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# --------------------------------------------------------------------------- env state
+# Envs whose whole state is plain Python/numpy attributes (no physics engine):
+# these are restored exactly mid-episode. Any other env resumes on a fresh
+# episode, with only its reset RNG carried over.
+_PLAIN_STATE_MODULES = ("gymnasium.envs.classic_control.", "gymnasium.envs.toy_text.")
+
+
+def _gym_env(env: EnvBase) -> Any | None:
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    return getattr(base, "_env", None)
+
+
+def _layers(gym_env: Any) -> list[Any]:
+    layers = [gym_env]
+    while hasattr(layers[-1], "env") and layers[-1] is not getattr(layers[-1], "unwrapped", None):
+        layers.append(layers[-1].env)
+    return layers
+
+
+def _plain(value: Any) -> Any:
+    """A weights_only-loadable copy of a plain attribute, or ``...`` when not plain."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
+        return {"__ndarray__": torch.from_numpy(value.copy())}
+    if isinstance(value, np.random.Generator):
+        return {"__np_generator__": value.bit_generator.state}
+    return ...
+
+
+def _unplain(value: Any, current: Any) -> Any:
+    if isinstance(value, dict) and "__ndarray__" in value:
+        return value["__ndarray__"].numpy().copy()
+    if isinstance(value, dict) and "__np_generator__" in value:
+        current.bit_generator.state = value["__np_generator__"]
+        return current
+    return value
+
+
+def env_state(env: EnvBase, carrier: TensorDict | None = None) -> dict[str, Any] | None:
+    """What is needed to continue ``env`` where it is, or ``None`` for a non-gymnasium env.
+
+    Args:
+        env: the training env (``make_env`` output).
+        carrier: the collector's pending input (current observation, step count,
+            ...), saved with an exact state.
+
+    Returns:
+        ``{"exact": True, "layers": [...], "carrier": {...}}`` for pure-Python envs
+        (gymnasium classic control), else ``{"exact": False, "np_random": ...}``.
+    """
+    gym_env = _gym_env(env)
+    if gym_env is None:
+        return None
+    unwrapped = gym_env.unwrapped
+    if type(unwrapped).__module__.startswith(_PLAIN_STATE_MODULES):
+        layers = []
+        for layer in _layers(gym_env):
+            attrs = {k: _plain(v) for k, v in vars(layer).items() if k != "env"}
+            layers.append({"class": type(layer).__name__, "attrs": {k: v for k, v in attrs.items() if v is not ...}})
+        return {
+            "exact": True,
+            "layers": layers,
+            "carrier": None if carrier is None else carrier.to_dict(),
+        }
+    rng = getattr(unwrapped, "np_random", None)
+    return {"exact": False, "np_random": None if rng is None else rng.bit_generator.state}
+
+
+def restore_env_state(env: EnvBase, state: dict[str, Any] | None, carrier: TensorDict | None = None) -> bool:
+    """Put ``env`` (and the collector's ``carrier``) back into :func:`env_state`'s state.
+
+    Returns:
+        ``True`` when the env continues exactly (same episode, same step); ``False``
+        when only its RNG was restored and the caller must start a fresh episode.
+    """
+    gym_env = _gym_env(env)
+    if state is None or gym_env is None:
+        return False
+    if not state.get("exact"):
+        saved = state.get("np_random")
+        rng = getattr(gym_env.unwrapped, "np_random", None)
+        if saved is not None and rng is not None:
+            rng.bit_generator.state = saved
+        return False
+    layers = _layers(gym_env)
+    if [type(layer).__name__ for layer in layers] != [s["class"] for s in state["layers"]]:
+        warnings.warn("the env's wrappers differ from the checkpoint's; starting a fresh episode", stacklevel=2)
+        return False
+    for layer, saved in zip(layers, state["layers"]):
+        for key, value in saved["attrs"].items():
+            setattr(layer, key, _unplain(value, getattr(layer, key, None)))
+    if carrier is not None and state.get("carrier") is not None:
+        saved_carrier = TensorDict.from_dict(state["carrier"], batch_size=carrier.batch_size)
+        carrier.update(saved_carrier.to(carrier.device) if carrier.device is not None else saved_carrier)
+    return True
+
+
+# --------------------------------------------------------------------------- replay buffer
+_TREES = ("_sum_tree", "_min_tree")
+
+
+_ROWS = "__rows__"  # marks a storage saved without its unwritten rows; holds the capacity
+
+
+def _map_tensors(tree: Any, fn: Any) -> Any:
+    """``fn`` on every tensor of a nested state dict, keeping each mapping's type and
+    ``_metadata`` (where a TensorDict state dict keeps its batch size: the capacity)."""
+    if isinstance(tree, dict):
+        out = type(tree)((k, _map_tensors(v, fn)) for k, v in tree.items())
+        if hasattr(tree, "_metadata"):
+            out._metadata = copy.deepcopy(tree._metadata)
+        return out
+    return fn(tree) if isinstance(tree, torch.Tensor) else tree
+
+
+def buffer_state(buffer: Any) -> dict[str, Any]:
+    """``buffer.state_dict()`` in a form ``weights_only`` loading accepts, without unwritten rows.
+
+    A PrioritizedSampler's segment trees are C++ objects holding numpy arrays;
+    they are stored as a tensor of their leaf values instead. A storage that is not
+    full yet is stored as its written rows only (a 1M buffer after 100k steps
+    takes a tenth of the space); :func:`load_buffer_state` restores the capacity.
+    """
+    state = buffer.state_dict()
+    sampler = state.get("_sampler")
+    if isinstance(sampler, dict) and any(k in sampler for k in _TREES):
+        sampler = dict(sampler)
+        capacity = int(buffer.sampler._max_capacity)
+        index = torch.arange(capacity)
+        for key in _TREES:
+            if key in sampler and not isinstance(sampler[key], torch.Tensor):
+                sampler[key] = {"__leaf_values__": torch.as_tensor(sampler[key][index]).clone()}
+        state = {**state, "_sampler": sampler}
+    storage = state.get("_storage")
+    if isinstance(storage, dict) and isinstance(storage.get("_storage"), (dict, torch.Tensor)):
+        rows, capacity = int(storage.get("_len", 0)), int(buffer.storage.max_size)
+        if rows < capacity:
+            # clone: saving a slice would write the whole tensor it views
+            filled = _map_tensors(storage["_storage"], lambda t: t[:rows].clone())
+            state = {**state, "_storage": {**storage, "_storage": filled, _ROWS: capacity}}
+    return state
+
+
+def load_buffer_state(buffer: Any, state: dict[str, Any]) -> None:
+    """Load :func:`buffer_state` output into a buffer built like the saved one."""
+    storage = state.get("_storage")
+    if isinstance(storage, dict) and _ROWS in storage:
+        capacity = int(storage[_ROWS])
+
+        def pad(t: torch.Tensor) -> torch.Tensor:
+            full = t.new_zeros((capacity, *t.shape[1:]))
+            full[: t.shape[0]] = t
+            return full
+
+        storage = {k: v for k, v in storage.items() if k != _ROWS}
+        state = {**state, "_storage": {**storage, "_storage": _map_tensors(storage["_storage"], pad)}}
+    sampler = state.get("_sampler")
+    if isinstance(sampler, dict) and any(isinstance(sampler.get(k), dict) for k in _TREES):
+        sampler = dict(sampler)
+        index = None
+        for key in _TREES:
+            saved = sampler.get(key)
+            if isinstance(saved, dict) and "__leaf_values__" in saved:
+                values = saved["__leaf_values__"]
+                tree = copy.deepcopy(getattr(buffer.sampler, key))  # a fresh tree of the right kind
+                index = torch.arange(values.numel())
+                tree[index] = values
+                sampler[key] = tree
+        state = {**state, "_sampler": sampler}
+    buffer.load_state_dict(state)
+
+
+# --------------------------------------------------------------------------- payload
+def make_payload(
+    *,
+    step: int,
+    config: Any,
+    loss_module: torch.nn.Module,
+    hook: Any,
+    actor: TensorDictModule,
+    action_low: torch.Tensor,
+    action_high: torch.Tensor,
+    obs_dim: int,
+    collector: Any | None = None,
+    trainer: Any | None = None,
+    replay_buffer: Any | None = None,
+    env: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Assemble the checkpoint dict of a run (RNG states are taken now).
+
+    Args:
+        step: env steps collected so far.
+        config: the run's :class:`~td3_rl.trainers.config.TD3Config`.
+        loss_module: the TD3 loss (online and target parameters).
+        hook: the :class:`~td3_rl.trainers.hook.DelayedUpdateHook` (counter, optimizers).
+        actor: the actor network alone (for :func:`load_policy`).
+        action_low, action_high, obs_dim: what rebuilds the actor without an env.
+        collector: a torchrl collector (frame counters, traj ids).
+        trainer: a torchrl Trainer (its frame and optimisation counters).
+        replay_buffer: included when given (exact resume; large).
+        env: :func:`env_state` output.
+    """
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "step": int(step),
+        "config": config.to_dict(),
+        "loss": loss_module.state_dict(),
+        "hook": hook.state_dict(),
+        "collector": None if collector is None else collector.state_dict(),
+        "trainer": None
+        if trainer is None
+        else {"collected_frames": int(trainer.collected_frames), "optim_count": int(trainer._optim_count)},
+        "policy": {
+            "state_dict": actor.state_dict(),
+            "action_low": action_low.detach().cpu(),
+            "action_high": action_high.detach().cpu(),
+            "obs_dim": int(obs_dim),
+        },
+        "replay_buffer": None if replay_buffer is None else buffer_state(replay_buffer),
+        "env": env,
+        "rng": rng_state(),
+    }
+
+
+def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> tuple[TensorDictModule, Any]:
+    """The trained actor of a run folder's newest checkpoint, and the run's config.
+
+    The actor is rebuilt from the config's ``hidden_sizes`` and the saved action
+    bounds and observation size, so no env is created. It is in eval mode; wrap it
+    in ``set_exploration_type(ExplorationType.DETERMINISTIC)`` or use it as is (it
+    has no noise module).
+
+    Raises:
+        FileNotFoundError: the folder does not exist or holds no checkpoint.
+        CheckpointError: the newest checkpoint is damaged, foreign, or its actor
+            does not fit the config.
+    """
+    from torchrl.data import Bounded
+
+    from td3_rl.modules.networks import make_actor
+    from td3_rl.trainers.config import TD3Config
+
+    payload = load_latest(run_dir)
+    try:
+        config = TD3Config.from_dict(payload["config"])
+        meta = payload["policy"]
+        low, high = meta["action_low"], meta["action_high"]
+        spec = Bounded(low=low, high=high, shape=low.shape)
+        actor = make_actor(spec, int(meta["obs_dim"]), hidden_sizes=config.hidden_sizes)
+        actor.load_state_dict(meta["state_dict"])
+    except (KeyError, ValueError, RuntimeError, TypeError) as err:
+        raise CheckpointError(f"cannot rebuild the actor from {payload['path']}: {err}") from err
+    return actor.to(device).eval(), config

@@ -1,0 +1,251 @@
+"""One typed, documented configuration for a TD3 run.
+
+Every field carries its meaning in ``metadata["help"]``; the command line of the
+recipes and of ``td3-rl train`` is generated from these fields, so ``--help``
+always agrees with the defaults here.
+
+Defaults follow the TD3 paper (Fujimoto et al., 2018) unless a comment says why not.
+
+Example:
+    >>> from td3_rl.trainers.config import TD3Config
+    >>> cfg = TD3Config(task="Pendulum-v1", total_steps=2_000, init_random_steps=500)
+    >>> cfg.validate()
+    >>> cfg.policy_delay, cfg.tau
+    (2, 0.005)
+    >>> TD3Config(tau=1.5).validate()
+    Traceback (most recent call last):
+    ...
+    ValueError: tau must lie in (0, 1], got 1.5
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = ["TD3Config"]
+
+
+def _f(default: Any, help: str, **kwargs: Any) -> Any:
+    """A dataclass field with its help text attached."""
+    if isinstance(default, (list, tuple, dict)):
+        value = default
+        return field(default_factory=lambda: type(value)(value), metadata={"help": help, **kwargs})
+    return field(default=default, metadata={"help": help, **kwargs})
+
+
+@dataclass
+class TD3Config:
+    """Everything that defines a TD3 training run."""
+
+    # --- task and budget ---------------------------------------------------
+    task: str = _f(
+        "halfcheetah",
+        "Task name from td3_rl.envs.tasks.TASKS (e.g. hopper) or any registered gymnasium id with a continuous Box action space.",
+    )
+    seed: int = _f(
+        0, "Seed of torch, the training env, exploration and the replay sampler; the evaluation env uses seed + 10_000."
+    )
+    total_steps: int = _f(1_000_000, "Environment steps to train for (the paper's budget is 1M).")
+    init_random_steps: int = _f(
+        10_000,
+        "Steps of uniform random actions before the policy acts (paper: 1e4 for HalfCheetah/Ant, 1e3 otherwise).",
+    )
+    frames_per_batch: int = _f(
+        50,
+        "Env steps collected between two rounds of updates; updates_per_step * frames_per_batch updates follow each round.",
+    )
+    updates_per_step: float = _f(1.0, "Gradient (critic) updates per environment step (UTD ratio); the paper uses 1.")
+
+    # --- networks and optimisation -----------------------------------------
+    hidden_sizes: tuple[int, ...] = _f((400, 300), "Hidden layer widths of actor and critics (paper: 400 300).")
+    num_critics: int = _f(
+        2, "Number of critics; the target takes the min over all of them. 1 = no clipped double-Q (DDPG-style target)."
+    )
+    lr_actor: float = _f(1e-3, "Adam learning rate of the actor (paper: 1e-3).")
+    lr_critic: float = _f(1e-3, "Adam learning rate of the critics (paper: 1e-3).")
+    batch_size: int = _f(100, "Transitions per gradient update (paper: 100).")
+    buffer_size: int = _f(1_000_000, "Replay buffer capacity in transitions.")
+    gamma: float = _f(0.99, "Discount factor, in [0, 1].")
+    tau: float = _f(0.005, "Soft target update rate, in (0, 1]: target <- tau * online + (1 - tau) * target.")
+    policy_delay: int = _f(
+        2, "The actor and the targets update every policy_delay-th critic update (paper: 2; 1 = no delay)."
+    )
+    policy_noise: float = _f(
+        0.2, "Std of the target policy smoothing noise, in units of the action half-range (0 = no smoothing)."
+    )
+    noise_clip: float = _f(0.5, "Clip of the target smoothing noise, in units of the action half-range.")
+    exploration_noise: float = _f(0.1, "Std of the Gaussian exploration noise, in units of the action half-range.")
+
+    # --- replay ------------------------------------------------------------
+    buffer_storage: str = _f(
+        "memory",
+        "Replay storage: 'memory' (LazyTensorStorage) or 'memmap' (LazyMemmapStorage on disk, under the run folder).",
+        choices=("memory", "memmap"),
+    )
+    prioritized: bool = _f(False, "Prioritized experience replay (priorities from the critics' TD error).")
+    priority_alpha: float = _f(0.6, "Prioritized replay exponent alpha (>= 0).")
+    priority_beta: float = _f(0.4, "Prioritized replay importance-sampling exponent beta (>= 0).")
+
+    # --- evaluation, logging, checkpoints ----------------------------------
+    eval_every: int = _f(5_000, "Evaluate every this many env steps (0 = only at the end).")
+    eval_episodes: int = _f(10, "Deterministic episodes per evaluation (paper: 10).")
+    logger: str = _f("csv", "Logger backend: csv, tensorboard or wandb.", choices=("csv", "tensorboard", "wandb"))
+    run_dir: str = _f("", "Run folder (config, metrics, evaluations, checkpoints). Empty = runs/<task>/seed<seed>.")
+    checkpoint_every: int = _f(50_000, "Write a checkpoint every this many env steps (0 = only at the end).")
+    save_buffer: bool = _f(
+        False,
+        "Include the replay buffer in checkpoints (exact resume; the written rows only, about 250 bytes per HalfCheetah transition).",
+    )
+    resume: bool = _f(False, "Continue the run found in run_dir from its latest checkpoint.")
+    video: bool = _f(False, "Record one deterministic episode to <run_dir>/final.mp4 at the end.")
+    progress: bool = _f(True, "Show a progress bar with steps/s and the latest evaluation return.")
+
+    # --- compute -----------------------------------------------------------
+    device: str = _f("cpu", "Torch device for the networks and updates (cpu, cuda, cuda:1, ...).")
+    threads: int = _f(0, "torch.set_num_threads for the run (0 = leave torch's default).")
+    matmul_dtype: str = _f(
+        "float32",
+        "Dtype of the hidden layers' matrix products in the updates: 'float32', or 'bfloat16' (AMX CPUs, GPUs; fp32 master weights, output layers, targets and losses; see docs/benchmarks.md for its speed and docs/results.md for its learning).",
+        choices=("float32", "bfloat16"),
+    )
+    flush_denormal: bool = _f(
+        True,
+        "Flush subnormal floats to zero (FTZ/DAZ) while training, on every torch thread (td3_rl.set_flush_denormal). Adam's moments of inactive units decay into the subnormal range, where this CPU computes many times slower; values below 1.2e-38 become 0, which moves no weight (docs/benchmarks.md). Switched back off when training ends.",
+    )
+    manual_grads: bool = _f(
+        True,
+        "Compute the update's gradients with td3_rl's hand-written backward passes (td3_rl._fast.manual_update) wherever the loss allows them, instead of autograd. The same gradients up to float rounding, and a faster update (docs/benchmarks.md); False: always autograd.",
+    )
+    collector: str = _f(
+        "lean",
+        "Collector: 'lean' (td3_rl._fast.collector.TransitionCollector, gymnasium envs, fastest) or 'torchrl' (torchrl.collectors.Collector).",
+        choices=("lean", "torchrl"),
+    )
+
+    # ------------------------------------------------------------------------
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first field whose value is out of range."""
+
+        def need(ok: bool, msg: str) -> None:
+            if not ok:
+                raise ValueError(msg)
+
+        need(isinstance(self.task, str) and bool(self.task), f"task must be a non-empty task name, got {self.task!r}")
+        need(self.total_steps >= 1, f"total_steps must be >= 1, got {self.total_steps}")
+        need(self.init_random_steps >= 0, f"init_random_steps must be >= 0, got {self.init_random_steps}")
+        need(self.frames_per_batch >= 1, f"frames_per_batch must be >= 1, got {self.frames_per_batch}")
+        need(
+            self.updates_per_step > 0 and math.isfinite(self.updates_per_step),
+            f"updates_per_step must be > 0, got {self.updates_per_step}",
+        )
+        need(
+            len(self.hidden_sizes) >= 1 and all(int(h) >= 1 for h in self.hidden_sizes),
+            f"hidden_sizes must be one or more positive widths, got {self.hidden_sizes}",
+        )
+        need(self.num_critics >= 1, f"num_critics must be >= 1, got {self.num_critics}")
+        need(self.lr_actor > 0, f"lr_actor must be > 0, got {self.lr_actor}")
+        need(self.lr_critic > 0, f"lr_critic must be > 0, got {self.lr_critic}")
+        need(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
+        need(
+            self.buffer_size >= self.batch_size,
+            f"buffer_size must be >= batch_size ({self.batch_size}), got {self.buffer_size}",
+        )
+        need(0.0 <= self.gamma <= 1.0, f"gamma must lie in [0, 1], got {self.gamma}")
+        need(0.0 < self.tau <= 1.0, f"tau must lie in (0, 1], got {self.tau}")
+        need(self.policy_delay >= 1, f"policy_delay must be >= 1, got {self.policy_delay}")
+        need(self.policy_noise >= 0, f"policy_noise must be >= 0, got {self.policy_noise}")
+        need(self.noise_clip >= 0, f"noise_clip must be >= 0, got {self.noise_clip}")
+        need(self.exploration_noise >= 0, f"exploration_noise must be >= 0, got {self.exploration_noise}")
+        need(
+            self.buffer_storage in ("memory", "memmap"),
+            f"buffer_storage must be 'memory' or 'memmap', got {self.buffer_storage!r}",
+        )
+        need(self.priority_alpha >= 0, f"priority_alpha must be >= 0, got {self.priority_alpha}")
+        need(self.priority_beta >= 0, f"priority_beta must be >= 0, got {self.priority_beta}")
+        need(self.eval_every >= 0, f"eval_every must be >= 0, got {self.eval_every}")
+        need(self.eval_episodes >= 1, f"eval_episodes must be >= 1, got {self.eval_episodes}")
+        need(
+            self.logger in ("csv", "tensorboard", "wandb"),
+            f"logger must be csv, tensorboard or wandb, got {self.logger!r}",
+        )
+        need(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
+        need(self.collector in ("lean", "torchrl"), f"collector must be 'lean' or 'torchrl', got {self.collector!r}")
+        need(
+            self.matmul_dtype in ("float32", "bfloat16"),
+            f"matmul_dtype must be 'float32' or 'bfloat16', got {self.matmul_dtype!r}",
+        )
+        need(self.threads >= 0, f"threads must be >= 0, got {self.threads}")
+
+    @classmethod
+    def for_task(cls, task: str, **changes: Any) -> TD3Config:
+        """The recipe settings of ``task``: the paper's defaults with the task's random start steps.
+
+        The task table (:data:`td3_rl.envs.TASKS`) is the one place a task's own settings
+        live; the recipes, ``td3-rl train --task`` and sweeps all start from here. A
+        gymnasium id outside the table gets 1e3 random steps, the paper's value for every
+        task but HalfCheetah and Ant.
+
+        Example:
+            >>> TD3Config.for_task("halfcheetah").init_random_steps, TD3Config.for_task("walker2d").init_random_steps
+            (10000, 1000)
+            >>> TD3Config.for_task("Pendulum-v1", seed=3).init_random_steps
+            1000
+        """
+        from td3_rl.envs.tasks import TASKS, TaskSpec
+
+        steps = TASKS[task].init_random_steps if task in TASKS else TaskSpec.init_random_steps
+        return cls(**{"task": task, "init_random_steps": steps, **changes})
+
+    @property
+    def resolved_run_dir(self) -> Path:
+        """The run folder: ``run_dir`` or ``runs/<task>/seed<seed>``."""
+        return Path(self.run_dir) if self.run_dir else Path("runs") / self.task / f"seed{self.seed}"
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict of every field."""
+        d = dataclasses.asdict(self)
+        d["hidden_sizes"] = list(self.hidden_sizes)
+        return d
+
+    @classmethod
+    def fill_defaults(cls, data: dict[str, Any]) -> dict[str, Any]:
+        """``data`` with every field it lacks set to its default (JSON form, as :meth:`to_dict`).
+
+        A run or sweep written before a field existed ran with that field's default,
+        so this is how old ``config.json`` / ``sweep.json`` files are compared and grouped.
+
+        Example:
+            >>> TD3Config.fill_defaults({"tau": 0.01})["matmul_dtype"]
+            'float32'
+        """
+        return {**cls().to_dict(), **data}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TD3Config:
+        """Build a config from :meth:`to_dict` output; unknown keys are an error."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown config fields: {', '.join(unknown)}")
+        data = dict(data)
+        if "hidden_sizes" in data:
+            data["hidden_sizes"] = tuple(int(h) for h in data["hidden_sizes"])
+        return cls(**data)
+
+    def save(self, path: str | Path) -> None:
+        """Write the config as JSON."""
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> TD3Config:
+        """Read a config written by :meth:`save`."""
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+    def replace(self, **changes: Any) -> TD3Config:
+        """A copy with some fields changed."""
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,274 @@
+"""The TD3 delayed update as a TorchRL optimisation stepper.
+
+One :class:`DelayedUpdateHook` owns the whole gradient step of TD3 (DESIGN §2):
+
+* every call: critic loss → backward → critic optimizer step → zero grad;
+* every ``policy_delay``-th call, after the critic: actor loss → backward → actor
+  optimizer step → zero grad, and *then* one soft update of every target network.
+
+"Loss → backward" is one hand-written pass (``td3_rl._fast.manual_update``) when
+the loss allows it, autograd otherwise.
+
+Targets move only on actor steps. TorchRL 0.15's ``TD3Trainer`` registers a
+``TargetNetUpdaterHook`` at ``post_optim`` and so moves them after every critic
+step; do not combine this hook with that one.
+
+Example (a plain loop, no Trainer):
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl.data import Bounded
+    >>> from td3_rl import TD3Loss, TargetUpdater, make_actor, make_critic
+    >>> spec = Bounded(-1.0, 1.0, shape=(1,))
+    >>> loss = TD3Loss(make_actor(spec, 3, hidden_sizes=(8,)),
+    ...                make_critic(spec, 3, hidden_sizes=(8,)), action_spec=spec)
+    >>> hook = DelayedUpdateHook(
+    ...     loss,
+    ...     torch.optim.Adam(loss.qvalue_network_params.values(True, True)),
+    ...     torch.optim.Adam(loss.actor_network_params.values(True, True)),
+    ...     TargetUpdater(loss, tau=0.005),
+    ...     policy_delay=2,
+    ... )
+    >>> batch = TensorDict({
+    ...     "observation": torch.randn(4, 3), "action": torch.rand(4, 1),
+    ...     "next": {"observation": torch.randn(4, 3), "reward": torch.randn(4, 1),
+    ...              "done": torch.zeros(4, 1, dtype=torch.bool),
+    ...              "terminated": torch.zeros(4, 1, dtype=torch.bool)}}, [4])
+    >>> out = hook.step(batch)
+    >>> sorted(out.keys()), hook.num_updates, hook.num_actor_updates
+    (['loss_actor', 'loss_qvalue'], 1, 0)
+    >>> _ = hook.step(batch); hook.num_actor_updates
+    1
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data.replay_buffers import PrioritizedSampler
+from torchrl.trainers.trainers import OptimizationStepper, Trainer
+
+from td3_rl._fast import manual_update
+
+__all__ = ["DelayedUpdateHook", "NonFiniteLossError"]
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A TD3 loss came out NaN or infinite; no optimizer stepped on it."""
+
+
+def _check_optimizer(opt: Any, name: str) -> None:
+    if not (callable(getattr(opt, "step", None)) and callable(getattr(opt, "zero_grad", None))):
+        raise TypeError(f"{name} must be an optimizer with step() and zero_grad(), got {type(opt).__name__}")
+
+
+class DelayedUpdateHook(OptimizationStepper):
+    """TD3's critic / delayed-actor / delayed-target update, one call per optimisation step.
+
+    **Why an OptimizationStepper.** In torchrl 0.15 the ``Trainer`` calls
+    ``optimization_stepper.step(trainer, sub_batch)`` once per optimisation step and
+    nothing else touches the gradients; this is the extension point made for
+    algorithms with several optimizers and delayed updates. The older route
+    (``register_op("optimizer", ...)`` plus ``"post_loss"`` / ``"post_optim"`` hooks)
+    warns as deprecated, runs one loss forward for all components, and cannot order
+    "actor step, *then* targets" inside one step. So pass the hook to the Trainer::
+
+        trainer = Trainer(..., loss_module=loss, optimizer=None,
+                          optimization_stepper=hook)
+
+    The Trainer then registers the hook as a module (its :meth:`state_dict` goes into
+    ``trainer.state_dict()``), and no ``OptimizerHook`` or target-updater hook is
+    added. Calling ``hook.register(trainer)`` by hand does the same registration.
+
+    **Without a Trainer**, call ``hook.step(batch)`` from any loop.
+
+    Replay priorities: when a replay buffer with a
+    :class:`~torchrl.data.PrioritizedSampler` is known (``replay_buffer=`` here, or
+    the Trainer's ``replay_buffer``), each step writes the per-sample TD error (max
+    over critics) under the loss's priority key and updates the buffer. The batch
+    must then carry the ``"index"`` the buffer's ``sample()`` put there.
+
+    Args:
+        loss_module: a TD3 loss with ``value_loss(td) -> (loss, metadata)`` (metadata
+            holding ``"td_error"`` of shape ``[num_critics, B]``) and
+            ``actor_loss(td) -> (loss, metadata)``: :class:`td3_rl.TD3Loss` or
+            ``torchrl.objectives.TD3Loss``.
+        critic_optimizer: steps the critic parameters.
+        actor_optimizer: steps the actor parameters.
+        target_updater: anything with ``step()`` (``td3_rl.TargetUpdater``,
+            ``torchrl.objectives.SoftUpdate``); it validates its own ``tau``.
+        policy_delay: the actor and targets update every this many critic updates
+            (``d >= 1``; the paper uses 2, 1 means no delay).
+        replay_buffer: a buffer whose priorities to update; defaults to the
+            Trainer's ``replay_buffer`` when run by a Trainer.
+        check_finite: raise :class:`NonFiniteLossError` *before* any optimizer step
+            when a loss is NaN/inf, so the parameters stay the last finite ones
+            (one host sync per loss; turn off for the last bit of speed).
+        manual_grads: use hand-written gradients for :class:`td3_rl.TD3Loss` on
+            its fused backend instead of ``loss.backward()``. ``None``
+            (default): whenever the loss allows them; ``True``:
+            always (an error if it cannot); ``False``: always autograd. Both give the
+            same gradients up to float rounding; the hand-written ones are faster
+            (docs/benchmarks.md).
+
+    Returns of :meth:`step`: a TensorDict of detached scalars ``loss_qvalue`` and
+    ``loss_actor``; on critic-only steps ``loss_actor`` repeats the latest actor
+    loss (0 before the first actor update), so a Trainer's per-batch average stays
+    meaningful.
+    """
+
+    # Tells torchrl's Trainer that priorities are updated here (not by a hook).
+    updates_replay_priority = True
+
+    def __init__(
+        self,
+        loss_module: Any,
+        critic_optimizer: torch.optim.Optimizer,
+        actor_optimizer: torch.optim.Optimizer,
+        target_updater: Any,
+        *,
+        policy_delay: int = 2,
+        replay_buffer: Any | None = None,
+        check_finite: bool = True,
+        manual_grads: bool | None = None,
+    ) -> None:
+        if isinstance(policy_delay, bool) or int(policy_delay) != policy_delay or policy_delay < 1:
+            raise ValueError(f"policy_delay must be an integer >= 1, got {policy_delay!r}")
+        for method in ("value_loss", "actor_loss"):
+            if not callable(getattr(loss_module, method, None)):
+                raise TypeError(f"loss_module must define {method}(), got {type(loss_module).__name__}")
+        _check_optimizer(critic_optimizer, "critic_optimizer")
+        _check_optimizer(actor_optimizer, "actor_optimizer")
+        if not callable(getattr(target_updater, "step", None)):
+            raise TypeError(f"target_updater must have a step() method, got {type(target_updater).__name__}")
+        self.loss_module = loss_module
+        self.critic_optimizer = critic_optimizer
+        self.actor_optimizer = actor_optimizer
+        self.target_updater = target_updater
+        self.policy_delay = int(policy_delay)
+        self.replay_buffer = replay_buffer
+        self.check_finite = bool(check_finite)
+        if manual_grads not in (None, True, False):
+            raise ValueError(f"manual_grads must be None, True or False, got {manual_grads!r}")
+        self.manual_grads = manual_grads
+        keys = getattr(loss_module, "tensor_keys", None)
+        self.priority_key = getattr(keys, "priority", "td_error")
+        self.num_updates = 0  # critic updates done; the phase of the delay
+        self.num_actor_updates = 0
+        self._last_actor_loss: torch.Tensor | None = None
+
+    # -- the update ------------------------------------------------------------
+    def step(
+        self, trainer_or_batch: Trainer | TensorDictBase, sub_batch: TensorDictBase | None = None
+    ) -> TensorDictBase:
+        """One TD3 optimisation step.
+
+        Called as ``step(batch)`` from a plain loop or ``step(trainer, batch)`` by
+        a torchrl ``Trainer``.
+
+        Raises:
+            NonFiniteLossError: a loss was NaN/inf (with ``check_finite``); nothing
+                was stepped for it.
+        """
+        if sub_batch is None:
+            trainer, batch = None, trainer_or_batch
+        else:
+            trainer, batch = trainer_or_batch, sub_batch
+        step = self.num_updates + 1
+        manual = self._manual()
+
+        q_loss, q_meta = self._loss_and_grads("value", batch, step, manual)
+        self.critic_optimizer.step()
+        self.critic_optimizer.zero_grad(set_to_none=True)
+
+        if step % self.policy_delay == 0:
+            a_loss, _ = self._loss_and_grads("actor", batch, step, manual)
+            self.actor_optimizer.step()
+            self.actor_optimizer.zero_grad(set_to_none=True)
+            # Targets move only after an actor step (TD3 paper, author code).
+            self.target_updater.step()
+            self.num_actor_updates += 1
+            self._last_actor_loss = a_loss.detach()
+        self.num_updates = step
+
+        buffer = self.replay_buffer if self.replay_buffer is not None else getattr(trainer, "replay_buffer", None)
+        if buffer is not None and isinstance(getattr(buffer, "sampler", None), PrioritizedSampler):
+            # Max over critics: the most pessimistic error sets the priority.
+            batch.set(self.priority_key, q_meta["td_error"].detach().amax(0))
+            buffer.update_tensordict_priority(batch)
+
+        actor_out = self._last_actor_loss if self._last_actor_loss is not None else torch.zeros_like(q_loss.detach())
+        return TensorDict({"loss_qvalue": q_loss.detach(), "loss_actor": actor_out}, batch_size=[])
+
+    def _loss_and_grads(self, name: str, batch: TensorDictBase, step: int, manual: bool):
+        """The ``"value"`` or ``"actor"`` loss, checked, with its gradients in ``.grad``."""
+        which, optimizer = ("critic", self.critic_optimizer) if name == "value" else ("actor", self.actor_optimizer)
+        if manual:  # the loss and its gradients in one pass, no autograd graph
+            value, meta = getattr(manual_update, f"{name}_loss_with_grads")(self.loss_module, batch)
+            self._guard(value, which, step, optimizer)
+        else:
+            value, meta = getattr(self.loss_module, f"{name}_loss")(batch)
+            self._guard(value, which, step)
+            value.backward()
+        return value, meta
+
+    def _manual(self) -> bool:
+        """Whether this step uses the loss's hand-written gradients (checked per step:
+        e.g. ``compile_losses()`` after construction switches them off)."""
+        if self.manual_grads is False:
+            return False
+        available = manual_update.supports(self.loss_module)
+        if self.manual_grads and not available:
+            raise RuntimeError(
+                "manual_grads=True, but this loss cannot use hand-written gradients (they need td3_rl.TD3Loss "
+                "on its fused backend: plain ReLU/Tanh MLPs without hooks); pass manual_grads=None to fall back to autograd"
+            )
+        return available
+
+    def _guard(self, value: torch.Tensor, which: str, step: int, optimizer: Any = None) -> None:
+        if self.check_finite and not bool(torch.isfinite(value).all()):
+            if optimizer is not None:  # its gradients were already written: drop them
+                optimizer.zero_grad(set_to_none=True)
+            raise NonFiniteLossError(
+                f"the {which} loss is {value.item()} at optimisation step {step}; "
+                "no optimizer stepped on it (check rewards/observations for NaN, or lower the learning rates)"
+            )
+
+    # -- state -----------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Counters, both optimizers and the updater: all a resumed run needs from the hook."""
+        updater_sd = getattr(self.target_updater, "state_dict", None)
+        return {
+            "num_updates": self.num_updates,
+            "num_actor_updates": self.num_actor_updates,
+            "policy_delay": self.policy_delay,
+            "last_actor_loss": None if self._last_actor_loss is None else float(self._last_actor_loss),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            # The updater's own bookkeeping; the targets live in the loss's state_dict.
+            "target_updater": updater_sd() if callable(updater_sd) else {},
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` output (the delay phase continues where it was).
+
+        Raises:
+            KeyError: a required entry is missing.
+            ValueError: the saved ``policy_delay`` differs from this hook's.
+        """
+        missing = {"num_updates", "critic_optimizer", "actor_optimizer"} - set(state_dict)
+        if missing:
+            raise KeyError(f"hook state is missing {sorted(missing)}")
+        saved_delay = state_dict.get("policy_delay", self.policy_delay)
+        if saved_delay != self.policy_delay:
+            raise ValueError(f"saved policy_delay {saved_delay} differs from this hook's {self.policy_delay}")
+        self.num_updates = int(state_dict["num_updates"])
+        self.num_actor_updates = int(state_dict.get("num_actor_updates", self.num_updates // self.policy_delay))
+        last = state_dict.get("last_actor_loss")
+        self._last_actor_loss = None if last is None else torch.tensor(last)
+        self.critic_optimizer.load_state_dict(state_dict["critic_optimizer"])
+        self.actor_optimizer.load_state_dict(state_dict["actor_optimizer"])
+        updater_state = state_dict.get("target_updater") or {}
+        if updater_state and callable(getattr(self.target_updater, "load_state_dict", None)):
+            self.target_updater.load_state_dict(updater_state)

@@ -1,0 +1,146 @@
+"""Results on synthetic run folders: curves, the paper's two metrics, tables, plots."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from td3_rl.cli.results import (
+    aggregate,
+    find_runs,
+    last_evaluations_return,
+    load_curve,
+    load_curves,
+    markdown_table,
+    max_average_return,
+    plot_runs,
+    summarize,
+)
+
+
+def make_run(root: Path, task: str, seed: int, returns, every: int = 5000, **config) -> Path:
+    run = root / task / f"seed{seed}"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"task": task, "seed": seed, **config}))
+    lines = ["step,mean_return,std_return"] + [f"{(i + 1) * every},{r},{0.5}" for i, r in enumerate(returns)]
+    (run / "evaluations.csv").write_text("\n".join(lines) + "\n")
+    return run
+
+
+@pytest.fixture
+def runs(tmp_path):
+    rng = np.random.default_rng(0)
+    hop = [make_run(tmp_path, "hopper", s, np.linspace(0, 100, 20) + rng.normal(0, 5, 20)) for s in range(3)]
+    cheetah = [make_run(tmp_path, "halfcheetah", s, np.arange(12) * 10.0 + s) for s in range(2)]
+    return tmp_path, hop, cheetah
+
+
+def test_load_curve_reads_steps_returns_and_config(runs):
+    _, hop, _ = runs
+    c = load_curve(hop[1])
+    assert c.task == "hopper" and c.config["seed"] == 1
+    assert c.steps.tolist() == [5000 * (i + 1) for i in range(20)]
+    assert c.returns.shape == (20,) and np.all(c.stds == 0.5)
+
+
+def test_find_runs_expands_parent_folders_and_reports_missing(runs, tmp_path):
+    root, hop, cheetah = runs
+    assert sorted(find_runs([root])) == sorted(hop + cheetah)
+    assert find_runs([root / "hopper"]) == hop
+    with pytest.raises(FileNotFoundError, match="run folder not found"):
+        find_runs([tmp_path / "nope"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no evaluations.csv"):
+        find_runs([tmp_path / "empty"])
+
+
+def test_grouping_by_task_and_by_other_fields(runs):
+    root, _, _ = runs
+    groups = load_curves([root])
+    assert {k: len(v) for k, v in groups.items()} == {"halfcheetah": 2, "hopper": 3}
+    by_seed = load_curves([root], key="seed")
+    assert {k: len(v) for k, v in by_seed.items()} == {"0": 2, "1": 2, "2": 1}
+
+
+def test_grouping_by_a_field_older_runs_lack_uses_its_default(tmp_path):
+    make_run(tmp_path, "halfcheetah", 0, [1.0, 2.0])  # written before matmul_dtype existed
+    make_run(tmp_path / "new", "halfcheetah", 0, [1.0, 2.0], matmul_dtype="bfloat16")
+    groups = load_curves([tmp_path], key="matmul_dtype")
+    assert {k: len(v) for k, v in groups.items()} == {"float32": 1, "bfloat16": 1}
+
+
+def test_metrics_match_an_independent_computation(runs):
+    _, hop, _ = runs
+    curves = [load_curve(r) for r in hop]
+    table = np.stack([np.loadtxt(r / "evaluations.csv", delimiter=",", skiprows=1)[:, 1] for r in hop])
+    best = table.mean(0).argmax()
+    m, s, step = max_average_return(curves)
+    assert m == pytest.approx(table.mean(0)[best])
+    assert s == pytest.approx(table.std(0)[best])
+    assert step == 5000 * (best + 1)
+    last = table[:, -10:].mean(1)
+    assert last_evaluations_return(curves) == pytest.approx((last.mean(), last.std()))
+
+
+def test_aggregate_uses_common_steps_of_unfinished_runs(tmp_path):
+    a = load_curve(make_run(tmp_path, "reacher", 0, [1, 2, 3, 4]))
+    b = load_curve(make_run(tmp_path, "reacher", 1, [3, 4]))
+    steps, mean, std = aggregate([a, b])
+    assert steps.tolist() == [5000, 10000]
+    assert mean.tolist() == [2.0, 3.0] and std.tolist() == [1.0, 1.0]
+
+
+def test_aggregate_interpolates_runs_on_different_grids(tmp_path):
+    a = load_curve(make_run(tmp_path, "ant", 0, [0, 10, 20, 30], every=3000))
+    b = load_curve(make_run(tmp_path, "ant", 1, [0, 20], every=7000))
+    steps, mean, _ = aggregate([a, b])
+    assert steps.tolist() == [9000, 12000]
+    assert mean[0] == pytest.approx((20 + 40 / 7) / 2)  # b at 9000: 0 + 20 * 2/7
+    with pytest.raises(ValueError, match="no curves"):
+        aggregate([])
+
+
+def test_summarize_and_markdown_table(runs):
+    root, _, _ = runs
+    rows = summarize([root])
+    cheetah = next(r for r in rows if r["task"] == "halfcheetah")
+    # seeds 0 and 1 are the same line offset by 1: mean peaks at the end, std 0.5 everywhere
+    assert cheetah == {
+        "task": "halfcheetah",
+        "runs": 2,
+        "steps": 60000,
+        "max_mean": 110.5,
+        "max_std": 0.5,
+        "max_step": 60000,
+        "last_mean": pytest.approx(65.5),
+        "last_std": pytest.approx(0.5),
+    }
+    text = markdown_table(rows)
+    lines = text.splitlines()
+    assert lines[0].startswith("| task | runs |") and len(lines) == 2 + len(rows)
+    assert "| halfcheetah | 2 | 60000 | 110.5 ± 0.5 | 60000 | 65.5 ± 0.5 |" in lines
+    custom = markdown_table(
+        [{"name": "x", "a": 1.234, "b": 0.1}], columns=[("name", "name"), ("a", ("a", "b"))], digits=2
+    )
+    assert custom.splitlines()[-1] == "| x | 1.23 ± 0.10 |"
+
+
+def test_empty_evaluations_are_skipped(tmp_path):
+    run = make_run(tmp_path, "hopper", 0, [])
+    assert load_curve(run).steps.shape == (0,)
+    with pytest.raises(ValueError, match="no run has any evaluation"):
+        summarize([run])
+
+
+def test_plot_runs_writes_a_png_per_task_panels(runs, tmp_path):
+    root, _, _ = runs
+    out = plot_runs([root], tmp_path / "plots" / "curves.png", title="TD3")
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image as mpimg
+
+    height, width, _ = mpimg.imread(out).shape
+    assert width > height  # two panels side by side
