@@ -65,7 +65,8 @@ __all__ = [
     "load_buffer_state",
 ]
 
-FORMAT = "td3_rl.trainers.checkpoint"
+# The payload tag of every checkpoint (kept as the first release wrote it, so older runs still load).
+FORMAT = "td3_rl.checkpoint"
 VERSION = 1
 _NAME = re.compile(r"^step_(\d+)\.pt$")
 
