@@ -1,7 +1,7 @@
 """Share of subnormal floats in the Adam moments of td3_rl runs, from their latest checkpoints.
 
 A float32 is subnormal when it is non-zero and smaller in magnitude than 1.2e-38;
-this CPU computes on such values many times slower (docs/benchmarks.md, "subnormal
+many CPUs compute on such values many times more slowly (docs/benchmarks.md, "Subnormal
 floats"). With two runs and ``--compare``, also says whether their parameters are
 bit-identical (e.g. the same seed with and without ``--no-flush-denormal``). Run::
 

@@ -44,8 +44,8 @@ _EXPORTS = {
     "make_replay_buffer": "td3_rl.data.replay",
 }
 
-# Speed internals that the top level once exported: still importable from here, with a
-# warning, since they are private now (td3_rl._fast) and may change without notice.
+# Speed internals: importable from here too, with a warning, since they are private
+# (td3_rl._fast) and may change without notice.
 _INTERNALS = {
     "LeanAdam": "td3_rl._fast.optim",
     "make_optimizers": "td3_rl._fast.optim",

@@ -5,14 +5,13 @@ each call. With glibc's default settings, the free at the end of an update can
 leave that much free memory at the top of the heap, and glibc *trims* it (gives it
 back to the OS with ``brk``); the next update asks for it again and touches every
 4 KiB page afresh, one page fault each. Whether this happens depends on the
-process's allocation history: in ``benchmarks/bench_update.py`` td3_rl's update
-once paid 200–800 page faults per call (about a fifth of its time), TorchRL's
-200–600 and the plain loop's about 5. Since the eighth session td3_rl's own
-update pays none without this setting: its hidden-layer buffers live in
+process's allocation history; in a loop of updates that allocate afresh (an
+autograd backward pass, TorchRL's loss) it can cost hundreds of page faults per
+update (``benchmarks/bench_update.py`` counts them; figures in docs/benchmarks.md).
+td3_rl's own update does not need this setting: its hidden-layer buffers live in
 workspaces (:mod:`td3_rl._fast.workspace`) and its activations' backward works in
-place. The setting still helps other code in the process (autograd backward
-passes, TorchRL's loss). The recipes' training runs paid only ≈ 0.5 faults per env
-step even before (measured, with the commands, in docs/benchmarks.md).
+place. In training the heap does not cycle either, since collection and sampling
+sit between the updates.
 
 :func:`tune_malloc` sets two process-wide ``mallopt`` values so that freed memory
 stays with the process: ``M_TRIM_THRESHOLD`` (how much free memory at the top of

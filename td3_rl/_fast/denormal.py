@@ -2,10 +2,10 @@
 
 Why: Adam's first moment of a weight that stops getting gradient (an inactive ReLU
 unit) decays by ``beta1`` per step and spends about 150 steps in float32's
-subnormal range (below 1.2e-38) before it reaches 0. This CPU computes on
-subnormals many times slower than on normal floats: after 5000 Hopper updates 36%
-of Adam's first moments were subnormal, and in HalfCheetah's first 7000 steps the
-critics' Adam step took 2.9x as long as with them flushed (docs/benchmarks.md).
+subnormal range (below 1.2e-38) before it reaches 0. Many CPUs (x86 among them)
+compute on subnormals many times more slowly than on normal floats, and in a TD3
+run a large share of Adam's first moments is subnormal at any time
+(``benchmarks/count_subnormals.py`` counts them; docs/benchmarks.md, "Subnormal floats").
 Flushing them changes no weight: a step of ``lr * m / (sqrt(v) + eps)`` with
 ``|m| < 1.2e-38`` lies far below any weight's rounding step (``tests/test_optim.py``).
 

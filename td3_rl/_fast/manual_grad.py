@@ -2,8 +2,8 @@
 
 TD3's networks are small MLPs, and at TD3's sizes on a CPU autograd's bookkeeping
 (a graph node per op, the engine, gradient accumulation) is a sizeable part of an
-update: with autograd, a td3_rl update took 1.08-1.18x as long as with these
-passes (``benchmarks/bench_update.py``, docs/benchmarks.md). For a program of
+update (``benchmarks/bench_update.py`` times both paths; figures in
+docs/benchmarks.md). For a program of
 linear layers, ReLU or Tanh activations and an optional tanh squash to the action
 bounds, the backward pass is a fixed sequence of matrix products and element-wise
 masks.
@@ -53,8 +53,8 @@ _tanh_backward = torch.ops.aten.tanh_backward
 # The out= forms, used with out = the incoming gradient when that is a buffer this
 # pass made: the activation's backward then allocates nothing. Those buffers are the
 # largest of a critic's backward ([N, B, hidden]); freeing and re-requesting them every
-# update is what made glibc hand memory back to the OS and fault it in again
-# (docs/benchmarks.md, "An update that allocates less").
+# update would let glibc hand memory back to the OS and fault it in again
+# (docs/benchmarks.md, "Page faults").
 _threshold_backward_into = torch.ops.aten.threshold_backward.grad_input
 _tanh_backward_into = torch.ops.aten.tanh_backward.grad_input
 _ACTIVATIONS = (torch.relu, torch.tanh)  # the activations with a hand-written backward (all have an in-place form)

@@ -3,7 +3,7 @@
 A TD3 update on CPU makes the same hidden-layer activations and gradients every call
 (``[B, 400]``, ``[N, B, 300]``, ...). Allocating them afresh each time means that glibc's
 ``malloc`` may give the freed MiB back to the OS at the end of an update and fault every
-4 KiB page in again on the next (docs/benchmarks.md, "An update that allocates less").
+4 KiB page in again on the next (docs/benchmarks.md, "Page faults").
 A :class:`Workspace` keeps one buffer per *slot* instead and the linear layers write
 into it with ``out=``: the memory stays with the process and stays warm in cache.
 

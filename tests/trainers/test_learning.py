@@ -1,9 +1,8 @@
 """One real learning run: the InvertedPendulum recipe, shortened, must clearly beat random.
 
-Measured on this machine (2 cores): InvertedPendulumBulletEnv-v0 with the recipe's settings
-reaches an evaluation return of ≈ 190-290 after 5-6k steps (seed 0), against ≈ 10-30 for a
-uniform random policy; HalfCheetah or Hopper need far more than a test's budget to move
-clearly. See docs/results.md.
+InvertedPendulumBulletEnv-v0 with the recipe's settings clearly beats a uniform random
+policy within 6000 steps; HalfCheetah or Hopper need far more than a test's budget to move
+clearly. Figures in docs/results.md.
 """
 
 from __future__ import annotations
