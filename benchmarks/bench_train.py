@@ -17,9 +17,31 @@ Implementations:
 5. ``td3_rl_bf16`` (only with ``--only``): 1. with ``matmul_dtype='bfloat16'``;
 6. ``td3_rl_compile`` (only with ``--only``): 1. with ``TD3Loss.compile_losses()``
    (the compilation, at the first updates, is not in the timed steps);
-7. ``td3_rl_no_flush`` (only with ``--only``): 1. with ``flush_denormal=False``;
-8. ``td3_rl_autograd`` (only with ``--only``): 1. with ``manual_grads=False``
-   (autograd's backward instead of the hand-written one).
+7. the internals rows (with ``--only`` or, all of them, ``--internals``): 1. with
+   exactly one of td3_rl's speed internals (``td3_rl._fast``) undone, so that the
+   ratio to 1. is what that internal buys a training run:
+
+   - ``td3_rl_without_fused_program``: the loss's reference network calls
+     (TensorDict modules, ``torch.vmap``) instead of the fused MLP programs; the
+     hand-written backward needs the programs, so autograd runs too;
+   - ``td3_rl_without_manual_grads`` (also ``td3_rl_autograd``): ``manual_grads=False``,
+     autograd's backward on the fused programs;
+   - ``td3_rl_without_workspaces``: every hidden layer gets a fresh tensor
+     instead of a reused buffer;
+   - ``td3_rl_without_lean_adam``: stock ``torch.optim.Adam(fused=True)`` (the same
+     kernel, parameters and hyperparameters) instead of ``LeanAdam``;
+   - ``td3_rl_without_replay_reader``: training batches from ``buffer.sample()``
+     instead of ``UniformBatchReader``'s direct read;
+   - ``td3_rl_without_flush`` (also ``td3_rl_no_flush``): ``flush_denormal=False``
+     (subnormal floats computed, PyTorch's default);
+   - ``td3_rl_without_lean_collector``: ``collector='torchrl'`` (TorchRL's
+     ``Collector``) instead of ``TransitionCollector``;
+   - ``td3_rl_with_malloc_tuning``: the one the trainer leaves off, switched on:
+     ``tune_malloc()`` first in the measurement's process.
+
+   ``--internals`` runs 1. and every internals row, then prints for each internal
+   what it buys (steps/s with it / steps/s without it) and whether that is at
+   least 2%.
 
 The td3_rl rows flush subnormal floats to zero while training (``flush_denormal``,
 on by default in td3_rl); the peers run as they ship, with PyTorch's default.
@@ -28,6 +50,7 @@ Run::
 
     .venv/bin/python benchmarks/bench_train.py                  # full comparison
     .venv/bin/python benchmarks/bench_train.py --buffer-sweep   # td3_rl at 10k vs 1M buffer
+    .venv/bin/python benchmarks/bench_train.py --internals      # what each speed internal buys
     .venv/bin/python benchmarks/bench_train.py --only td3_rl --repeats 1
     .venv/bin/python benchmarks/bench_train.py --only td3_rl td3_rl_bf16 sb3
     .venv/bin/python benchmarks/bench_train.py --only td3_rl td3_rl_compile
@@ -46,14 +69,16 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 TASK_ID = "HalfCheetahBulletEnv-v0"
 HIDDEN = (400, 300)
 BATCH = 256
 LR = 1e-3
-IMPLS = ("td3_rl", "sb3", "torchrl", "plain", "td3_rl_bf16", "td3_rl_compile", "td3_rl_no_flush", "td3_rl_autograd")
-DEFAULT_IMPLS = IMPLS[:4]  # the options on request (--only): bf16 is not an fp32 figure
+KEEP_AT = 1.02  # an internal stays where it buys at least 2% of training steps/s
 
 
 def _peak_rss_mib() -> float:
@@ -61,44 +86,170 @@ def _peak_rss_mib() -> float:
 
 
 # ---------------------------------------------------------------- td3_rl
-def run_td3_rl(
+@dataclass(frozen=True)
+class Variant:
+    """A td3_rl row: the trainer as the recipes build it, with one thing changed.
+
+    Attributes:
+        what: the change, for the tables.
+        config: ``TD3Config`` fields set differently.
+        patch: applied to the built trainer, before it trains.
+        before: run first, before anything is built (process-wide settings).
+        internal: the speed internal this row measures, if it is one.
+        on_in_row: the row switches ``internal`` on (the trainer leaves it off), so
+            what it buys is this row over ``td3_rl``, not ``td3_rl`` over this row.
+    """
+
+    what: str
+    config: dict[str, Any] = field(default_factory=dict)
+    patch: Callable[[Any], None] | None = None
+    before: Callable[[], None] | None = None
+    internal: str | None = None
+    on_in_row: bool = False
+
+
+def _compile_losses(trainer) -> None:
+    trainer.td3.loss.compile_losses()  # the hook calls the loss's methods, now compiled
+
+
+def _without_fused_program(trainer) -> None:
+    # The loss falls back to its reference calls; the hook's hand-written backward
+    # needs the fused programs (manual_update.supports), so autograd runs as well.
+    trainer.td3.loss._fused_calls = None
+
+
+def _without_workspaces(trainer) -> None:
+    fused = trainer.td3.loss._fused_calls
+    fused.workspaces = dict.fromkeys(fused.workspaces)  # None: a fresh tensor per hidden layer
+
+
+def stock_fused_adam(lean):
+    """``torch.optim.Adam(fused=True)`` over ``lean``'s parameter groups, learning rates and
+    hyperparameters (checked equal); ``lean`` must not have stepped yet."""
+    import torch
+
+    if lean.state:
+        raise RuntimeError("swap the optimizer before its first step (its state would be lost)")
+    stock = torch.optim.Adam([{"params": g["params"], "lr": g["lr"]} for g in lean.param_groups], fused=True)
+    for mine, theirs in zip(lean.param_groups, stock.param_groups):
+        differ = {k for k in mine if k != "params" and mine[k] != theirs.get(k)}
+        if differ:
+            raise RuntimeError(f"stock Adam would differ from {type(lean).__name__} in {sorted(differ)}")
+    return stock
+
+
+def _without_lean_adam(trainer) -> None:
+    hook = trainer.td3.hook  # the optimizers live in the hook (and its checkpoints)
+    hook.critic_optimizer = stock_fused_adam(hook.critic_optimizer)
+    hook.actor_optimizer = stock_fused_adam(hook.actor_optimizer)
+
+
+def _without_replay_reader(trainer) -> None:
+    reader = trainer.td3.batch_reader  # the trainer's process_optim_batch calls reader.sample()
+    reader.sample = reader.buffer.sample
+
+
+def _tune_malloc() -> None:
+    from td3_rl._fast import allocator
+
+    if not allocator.tune_malloc():
+        raise RuntimeError("tune_malloc() changed nothing here (glibc's mallopt is not available)")
+
+
+_NO_FLUSH = Variant(
+    "flush_denormal=False (subnormal floats computed)",
+    config={"flush_denormal": False},
+    internal="subnormal flushing",
+)
+_AUTOGRAD = Variant(
+    "manual_grads=False (autograd's backward)", config={"manual_grads": False}, internal="hand-written backward"
+)
+TD3_RL_ROWS: dict[str, Variant] = {
+    "td3_rl": Variant("as the recipes run it"),
+    "td3_rl_bf16": Variant("matmul_dtype='bfloat16'", config={"matmul_dtype": "bfloat16"}),
+    "td3_rl_compile": Variant("TD3Loss.compile_losses()", patch=_compile_losses),
+    "td3_rl_no_flush": _NO_FLUSH,
+    "td3_rl_autograd": _AUTOGRAD,
+    # One speed internal undone per row (--internals runs them all).
+    "td3_rl_without_fused_program": Variant(
+        "reference network calls (TensorDict modules, vmap) and autograd",
+        patch=_without_fused_program,
+        internal="fused program",
+    ),
+    "td3_rl_without_manual_grads": _AUTOGRAD,
+    "td3_rl_without_workspaces": Variant(
+        "fresh tensors for every hidden layer", patch=_without_workspaces, internal="workspaces"
+    ),
+    "td3_rl_without_lean_adam": Variant("torch.optim.Adam(fused=True)", patch=_without_lean_adam, internal="LeanAdam"),
+    "td3_rl_without_replay_reader": Variant("buffer.sample()", patch=_without_replay_reader, internal="replay reader"),
+    "td3_rl_without_flush": _NO_FLUSH,
+    "td3_rl_without_lean_collector": Variant(
+        "collector='torchrl' (torchrl.collectors.Collector)", config={"collector": "torchrl"}, internal="lean collector"
+    ),
+    "td3_rl_with_malloc_tuning": Variant(
+        "tune_malloc() first", before=_tune_malloc, internal="malloc tuning", on_in_row=True
+    ),
+}
+# --internals: td3_rl and one row per internal (the aliases td3_rl_autograd / td3_rl_no_flush left out).
+INTERNAL_ROWS = tuple(
+    name for name, v in TD3_RL_ROWS.items() if v.internal and name.startswith(("td3_rl_without_", "td3_rl_with_"))
+)
+
+
+def build_td3_rl(
+    variant: str,
+    *,
     random_steps: int,
     steps: int,
     buffer: int,
     frames_per_batch: int,
-    matmul_dtype: str = "float32",
-    compile_losses: bool = False,
-    flush_denormal: bool = True,
-    manual_grads: bool = True,
-) -> dict:
+    run_dir: str | Path,
+    task: str = "halfcheetah",
+    hidden: tuple[int, ...] = HIDDEN,
+    batch: int = BATCH,
+    threads: int = 2,
+):
+    """The trainer of a td3_rl row (``TD3_RL_ROWS``), built and patched, not yet trained."""
     from td3_rl import TD3Config
     from td3_rl.trainers.training import build_trainer
 
+    row = TD3_RL_ROWS[variant]
+    if row.before is not None:
+        row.before()
+    settings = {
+        "task": task,
+        "total_steps": random_steps + steps,
+        "init_random_steps": random_steps,
+        "batch_size": batch,
+        "hidden_sizes": hidden,
+        "lr_actor": LR,
+        "lr_critic": LR,
+        "buffer_size": buffer,
+        "frames_per_batch": frames_per_batch,
+        "eval_every": 0,
+        "eval_episodes": 1,
+        "checkpoint_every": 0,
+        "progress": False,
+        "run_dir": str(run_dir),
+        "threads": threads,
+    }
+    trainer = build_trainer(TD3Config(**{**settings, **row.config}))
+    if row.patch is not None:
+        row.patch(trainer)
+    return trainer
+
+
+def run_td3_rl(random_steps: int, steps: int, buffer: int, frames_per_batch: int, variant: str = "td3_rl") -> dict:
     marks: list[tuple[int, float]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = TD3Config(
-            task="halfcheetah",
-            total_steps=random_steps + steps,
-            init_random_steps=random_steps,
-            batch_size=BATCH,
-            hidden_sizes=HIDDEN,
-            lr_actor=LR,
-            lr_critic=LR,
-            buffer_size=buffer,
+        trainer = build_td3_rl(
+            variant,
+            random_steps=random_steps,
+            steps=steps,
+            buffer=buffer,
             frames_per_batch=frames_per_batch,
-            eval_every=0,
-            eval_episodes=1,
-            checkpoint_every=0,
-            progress=False,
-            run_dir=str(Path(tmp) / "run"),
-            threads=2,
-            matmul_dtype=matmul_dtype,
-            flush_denormal=flush_denormal,
-            manual_grads=manual_grads,
+            run_dir=Path(tmp) / "run",
         )
-        trainer = build_trainer(cfg)
-        if compile_losses:  # the hook calls the loss's methods, now compiled
-            trainer.td3.loss.compile_losses()
 
         def mark(batch):  # after collection, before this batch's updates
             marks.append((int(trainer.collected_frames), time.perf_counter()))
@@ -297,36 +448,9 @@ def run_plain(random_steps: int, steps: int, buffer: int, frames_per_batch: int)
     return {"steps_per_s": steps / (t1 - t0), "peak_rss_mib": _peak_rss_mib()}
 
 
-def run_td3_rl_bf16(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
-    """td3_rl with ``matmul_dtype='bfloat16'`` (bf16 hidden-layer matmuls, fp32 master weights)."""
-    return run_td3_rl(random_steps, steps, buffer, frames_per_batch, matmul_dtype="bfloat16")
-
-
-def run_td3_rl_compile(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
-    """td3_rl with its loss compiled (``TD3Loss.compile_losses``)."""
-    return run_td3_rl(random_steps, steps, buffer, frames_per_batch, compile_losses=True)
-
-
-def run_td3_rl_no_flush(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
-    """td3_rl with ``flush_denormal=False`` (subnormal floats computed, PyTorch's default)."""
-    return run_td3_rl(random_steps, steps, buffer, frames_per_batch, flush_denormal=False)
-
-
-def run_td3_rl_autograd(random_steps: int, steps: int, buffer: int, frames_per_batch: int) -> dict:
-    """td3_rl with ``manual_grads=False`` (autograd's backward)."""
-    return run_td3_rl(random_steps, steps, buffer, frames_per_batch, manual_grads=False)
-
-
-RUNNERS = {
-    "td3_rl": run_td3_rl,
-    "sb3": run_sb3,
-    "torchrl": run_torchrl,
-    "plain": run_plain,
-    "td3_rl_bf16": run_td3_rl_bf16,
-    "td3_rl_compile": run_td3_rl_compile,
-    "td3_rl_no_flush": run_td3_rl_no_flush,
-    "td3_rl_autograd": run_td3_rl_autograd,
-}
+RUNNERS = {"sb3": run_sb3, "torchrl": run_torchrl, "plain": run_plain}
+IMPLS = ("td3_rl", *RUNNERS, *(name for name in TD3_RL_ROWS if name != "td3_rl"))
+DEFAULT_IMPLS = IMPLS[:4]  # the others on request (--only, --internals): bf16 is not an fp32 figure
 
 
 def _child(args: argparse.Namespace) -> None:
@@ -334,7 +458,10 @@ def _child(args: argparse.Namespace) -> None:
 
     torch.set_num_threads(2)
     torch.manual_seed(0)
-    out = RUNNERS[args.child](args.random, args.steps, args.buffer, args.frames_per_batch)
+    if args.child in TD3_RL_ROWS:
+        out = run_td3_rl(args.random, args.steps, args.buffer, args.frames_per_batch, variant=args.child)
+    else:
+        out = RUNNERS[args.child](args.random, args.steps, args.buffer, args.frames_per_batch)
     print("RESULT " + json.dumps(out), flush=True)
 
 
@@ -365,7 +492,60 @@ def measure(impl: str, args: argparse.Namespace, buffer: int | None = None) -> d
     return child_result(cmd, impl)
 
 
-def main(argv: list[str] | None = None) -> None:
+def what_internals_buy(rates: dict[str, list[float]]) -> list[dict[str, Any]]:
+    """Each internal's training-level figure from steps/s per repeat of ``td3_rl`` and its rows.
+
+    ``buys`` is steps/s with the internal over steps/s without it: the median of the
+    per-repeat ratios (rows measured back to back), and ``buys_of_medians`` the
+    ratio of the medians.
+
+    Example:
+        >>> rows = what_internals_buy({"td3_rl": [100.0, 110.0], "td3_rl_without_lean_adam": [95.0, 100.0],
+        ...                            "td3_rl_with_malloc_tuning": [101.0, 110.0]})
+        >>> [(r["internal"], round(r["buys"], 3), r["keep"]) for r in rows]
+        [('LeanAdam', 1.076, True), ('malloc tuning', 1.005, False)]
+    """
+    ref = rates["td3_rl"]
+    out = []
+    for name, row_rates in rates.items():
+        variant = TD3_RL_ROWS.get(name)
+        if name == "td3_rl" or variant is None or variant.internal is None:
+            continue
+        with_, without = (row_rates, ref) if variant.on_in_row else (ref, row_rates)
+        buys = statistics.median(a / b for a, b in zip(with_, without))
+        out.append(
+            {
+                "internal": variant.internal,
+                "row": name,
+                "without": "td3_rl as it ships" if variant.on_in_row else variant.what,
+                "buys": buys,
+                "buys_of_medians": statistics.median(with_) / statistics.median(without),
+                "keep": buys >= KEEP_AT,
+            }
+        )
+    return out
+
+
+def _print_internals(rates: dict[str, list[float]]) -> None:
+    print()
+    print(
+        f"What each speed internal buys a training run: steps/s with it / steps/s without it "
+        f"(median of per-repeat ratios; it pays its place at >= {KEEP_AT:.2f})"
+    )
+    print("| internal | row | without it | with / without | ratio of medians | >= 2%? |")
+    print("|---|---|---|---:|---:|---|")
+    for r in what_internals_buy(rates):
+        print(
+            f"| {r['internal']} | {r['row']} | {r['without']} | {r['buys']:.3f} | {r['buys_of_medians']:.3f} | "
+            f"{'yes' if r['keep'] else 'no'} |"
+        )
+    fused, manual = rates.get("td3_rl_without_fused_program"), rates.get("td3_rl_without_manual_grads")
+    if fused and manual:  # both rows run autograd: their ratio is the fused program on its own
+        alone = statistics.median(a / b for a, b in zip(manual, fused))
+        print(f"fused program alone (both on autograd): without_manual_grads / without_fused_program = {alone:.3f}")
+
+
+def main(argv: list[str] | None = None) -> dict[tuple[str, int], float] | None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--random", type=int, default=1000, help="untimed uniform-random warm-up steps (default 1000)")
     p.add_argument("--steps", type=int, default=2000, help="timed training steps per measurement (default 2000)")
@@ -374,16 +554,22 @@ def main(argv: list[str] | None = None) -> None:
         "--frames-per-batch", type=int, default=50, help="collection batch of the TorchRL-based loops (default 50)"
     )
     p.add_argument("--repeats", type=int, default=3, help="alternating repeats; medians reported (default 3)")
-    p.add_argument(
+    rows = p.add_mutually_exclusive_group()
+    rows.add_argument(
         "--only",
         nargs="+",
         choices=IMPLS,
         default=list(DEFAULT_IMPLS),
         help="implementations to run (default: the four fp32 ones; add td3_rl_bf16 for config matmul_dtype='bfloat16', "
         "td3_rl_compile for TD3Loss.compile_losses(), td3_rl_no_flush for flush_denormal=False, "
-        "td3_rl_autograd for manual_grads=False)",
+        "td3_rl_autograd for manual_grads=False, or any td3_rl_without_* / td3_rl_with_* internals row)",
     )
-    p.add_argument("--buffer-sweep", action="store_true", help="td3_rl at buffer 10k vs 1M instead")
+    rows.add_argument(
+        "--internals",
+        action="store_true",
+        help="td3_rl and every internals row (" + ", ".join(INTERNAL_ROWS) + "), then what each internal buys",
+    )
+    rows.add_argument("--buffer-sweep", action="store_true", help="td3_rl at buffer 10k vs 1M instead")
     p.add_argument("--child", choices=IMPLS, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
@@ -391,8 +577,14 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.buffer_sweep:
         variants = [("td3_rl", 10_000), ("td3_rl", 1_000_000)]
+    elif args.internals:
+        variants = [(impl, args.buffer) for impl in ("td3_rl", *INTERNAL_ROWS)]
     else:
-        variants = [(impl, args.buffer) for impl in args.only]
+        variants = [(impl, args.buffer) for impl in dict.fromkeys(args.only)]
+    if args.steps < 2 * args.frames_per_batch and any(impl in TD3_RL_ROWS for impl, _ in variants):
+        # td3_rl's rate is timed from the first training batch to the last: two at least.
+        p.error(f"--steps must be at least 2 x --frames-per-batch ({2 * args.frames_per_batch}) for the td3_rl rows")
+    width = max(len(impl) for impl, _ in variants)
     results: dict[tuple[str, int], list[dict]] = {v: [] for v in variants}
     for r in range(args.repeats):
         order = variants[r % len(variants) :] + variants[: r % len(variants)]
@@ -401,7 +593,7 @@ def main(argv: list[str] | None = None) -> None:
             results[(impl, buf)].append(res)
             extra = f", storage {res['buffer_mib']:.0f} MiB" if "buffer_mib" in res else ""
             print(
-                f"  repeat {r + 1}: {impl:11s} buffer {buf:>9,d}: {res['steps_per_s']:7.1f} steps/s, peak RSS {res['peak_rss_mib']:.0f} MiB{extra}",
+                f"  repeat {r + 1}: {impl:{width}s} buffer {buf:>9,d}: {res['steps_per_s']:7.1f} steps/s, peak RSS {res['peak_rss_mib']:.0f} MiB{extra}",
                 flush=True,
             )
     med = {v: statistics.median(x["steps_per_s"] for x in rs) for v, rs in results.items()}
@@ -426,6 +618,9 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"| {impl} | {buf:,d} | {v:.1f} | {rss[(impl, buf)]:.0f} | {med[ref] / v:.2f} | {per_repeat[(impl, buf)]:.2f} |"
         )
+    if args.internals:
+        _print_internals({impl: [x["steps_per_s"] for x in rs] for (impl, _), rs in results.items()})
+    return med
 
 
 if __name__ == "__main__":

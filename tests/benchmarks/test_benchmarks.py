@@ -218,3 +218,217 @@ def test_bench_update_isolate_runs_each_measurement_in_its_own_process():
     }
     assert all(v > 0 for v in med.values())
     assert "each measurement in its own process" in out.getvalue()
+
+
+# ---------------------------------------------------------------- bench_train
+bench_train = _load("bench_train")
+
+
+def _train_row(variant: str, run_dir: Path):
+    """A bench_train td3_rl row on Pendulum with tiny networks, 100 training steps: its trainer and
+    which internals it ran with (read after building, before training)."""
+    threads = torch.get_num_threads()
+    try:
+        trainer = bench_train.build_td3_rl(
+            variant,
+            random_steps=100,
+            steps=100,
+            buffer=1000,
+            frames_per_batch=50,
+            run_dir=run_dir,
+            task="Pendulum-v1",
+            hidden=(32, 32),
+            batch=32,
+            threads=1,
+        )
+        on = _internals_on(trainer)
+        trainer.train()
+        trainer.td3.eval_env.close()
+    finally:
+        torch.set_num_threads(threads)
+    assert trainer.collected_frames == 200 and trainer.td3.hook.num_updates >= 100
+    return trainer, on
+
+
+def _internals_on(trainer) -> set[str]:
+    """The speed internals (bench_train's names) that ``trainer`` trains with."""
+    from td3_rl._fast import manual_update
+    from td3_rl._fast.collector import TransitionCollector
+    from td3_rl._fast.optim import LeanAdam
+
+    run = trainer.td3
+    loss, hook, reader = run.loss, run.hook, run.batch_reader
+    fused = loss._fused_calls
+    on = {
+        "fused program": fused is not None and loss.calls is fused,
+        "hand-written backward": hook.manual_grads is not False and manual_update.supports(loss),
+        "workspaces": fused is not None and all(ws is not None for ws in fused.workspaces.values()),
+        "LeanAdam": all(type(o) is LeanAdam for o in (hook.critic_optimizer, hook.actor_optimizer)),
+        "replay reader": getattr(reader.sample, "__func__", None) is type(reader).sample,
+        "subnormal flushing": run.config.flush_denormal,
+        "lean collector": type(run.collector) is TransitionCollector,
+    }
+    return {name for name, value in on.items() if value}
+
+
+ALL_INTERNALS = {
+    "fused program",
+    "hand-written backward",
+    "workspaces",
+    "LeanAdam",
+    "replay reader",
+    "subnormal flushing",
+    "lean collector",
+}
+# What each row runs without, and how its run compares with td3_rl's: "exact" where the
+# row computes the same numbers, "close" where float rounding differs, None where the
+# runs differ by design.
+_ROWS = {
+    # The reference calls have no hand-written backward and no workspaces.
+    "td3_rl_without_fused_program": ({"fused program", "hand-written backward", "workspaces"}, "close"),
+    "td3_rl_without_manual_grads": ({"hand-written backward"}, "close"),
+    "td3_rl_without_workspaces": ({"workspaces"}, "close"),  # one bias-gradient sum in another order
+    "td3_rl_without_lean_adam": ({"LeanAdam"}, "exact"),  # the same fused kernel
+    "td3_rl_without_replay_reader": ({"replay reader"}, "exact"),  # the same batches
+    "td3_rl_without_flush": ({"subnormal flushing"}, "exact"),  # no weight moves (tests/_fast/test_optim.py)
+    "td3_rl_without_lean_collector": ({"lean collector"}, None),  # TorchRL's collector draws other random actions
+}
+
+
+@pytest.fixture(scope="module")
+def shipped_actor(tmp_path_factory):
+    """td3_rl's row as it ships (every internal on): its actor's parameters after the tiny run."""
+    trainer, on = _train_row("td3_rl", tmp_path_factory.mktemp("td3_rl") / "run")
+    assert on == ALL_INTERNALS and trainer.td3.batch_reader.is_direct()  # a uniform in-memory buffer
+    assert sum(ws.nbytes() for ws in trainer.td3.loss._fused_calls.workspaces.values()) > 0
+    return [p.detach().clone() for p in trainer.td3.loss.actor_network_params.values(True, True)]
+
+
+def test_bench_train_internal_rows_cover_every_internal():
+    assert set(_ROWS) | {"td3_rl_with_malloc_tuning"} == set(bench_train.INTERNAL_ROWS)
+
+
+@pytest.mark.parametrize("variant", list(_ROWS))
+def test_bench_train_internal_row_undoes_exactly_its_internal(variant, tmp_path, shipped_actor):
+    off, same_run = _ROWS[variant]
+    assert bench_train.TD3_RL_ROWS[variant].internal in off
+    trainer, on = _train_row(variant, tmp_path / "run")
+    assert on == ALL_INTERNALS - off, f"{variant} trains without {sorted(ALL_INTERNALS - on)}, not {sorted(off)}"
+    hook = trainer.td3.hook
+    if variant == "td3_rl_without_lean_adam":  # stock fused Adam over the same parameters
+        assert all(type(o) is torch.optim.Adam for o in (hook.critic_optimizer, hook.actor_optimizer))
+        assert hook.critic_optimizer.param_groups[0]["fused"] and hook.actor_optimizer.param_groups[0]["fused"]
+        params = trainer.td3.loss.qvalue_network_params.values(True, True)
+        assert all(p is q for p, q in zip(hook.critic_optimizer.param_groups[0]["params"], params))
+    if variant == "td3_rl_without_replay_reader":
+        assert trainer.td3.batch_reader.sample == trainer.td3.replay_buffer.sample
+    if variant == "td3_rl_without_workspaces":  # nothing made them again while training
+        assert all(ws is None for ws in trainer.td3.loss._fused_calls.workspaces.values())
+    actor = [p.detach() for p in trainer.td3.loss.actor_network_params.values(True, True)]
+    if same_run == "exact":
+        assert all(torch.equal(a, b) for a, b in zip(actor, shipped_actor))
+    elif same_run == "close":
+        for a, b in zip(actor, shipped_actor):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_bench_train_malloc_row_tunes_malloc_before_building(tmp_path, monkeypatch):
+    from td3_rl._fast import allocator
+
+    calls = []
+    monkeypatch.setattr(allocator, "tune_malloc", lambda: calls.append("tuned") or True)
+    threads = torch.get_num_threads()
+    try:
+        trainer = bench_train.build_td3_rl(
+            "td3_rl_with_malloc_tuning",
+            random_steps=100,
+            steps=100,
+            buffer=1000,
+            frames_per_batch=50,
+            run_dir=tmp_path / "run",
+            task="Pendulum-v1",
+            hidden=(32, 32),
+            batch=32,
+            threads=1,
+        )
+        trainer.td3.eval_env.close()
+    finally:
+        torch.set_num_threads(threads)
+    assert calls == ["tuned"]
+    assert _internals_on(trainer) == ALL_INTERNALS
+    monkeypatch.setattr(allocator, "tune_malloc", lambda: False)
+    with pytest.raises(RuntimeError, match="changed nothing"):
+        bench_train.TD3_RL_ROWS["td3_rl_with_malloc_tuning"].before()
+
+
+def test_bench_train_rows_keep_their_names_and_aliases():
+    rows = bench_train.TD3_RL_ROWS
+    assert set(bench_train.IMPLS) >= {"td3_rl", "sb3", "torchrl", "plain", "td3_rl_bf16", "td3_rl_compile"}
+    assert rows["td3_rl_autograd"] is rows["td3_rl_without_manual_grads"]
+    assert rows["td3_rl_no_flush"] is rows["td3_rl_without_flush"]
+    assert {rows[r].internal for r in bench_train.INTERNAL_ROWS} == {
+        "fused program",
+        "hand-written backward",
+        "workspaces",
+        "LeanAdam",
+        "replay reader",
+        "subnormal flushing",
+        "malloc tuning",
+        "lean collector",
+    }
+    assert all(r.startswith(("td3_rl_without_", "td3_rl_with_")) for r in bench_train.INTERNAL_ROWS)
+
+
+def test_bench_train_stock_fused_adam_copies_groups_and_refuses_a_stepped_optimizer():
+    from td3_rl._fast.optim import LeanAdam
+
+    w = torch.nn.Parameter(torch.ones(3))
+    lean = LeanAdam([w], lr=3e-4)
+    stock = bench_train.stock_fused_adam(lean)
+    assert type(stock) is torch.optim.Adam and stock.param_groups[0]["params"][0] is w
+    assert {k: v for k, v in stock.param_groups[0].items() if k != "params"} == {
+        k: v for k, v in lean.param_groups[0].items() if k != "params"
+    }
+    w.grad = torch.ones(3)
+    lean.step()
+    with pytest.raises(RuntimeError, match="before its first step"):
+        bench_train.stock_fused_adam(lean)
+
+
+def test_bench_train_internals_alternates_the_rows_and_prints_what_each_buys(monkeypatch):
+    rates = {row: 100.0 for row in bench_train.INTERNAL_ROWS}
+    rates.update(td3_rl=100.0, td3_rl_without_fused_program=80.0, td3_rl_with_malloc_tuning=101.0)
+    calls = []
+
+    def fake_measure(impl, args, buffer=None):
+        calls.append(impl)
+        return {"steps_per_s": rates[impl], "peak_rss_mib": 1.0}
+
+    monkeypatch.setattr(bench_train, "measure", fake_measure)
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        med = bench_train.main(["--internals", "--repeats", "2"])
+    rows = ["td3_rl", *bench_train.INTERNAL_ROWS]
+    assert calls == rows + rows[1:] + rows[:1]  # the second repeat starts one row later
+    assert {impl for impl, _ in med} == set(rows)
+    text = out.getvalue()
+    assert "| fused program | td3_rl_without_fused_program |" in text and "| 1.250 | 1.250 | yes |" in text
+    assert "| malloc tuning | td3_rl_with_malloc_tuning | td3_rl as it ships | 1.010 | 1.010 | no |" in text
+    assert "fused program alone (both on autograd): without_manual_grads / without_fused_program = 1.250" in text
+    figures = bench_train.what_internals_buy({impl: [rates[impl]] * 2 for impl in rows})
+    assert [f["internal"] for f in figures if f["keep"]] == ["fused program"]
+
+
+def test_bench_train_only_accepts_the_internal_rows_and_internals_excludes_only(monkeypatch, capsys):
+    calls = []
+    monkeypatch.setattr(
+        bench_train,
+        "measure",
+        lambda impl, args, buffer=None: calls.append(impl) or {"steps_per_s": 1.0, "peak_rss_mib": 1.0},
+    )
+    with contextlib.redirect_stdout(io.StringIO()):
+        bench_train.main(["--only", "td3_rl", "td3_rl_without_lean_adam", "td3_rl_autograd", "--repeats", "1"])
+    assert calls == ["td3_rl", "td3_rl_without_lean_adam", "td3_rl_autograd"]
+    with pytest.raises(SystemExit):
+        bench_train.main(["--internals", "--only", "td3_rl"])
+    assert "not allowed with argument" in capsys.readouterr().err
