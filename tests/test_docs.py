@@ -14,6 +14,8 @@ def python_blocks(path: Path) -> list[str]:
     return re.findall(r"```python\n(.*?)```", path.read_text(), flags=re.S)
 
 
+# TorchRL's Collector warns when the env lacks a transform the policy needs (InitTracker's "is_init").
+@pytest.mark.filterwarnings("error:.*missing transforms required by the policy:FutureWarning")
 @pytest.mark.parametrize("page", ["composing_the_loss.md"])
 def test_first_example_runs(page, capsys):
     code = python_blocks(DOCS / page)[0]
@@ -24,6 +26,36 @@ def test_first_example_runs(page, capsys):
 
 def test_hand_written_gradients_example_runs(capsys):
     page = DOCS / "composing_the_loss.md"
-    code = next(b for b in python_blocks(page) if "value_loss_with_grads" in b)
+    code = next(b for b in python_blocks(page) if "hand-written gradients" in b)
     exec(compile(code, str(page), "exec"), {"__name__": "__docs__"})
     assert "hand-written gradients: critic loss" in capsys.readouterr().out
+
+
+# The composition examples: remapped keys, prioritized replay, a critic ensemble, a Trainer
+# with TorchRL's own hooks (clip_norm, ReplayBufferTrainer). Each block starts with its marker.
+COMPOSITION_EXAMPLES = [
+    ("composing_the_loss.md", "# Other keys: flat or nested", "('next', 'agent', 'obs')"),
+    pytest.param(
+        "composing_the_loss.md",
+        "# Prioritized replay in your own loop",
+        "priority weights now",
+        marks=pytest.mark.needs_per,
+    ),
+    ("composing_the_loss.md", "# A critic ensemble", "DDPGLoss ['loss_actor', 'loss_value']"),
+    pytest.param("hook.md", "# A Trainer with TorchRL's own hooks", "250 updates", marks=pytest.mark.needs_per),
+    ("hook.md", "# Other keys and an ensemble in the hook", "hand-written gradients: True"),
+]
+
+
+@pytest.mark.parametrize(("page", "marker", "expected"), COMPOSITION_EXAMPLES)
+def test_composition_examples_run(page, marker, expected, capsys):
+    import torch
+
+    code = next(b for b in python_blocks(DOCS / page) if b.startswith(marker))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny networks; a second thread only waits on a busy machine
+    try:
+        exec(compile(code, str(DOCS / page), "exec"), {"__name__": "__docs__"})
+    finally:
+        torch.set_num_threads(threads)
+    assert expected in capsys.readouterr().out

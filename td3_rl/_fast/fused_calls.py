@@ -31,6 +31,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.utils import unravel_key
 from torch import nn
 from torch.nn.modules import module as _module_globals
 
@@ -40,7 +41,7 @@ from td3_rl._fast.workspace import Workspace
 __all__ = ["FusedCalls", "carries_hooks"]
 
 # Per-module hook dicts (and ``_modules``) and the process-wide ones that a program would skip (private
-# torch attributes; tests/_fast/test_private_apis.py checks each still exists).
+# torch attributes; tests/test_private_apis.py checks each still exists).
 MODULE_HOOK_ATTRS = ("_forward_hooks", "_forward_pre_hooks", "_backward_hooks", "_backward_pre_hooks")
 GLOBAL_HOOK_ATTRS = (
     "_global_forward_hooks",
@@ -113,17 +114,35 @@ class FusedCalls:
         return cls(loss, actor, critic, matmul_dtype)
 
     def keys_fit(self) -> bool:
-        """Whether the modules' keys are the ones the programs read and write."""
+        """Whether the modules' keys are the ones the programs read and write.
+
+        Any key, flat or nested, as long as the actor writes only the loss's action key,
+        the critic reads it and writes only the loss's value key.
+        """
         keys, actor, critic = self.loss.tensor_keys, self.loss.actor_network, self.loss.qvalue_network
+        action = unravel_key(keys.action)
         return (
-            actor.out_keys == [keys.action]
-            and keys.action in critic.in_keys
-            and critic.out_keys == [keys.state_action_value]
+            actor.out_keys == [action]
+            and action in critic.in_keys
+            and critic.out_keys == [unravel_key(keys.state_action_value)]
         )
 
     def usable(self) -> bool:
         """Whether these calls compute what the modules would (checked before each loss)."""
         return self.keys_fit() and not self._hooks.any()
+
+    def unusable_reason(self) -> str | None:
+        """Why :meth:`usable` is False, in words; None when it is True."""
+        if not self.keys_fit():
+            keys, actor, critic = self.loss.tensor_keys, self.loss.actor_network, self.loss.qvalue_network
+            return (
+                f"the actor writes {actor.out_keys} and the critic reads {critic.in_keys} and writes "
+                f"{critic.out_keys}, where the loss's keys are action={keys.action!r}, "
+                f"state_action_value={keys.state_action_value!r} (loss.set_keys(...) names them)"
+            )
+        if self._hooks.any():
+            return "a module carries a hook or a parametrization (or a global module hook is set)"
+        return None
 
     # ------------------------------------------------------------------ inputs
     def actor_input(self, td: TensorDictBase) -> torch.Tensor:
@@ -132,7 +151,7 @@ class FusedCalls:
         return x.reshape(-1, x.shape[-1])
 
     def critic_input(self, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
-        action_key, xs = self.loss.tensor_keys.action, []
+        action_key, xs = unravel_key(self.loss.tensor_keys.action), []
         for k in self.loss.qvalue_network.in_keys:
             if k == action_key:
                 xs.append(action)
@@ -143,9 +162,9 @@ class FusedCalls:
 
     def action_column(self, td: TensorDictBase) -> int:
         """Where the action starts in :meth:`critic_input`'s columns."""
-        start = 0
+        start, action_key = 0, unravel_key(self.loss.tensor_keys.action)
         for k in self.loss.qvalue_network.in_keys:
-            if k == self.loss.tensor_keys.action:
+            if k == action_key:
                 break
             start += td.get(k).shape[-1]
         return start

@@ -11,6 +11,14 @@ standard keys, so they plug into TorchRL losses, collectors and our
 * critic ensemble: the same, with ``N`` critics held as stacked parameters and
   evaluated in one batched pass (output ``[..., N]``), for reuse in other agents.
 
+**Telling an ensemble from one critic.** A critic is an ensemble when its network is
+an :class:`EnsembleMLP` (what :func:`make_critic_ensemble` builds): the type, not the
+output width, decides, so no forward pass is needed to tell. td3_rl's ``TD3Loss``
+takes such a critic as its ``N`` critics (:func:`ensemble_members`); TorchRL's losses
+take it through an adapter: ``SACLoss(actor, ensemble_members(twin),
+num_qvalue_nets=N)`` (SAC's N critics) or ``DDPGLoss(actor, reduce_ensemble(twin))``
+(one critic, the members' mean or min).
+
 Example:
     >>> import torch
     >>> from torchrl.data import Bounded
@@ -34,6 +42,7 @@ from collections.abc import Sequence
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torch.nn.utils.parametrize import is_parametrized
 from torchrl.data import Bounded, Composite, TensorSpec
 
 __all__ = [
@@ -45,7 +54,14 @@ __all__ = [
     "make_actor",
     "make_critic",
     "make_critic_ensemble",
+    "ensemble_members",
+    "reduce_ensemble",
+    "EnsembleReduce",
 ]
+
+
+# The per-module hook dicts a copy of the members would not carry over.
+_HOOK_ATTRS = ("_forward_hooks", "_forward_pre_hooks", "_backward_hooks", "_backward_pre_hooks")
 
 
 def action_bounds(action_spec: TensorSpec, action_key="action") -> tuple[torch.Tensor, torch.Tensor]:
@@ -222,13 +238,13 @@ class _BatchedLinear(torch.autograd.Function):
     """``h @ wᵀ + b`` over a stack of layers, with the weight gradient made in ``w``'s own layout.
 
     Autograd's bmm backward yields ``∂L/∂wᵀ = hᵀ g`` and transposes it, which costs a
-    strided copy of every weight gradient when it is accumulated (≈ 5% of a TD3
-    update); ``gᵀ h`` gives the ``[N, out, in]`` gradient directly.
+    strided copy of every weight gradient when it is accumulated; ``gᵀ h`` gives
+    the ``[N, out, in]`` gradient directly.
 
     The ``forward(ctx, ...)`` form on purpose: with a separate ``setup_context``,
     ``Function.apply`` binds the arguments through ``inspect.signature`` on every
-    call (1.64x the cost of a tiny layer's forward + backward here,
-    ``benchmarks/bench_batched_linear.py``). That form is kept in
+    call, a large part of a small layer's forward + backward
+    (``benchmarks/bench_batched_linear.py`` measures it). That form is kept in
     :class:`_BatchedLinearVmap` for calls under ``torch.vmap``, which needs it.
     """
 
@@ -318,6 +334,25 @@ class EnsembleMLP(nn.Module):
         out = ensemble_mlp(flat, list(self.weights), list(self.biases))  # [N, B, 1]
         return out.squeeze(-1).transpose(0, 1).reshape(*lead, self.num_members)
 
+    def members(self) -> list[MLP]:
+        """The ``N`` members as separate :class:`MLP` s holding copies of their weights.
+
+        Draws no random numbers (the layers are made on the meta device, then filled).
+        """
+        hidden = [w.shape[1] for w in self.weights[:-1]]
+        nets = []
+        for i in range(self.num_members):
+            with torch.device("meta"):
+                net = MLP(self.weights[0].shape[-1], 1, hidden)
+            net.to_empty(device=self.weights[0].device).to(self.weights[0].dtype)
+            linears = [m for m in net if isinstance(m, nn.Linear)]
+            with torch.no_grad():
+                for layer, w, b in zip(linears, self.weights, self.biases):
+                    layer.weight.copy_(w[i])
+                    layer.bias.copy_(b[i])
+            nets.append(net)
+        return nets
+
 
 def make_critic_ensemble(
     action_spec: TensorSpec,
@@ -349,4 +384,78 @@ def make_critic_ensemble(
         EnsembleMLP(n_in, num_critics, hidden_sizes),
         in_keys=[observation_key, action_key],
         out_keys=[value_key],
+    )
+
+
+def ensemble_members(critic: TensorDictModule) -> list[TensorDictModule] | None:
+    """A critic ensemble's members as ``N`` separate critics with its keys; None for one critic.
+
+    The members start from copies of the ensemble's weights; the ensemble itself is
+    not trained through them. Pass the list where a loss takes several critics
+    (td3_rl's ``TD3Loss`` does this itself; ``torchrl.objectives.SACLoss(actor,
+    members, num_qvalue_nets=len(members))``).
+
+    Example:
+        >>> import torch
+        >>> from torchrl.data import Bounded
+        >>> from tensordict import TensorDict
+        >>> spec = Bounded(low=-1.0, high=1.0, shape=(2,))
+        >>> twin = make_critic_ensemble(spec, obs_dim=3, hidden_sizes=(8,))
+        >>> members = ensemble_members(twin)
+        >>> td = TensorDict({"observation": torch.randn(5, 3), "action": torch.zeros(5, 2)}, [5])
+        >>> both = twin(td.clone())["state_action_value"]
+        >>> torch.allclose(members[1](td.clone())["state_action_value"][:, 0], both[:, 1])
+        True
+        >>> ensemble_members(make_critic(spec, 3, hidden_sizes=(8,))) is None
+        True
+    """
+    net = getattr(critic, "module", None)
+    if not isinstance(net, EnsembleMLP):
+        return None
+    hooked = [m for m in (critic, *net.modules()) if any(getattr(m, a) for a in _HOOK_ATTRS) or is_parametrized(m)]
+    if hooked:
+        raise ValueError(
+            "the critic ensemble carries hooks or parametrizations, which its separate members would not run: "
+            "register them on the members (ensemble_members(...), or the loss's qvalue_network) instead"
+        )
+    return [TensorDictModule(m, in_keys=list(critic.in_keys), out_keys=list(critic.out_keys)) for m in net.members()]
+
+
+class EnsembleReduce(nn.Module):
+    """An ensemble network's ``[..., N]`` output reduced to one ``[..., 1]`` value.
+
+    Args:
+        ensemble: a network whose last output dimension holds the members' values.
+        reduction: ``"mean"`` (every member learns toward the same target) or
+            ``"min"`` (a pessimistic value; each sample trains its lowest member).
+    """
+
+    def __init__(self, ensemble: nn.Module, reduction: str = "mean") -> None:
+        super().__init__()
+        if reduction not in ("mean", "min"):
+            raise ValueError(f"reduction must be 'mean' or 'min', got {reduction!r}")
+        self.ensemble, self.reduction = ensemble, reduction
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        values = self.ensemble(*inputs)
+        return values.mean(-1, keepdim=True) if self.reduction == "mean" else values.amin(-1, keepdim=True)
+
+
+def reduce_ensemble(critic: TensorDictModule, reduction: str = "mean") -> TensorDictModule:
+    """A critic ensemble as one critic (``[..., 1]``), for losses that take one: DDPG.
+
+    The returned module shares the ensemble's parameters (no copy) and keys.
+
+    Example:
+        >>> import torch
+        >>> from torchrl.data import Bounded
+        >>> from tensordict import TensorDict
+        >>> spec = Bounded(low=-1.0, high=1.0, shape=(2,))
+        >>> one = reduce_ensemble(make_critic_ensemble(spec, obs_dim=3, hidden_sizes=(8,)), "min")
+        >>> td = TensorDict({"observation": torch.randn(5, 3), "action": torch.zeros(5, 2)}, [5])
+        >>> one(td)["state_action_value"].shape
+        torch.Size([5, 1])
+    """
+    return TensorDictModule(
+        EnsembleReduce(critic.module, reduction), in_keys=list(critic.in_keys), out_keys=list(critic.out_keys)
     )

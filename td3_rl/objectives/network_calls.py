@@ -39,6 +39,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.utils import unravel_key
 
 __all__ = ["TensorDictCalls"]
 
@@ -54,6 +55,38 @@ class TensorDictCalls:
 
     def __init__(self, loss: Any) -> None:
         self.loss = loss
+
+    def check_keys(self) -> None:
+        """Raise ``KeyError`` with the fix unless the modules write and read the loss's keys.
+
+        As in TorchRL the loss does not guess keys from the modules: an actor that writes
+        ``"act"`` needs ``set_keys(action="act")``. Checked before each loss, so a
+        ``set_keys`` after construction is enough.
+        """
+        keys, actor, critic = self.loss.tensor_keys, self.loss.actor_network, self.loss.qvalue_network
+        for found, key, message in (
+            (
+                actor.out_keys,
+                "action",
+                "the actor writes {found}, not the loss's action key {key!r}: "
+                "call loss.set_keys(action=<the actor's action key>)",
+            ),
+            (
+                critic.in_keys,
+                "action",
+                "the critic reads {found}, not the loss's action key {key!r} that the "
+                "actor writes: give the critic that key among its in_keys (make_critic(..., action_key=...))",
+            ),
+            (
+                critic.out_keys,
+                "state_action_value",
+                "the critic writes {found}, not the loss's "
+                "state_action_value key {key!r}: call loss.set_keys(state_action_value=<the critic's output key>)",
+            ),
+        ):
+            key = getattr(keys, key)
+            if unravel_key(key) not in [unravel_key(k) for k in found]:
+                raise KeyError(message.format(found=list(found), key=key))
 
     def actor(self, params: TensorDictBase, td: TensorDictBase, pass_name: str) -> torch.Tensor:
         module = self.loss.actor_network

@@ -65,15 +65,16 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, dispatch
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torch import nn
-from torchrl.data import TensorSpec
+from torchrl.data import Composite, TensorSpec
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 from torchrl.objectives.value import TD0Estimator
 
 from td3_rl._fast.fused_calls import FusedCalls
-from td3_rl.modules.networks import action_bounds
+from td3_rl.modules.networks import action_bounds, ensemble_members
+from td3_rl.objectives.compile import compile_losses
 from td3_rl.objectives.network_calls import TensorDictCalls
 
 __all__ = ["TD3Loss", "distance"]
@@ -100,19 +101,41 @@ def _fresh_copy(module: nn.Module) -> nn.Module:
     return clone
 
 
+def _critic_list(qvalue_network: Any, num_qvalue_nets: int) -> list[nn.Module]:
+    """The ``num_qvalue_nets`` critics: a list as given, an ensemble's members, or copies of one."""
+    members = ensemble_members(qvalue_network) if isinstance(qvalue_network, TensorDictModule) else None
+    if members is not None and len(members) != num_qvalue_nets:
+        raise ValueError(
+            f"the critic ensemble has {len(members)} members but num_qvalue_nets={num_qvalue_nets}: "
+            f"pass num_qvalue_nets={len(members)}"
+        )
+    if members is None and not isinstance(qvalue_network, (list, tuple)):
+        return [qvalue_network] + [_fresh_copy(qvalue_network) for _ in range(num_qvalue_nets - 1)]
+    critics = list(qvalue_network) if members is None else members
+    if len(critics) != num_qvalue_nets:
+        raise ValueError(f"got {len(critics)} critics but num_qvalue_nets={num_qvalue_nets}")
+    return critics
+
+
 class TD3Loss(LossModule):
     """TD3's critic and actor losses over a batch of flat transitions.
 
     Args:
         actor_network: deterministic policy; reads its ``in_keys`` and writes the
-            action key (``set_keys(action=...)`` if it is not ``"action"``).
+            action key. As in TorchRL, another key (``"act"``, ``("agent", "action")``)
+            is accepted here and named with ``set_keys(action=...)`` before the first loss.
         qvalue_network: one critic ``(observation, action) -> state_action_value``,
             copied ``num_qvalue_nets`` times (copy 0 keeps its weights, the others
-            are freshly initialised), or a list of ``num_qvalue_nets`` critics.
+            are freshly initialised), a list of ``num_qvalue_nets`` critics, or a
+            critic ensemble (:func:`~td3_rl.modules.networks.make_critic_ensemble`:
+            a module whose network is an ``EnsembleMLP``), whose members become the
+            critics (``num_qvalue_nets`` must equal its number of members).
 
     Keyword Args:
-        action_spec: a Bounded action spec giving the bounds. Exactly one of
-            ``action_spec`` and ``bounds`` is required.
+        action_spec: a Bounded action spec giving the bounds, or a Composite holding
+            it under the action key (or under the one key of the actor's ``out_keys``
+            it holds; ``set_keys(action=...)`` re-reads the bounds from it). Exactly
+            one of ``action_spec`` and ``bounds`` is required.
         bounds: ``(low, high)``, scalars or per-dimension sequences/tensors.
         num_qvalue_nets: number of critics N >= 1 (2 = TD3; 1 = DDPG-style target).
             The target takes the min over all N; the actor uses the first.
@@ -123,7 +146,7 @@ class TD3Loss(LossModule):
         delay_qvalue: keep target critics (default True).
         gamma: discount; shorthand for ``make_value_estimator(TD0, gamma=gamma)``.
             Default TD(0) with γ = 0.99.
-        priority_key: deprecated alias of ``set_keys(priority=...)``.
+        priority_key: refused, as in TorchRL (``RuntimeError``): use ``set_keys(priority=...)``.
         separate_losses: when actor and critic share parameters, keep the shared
             ones out of the critic loss (as in TorchRL).
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``.
@@ -222,7 +245,8 @@ class TD3Loss(LossModule):
         self.use_prioritized_weights = use_prioritized_weights
         self._in_keys = None
         self._set_deprecated_ctor_keys(priority=priority_key)
-        low, high = _bounds(action_spec, bounds, self.tensor_keys.action)
+        self._composite_spec = action_spec if isinstance(action_spec, Composite) else None
+        low, high = _bounds(action_spec, bounds, self.tensor_keys.action, actor_network.out_keys)
         self.delay_actor, self.delay_qvalue = delay_actor, delay_qvalue
         self.deactivate_vmap = deactivate_vmap
         self.num_qvalue_nets = num_qvalue_nets
@@ -230,21 +254,13 @@ class TD3Loss(LossModule):
         self.loss_function, self.reduction = loss_function, reduction
 
         self.convert_to_functional(actor_network, "actor_network", create_target_params=delay_actor)
-        if isinstance(qvalue_network, (list, tuple)):
-            critics = list(qvalue_network)
-            if len(critics) != num_qvalue_nets:
-                raise ValueError(f"got {len(critics)} critics but num_qvalue_nets={num_qvalue_nets}")
-        else:
-            critics = [qvalue_network] + [_fresh_copy(qvalue_network) for _ in range(num_qvalue_nets - 1)]
+        critics = _critic_list(qvalue_network, num_qvalue_nets)
         compare = list(actor_network.parameters()) if separate_losses else None
         self.convert_to_functional(
             critics, "qvalue_network", num_qvalue_nets, create_target_params=delay_qvalue, compare_against=compare
         )
-        self._make_critic_params_leaves()
-        device = next(iter(self.actor_network_params.values(True, True))).device
-        self.register_buffer("max_action", high.to(device))
-        self.register_buffer("min_action", low.to(device))
-        self.register_buffer("action_scale", ((high - low) / 2).to(device))
+        self.qvalue_network_params = _as_leaves(self.qvalue_network_params)
+        self._set_bounds(low, high, next(iter(self.actor_network_params.values(True, True))).device)
 
         # The backends: reference calls always, fused programs when the networks allow.
         self._matmul_dtype = None if matmul_dtype in (None, torch.float32) else matmul_dtype
@@ -286,7 +302,9 @@ class TD3Loss(LossModule):
         gamma = self._plain_td0_gamma(tensordict)
         if gamma is None:  # TD(λ), TD(1), or a TD(0) with options: the value estimator
             td = tensordict.clone(False)
-            td.set(("next", self.tensor_keys.state_action_value), next_value.reshape(*reward.shape[:-1], 1))
+            td.set(
+                unravel_key(("next", self.tensor_keys.state_action_value)), next_value.reshape(*reward.shape[:-1], 1)
+            )
             return self.value_estimator.value_estimate(td).reshape(reward.shape[:-1])
         terminated = tensordict.get(("next", self.tensor_keys.terminated), None)
         if terminated is None:
@@ -340,19 +358,10 @@ class TD3Loss(LossModule):
         if fused is not None and fused.usable():
             return fused
         if self._matmul_dtype is not None:
-            raise RuntimeError(
-                f"matmul_dtype={self._matmul_dtype} needs the fast backend, which these networks rule out now "
-                "(hooks or parametrizations on a module, or an actor that writes more than the action key)"
-            )
-        self._check_action_key()
+            why = fused.unusable_reason() if fused is not None else "no fused programs were built"
+            raise RuntimeError(f"matmul_dtype={self._matmul_dtype} needs the fast backend, which is off now: {why}")
+        self._reference_calls.check_keys()
         return self._reference_calls
-
-    def _check_action_key(self) -> None:
-        if self.tensor_keys.action not in self.actor_network.out_keys:
-            raise KeyError(
-                f"the actor writes {self.actor_network.out_keys}, not the loss's action key "
-                f"{self.tensor_keys.action!r}: call loss.set_keys(action=<the actor's action key>)"
-            )
 
     def critic_loss(self, q: torch.Tensor, target: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
         """``Σ_i`` of the distance between ``q`` ``[N, B]`` and ``target`` ``[B]``, reduced."""
@@ -382,6 +391,11 @@ class TD3Loss(LossModule):
             "target_value": target.reshape(batch_shape),
         }
 
+    def _set_bounds(self, low: torch.Tensor, high: torch.Tensor, device: torch.device) -> None:
+        self.register_buffer("max_action", high.to(device))
+        self.register_buffer("min_action", low.to(device))
+        self.register_buffer("action_scale", ((high - low) / 2).to(device))
+
     @property
     def matmul_dtype(self) -> torch.dtype:
         """The dtype of the hidden layers' matrix products (``torch.float32`` unless set)."""
@@ -389,6 +403,9 @@ class TD3Loss(LossModule):
 
     # ------------------------------------------------------------------ keys
     def _forward_value_estimator_keys(self, **kwargs) -> None:
+        spec, key = self._composite_spec, unravel_key(self.tensor_keys.action)
+        if kwargs.get("action") is not None and spec is not None and key in spec.keys(True, True):
+            self._set_bounds(*action_bounds(spec, key), self.max_action.device)
         if self._value_estimator is not None:
             self._value_estimator.set_keys(
                 value=self.tensor_keys.state_action_value,
@@ -401,16 +418,15 @@ class TD3Loss(LossModule):
     @property
     def in_keys(self) -> list[NestedKey]:
         if self._in_keys is None:
-            keys = [
-                self.tensor_keys.action,
-                ("next", self.tensor_keys.reward),
-                ("next", self.tensor_keys.done),
-                ("next", self.tensor_keys.terminated),
-                *self.actor_network.in_keys,
-                *[("next", *((k,) if isinstance(k, str) else k)) for k in self.actor_network.in_keys],
+            keys, actor_keys = self.tensor_keys, self.actor_network.in_keys
+            every = [
+                keys.action,
+                *[("next", k) for k in (keys.reward, keys.done, keys.terminated)],
+                *actor_keys,
+                *[("next", k) for k in actor_keys],
                 *self.qvalue_network.in_keys,
             ]
-            self._in_keys = list(dict.fromkeys(keys))
+            self._in_keys = list(dict.fromkeys(unravel_key(k) for k in every))
         return self._in_keys
 
     @in_keys.setter
@@ -449,47 +465,10 @@ class TD3Loss(LossModule):
         return est.gamma
 
     # ---------------------------------------------------------------- misc
-    def _make_critic_params_leaves(self) -> None:
-        """With ``num_qvalue_nets=1``, ``TensorDict.from_modules`` returns ``unsqueeze``
-        views that an optimizer refuses; make them leaves (N >= 2 already are)."""
-        params = self.qvalue_network_params
-        if all(t.is_leaf or not t.requires_grad for t in params.values(True, True)):
-            return
-        leaves = params.apply(
-            lambda t: nn.Parameter(t.detach().clone()) if t.requires_grad else t.detach().clone(),
-            filter_empty=False,
-        )
-        self.qvalue_network_params = TensorDictParams(leaves, no_convert=True)
-
     def compile_losses(self, **compile_kwargs: Any) -> TD3Loss:
-        """``torch.compile`` :meth:`value_loss` and :meth:`actor_loss` of this loss, in place.
-
-        For a user's own loop; the trainer does not use it (docs/benchmarks.md has its
-        figure). The smoothing noise is drawn by torch's own generator (inductor's
-        ``fallback_random``), so a seeded compiled run draws eager's noise.
-
-        Args:
-            compile_kwargs: passed to ``torch.compile`` (default ``dynamic=False``;
-                ``options`` are merged with ``fallback_random=True``).
-
-        Example:
-            >>> import torch
-            >>> from torchrl.data import Bounded
-            >>> from td3_rl import make_actor, make_critic
-            >>> spec = Bounded(-1.0, 1.0, shape=(1,))
-            >>> loss = TD3Loss(make_actor(spec, 3, hidden_sizes=(8,)), make_critic(spec, 3, hidden_sizes=(8,)),
-            ...                action_spec=spec).compile_losses()
-            >>> loss.is_compiled
-            True
-        """
-        options = {"fallback_random": True, **compile_kwargs.pop("options", {})}
-        compile_kwargs.setdefault("dynamic", False)
-        # The class's methods, not self.value_loss: a second call must not compile a compiled function.
-        eager_value, eager_actor = type(self).value_loss.__get__(self), type(self).actor_loss.__get__(self)
-        self.value_loss = torch.compile(eager_value, options=options, **compile_kwargs)
-        self.actor_loss = torch.compile(eager_actor, options=options, **compile_kwargs)
-        self._losses_compiled = True
-        return self
+        """``torch.compile`` :meth:`value_loss` and :meth:`actor_loss` in place; see
+        :func:`~td3_rl.objectives.compile.compile_losses`. Returns ``self``."""
+        return compile_losses(self, **compile_kwargs)
 
     @property
     def is_compiled(self) -> bool:
@@ -508,6 +487,17 @@ class TD3Loss(LossModule):
         return not self.is_compiled and cls.value_loss is TD3Loss.value_loss and cls.actor_loss is TD3Loss.actor_loss
 
 
+def _as_leaves(params: TensorDictParams) -> TensorDictParams:
+    """With ``num_qvalue_nets=1``, ``TensorDict.from_modules`` returns ``unsqueeze``
+    views that an optimizer refuses; make them leaves (N >= 2 already are)."""
+    if all(t.is_leaf or not t.requires_grad for t in params.values(True, True)):
+        return params
+    leaves = params.apply(
+        lambda t: nn.Parameter(t.detach().clone()) if t.requires_grad else t.detach().clone(), filter_empty=False
+    )
+    return TensorDictParams(leaves, no_convert=True)
+
+
 def _check_arguments(num_qvalue_nets, policy_noise, noise_clip, loss_function, reduction, matmul_dtype) -> None:
     if isinstance(num_qvalue_nets, bool) or not isinstance(num_qvalue_nets, int) or num_qvalue_nets < 1:
         raise ValueError(f"num_qvalue_nets must be an int >= 1, got {num_qvalue_nets!r}")
@@ -524,8 +514,20 @@ def _check_arguments(num_qvalue_nets, policy_noise, noise_clip, loss_function, r
         )
 
 
-def _bounds(action_spec: TensorSpec | None, bounds: tuple[Any, Any] | None, action_key: NestedKey):
-    """``(low, high)`` float tensors from a spec or from explicit bounds."""
+def _bounds(action_spec: TensorSpec | None, bounds: tuple[Any, Any] | None, action_key: NestedKey, actor_keys):
+    """``(low, high)`` float tensors from a spec or from explicit bounds.
+
+    A Composite spec without the action key is read at the one key of the actor's
+    ``out_keys`` that it holds (the loss's keys cannot be set before construction).
+    """
+    if isinstance(action_spec, Composite) and unravel_key(action_key) not in action_spec.keys(True, True):
+        found = [k for k in map(unravel_key, actor_keys) if k in action_spec.keys(True, True)]
+        if len(found) != 1:
+            raise ValueError(
+                f"action_spec holds no {action_key!r} entry and the actor writes {list(actor_keys)}: "
+                "pass the action's own spec (action_spec=spec[<action key>]) or bounds=(low, high)"
+            )
+        action_key = found[0]
     if action_spec is not None:
         return action_bounds(action_spec, action_key)
     low, high = (torch.as_tensor(b, dtype=torch.float32) for b in bounds)

@@ -11,7 +11,8 @@ the loss allows it, autograd otherwise.
 
 Targets move only on actor steps. TorchRL 0.15's ``TD3Trainer`` registers a
 ``TargetNetUpdaterHook`` at ``post_optim`` and so moves them after every critic
-step; do not combine this hook with that one.
+step; this hook refuses to run beside one (:mod:`td3_rl.trainers.stepper_contract`
+lists what else a Trainer may ask of the step, and what the hook does about it).
 
 Example (a plain loop, no Trainer):
     >>> import torch
@@ -46,10 +47,10 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data.replay_buffers import PrioritizedSampler
 from torchrl.trainers.trainers import OptimizationStepper, Trainer
 
 from td3_rl._fast import manual_update
+from td3_rl.trainers import stepper_contract as contract
 
 __all__ = ["DelayedUpdateHook", "NonFiniteLossError"]
 
@@ -83,11 +84,20 @@ class DelayedUpdateHook(OptimizationStepper):
 
     **Without a Trainer**, call ``hook.step(batch)`` from any loop.
 
+    **What a Trainer expects of the step** (:mod:`td3_rl.trainers.stepper_contract`):
+    its ``clip_grad_norm`` / ``clip_norm`` clip each optimizer's parameters before
+    its step, as TorchRL's ``TD3OptimizationStepper`` does; its ``post_loss`` hooks
+    run after the critic loss; options and hook points the step cannot honour
+    (``process_loss`` and ``optimizer`` hooks, another ``optimizer``, a
+    ``TargetNetUpdaterHook``) are refused with the fix at the first step.
+
     Replay priorities: when a replay buffer with a
-    :class:`~torchrl.data.PrioritizedSampler` is known (``replay_buffer=`` here, or
-    the Trainer's ``replay_buffer``), each step writes the per-sample TD error (max
-    over critics) under the loss's priority key and updates the buffer. The batch
-    must then carry the ``"index"`` the buffer's ``sample()`` put there.
+    :class:`~torchrl.data.PrioritizedSampler` is known (``replay_buffer=`` here, the
+    Trainer's ``replay_buffer``, or a TorchRL ``ReplayBufferTrainer`` registered on
+    the Trainer), each step writes the per-sample TD error (max over critics) under
+    the loss's priority key and updates the buffer. The batch must then carry the
+    ``"index"`` the buffer's ``sample()`` put there. A batch from a prioritized
+    sampler (it carries ``"priority_weight"``) with no such buffer known is refused.
 
     Args:
         loss_module: a TD3 loss with ``value_loss(td) -> (loss, metadata)`` (metadata
@@ -101,7 +111,8 @@ class DelayedUpdateHook(OptimizationStepper):
         policy_delay: the actor and targets update every this many critic updates
             (``d >= 1``; the paper uses 2, 1 means no delay).
         replay_buffer: a buffer whose priorities to update; defaults to the
-            Trainer's ``replay_buffer`` when run by a Trainer.
+            Trainer's ``replay_buffer`` (or its ``ReplayBufferTrainer``'s) when run
+            by a Trainer.
         check_finite: raise :class:`NonFiniteLossError` *before* any optimizer step
             when a loss is NaN/inf, so the parameters stay the last finite ones
             (one host sync per loss; turn off for the last bit of speed).
@@ -152,11 +163,41 @@ class DelayedUpdateHook(OptimizationStepper):
         if manual_grads not in (None, True, False):
             raise ValueError(f"manual_grads must be None, True or False, got {manual_grads!r}")
         self.manual_grads = manual_grads
-        keys = getattr(loss_module, "tensor_keys", None)
-        self.priority_key = getattr(keys, "priority", "td_error")
         self.num_updates = 0  # critic updates done; the phase of the delay
         self.num_actor_updates = 0
         self._last_actor_loss: torch.Tensor | None = None
+        self._plan: tuple[tuple, contract.StepPlan] | None = None  # (trainer signature, plan)
+
+    @property
+    def priority_key(self) -> Any:
+        """Where the step writes the TD error for the priorities: the loss's priority key, read now."""
+        return getattr(getattr(self.loss_module, "tensor_keys", None), "priority", "td_error")
+
+    def register(self, trainer: Trainer, name: str = "optimization_stepper") -> None:
+        """Register with a local torchrl ``Trainer`` (as a module, for its checkpoints).
+
+        Raises:
+            TypeError: ``trainer`` is not a torchrl ``Trainer`` (e.g. the learner of
+                ``learner_backend="ray"``, which moves the targets after every step).
+        """
+        if not isinstance(trainer, Trainer):
+            raise TypeError(
+                f"DelayedUpdateHook runs in a local torchrl Trainer or a plain loop, not in {type(trainer).__name__} "
+                "(learner_backend='ray' steps the target updater after every critic step): use learner_backend='local'"
+            )
+        super().register(trainer, name)
+
+    def plan(self, trainer: Any = None) -> contract.StepPlan:
+        """What a step run by ``trainer`` (None: a plain loop) does besides the update; see
+        :mod:`td3_rl.trainers.stepper_contract`. Re-read whenever the Trainer's setup changes.
+
+        Raises:
+            ValueError: an option or hook point of ``trainer`` that the step cannot honour.
+        """
+        key = (contract.signature(trainer), id(self.replay_buffer), self.priority_key)
+        if self._plan is None or self._plan[0] != key:
+            self._plan = (key, contract.plan_for(self, trainer))
+        return self._plan[1]
 
     # -- the update ------------------------------------------------------------
     def step(
@@ -170,20 +211,33 @@ class DelayedUpdateHook(OptimizationStepper):
         Raises:
             NonFiniteLossError: a loss was NaN/inf (with ``check_finite``); nothing
                 was stepped for it.
+            ValueError: a Trainer option or hook point the step cannot honour, or a
+                batch from a prioritized sampler whose buffer is unknown.
         """
         if sub_batch is None:
             trainer, batch = None, trainer_or_batch
         else:
             trainer, batch = trainer_or_batch, sub_batch
+        plan = self.plan(trainer)
+        contract.refuse_unknown_prioritized_batch(batch, self.loss_module, plan)
         step = self.num_updates + 1
         manual = self._manual()
 
         q_loss, q_meta = self._loss_and_grads("value", batch, step, manual)
+        if plan.writes_priority:
+            # Max over critics: the most pessimistic error sets the priority.
+            batch.set(self.priority_key, q_meta["td_error"].detach().amax(0))
+            for op, kwargs in plan.post_loss:  # as the Trainer runs them after its loss
+                op(batch, **kwargs)
+            if plan.buffer is not None:
+                plan.buffer.update_tensordict_priority(batch)
+        contract.clip_gradients_(self.critic_optimizer, plan)
         self.critic_optimizer.step()
         self.critic_optimizer.zero_grad(set_to_none=True)
 
         if step % self.policy_delay == 0:
             a_loss, _ = self._loss_and_grads("actor", batch, step, manual)
+            contract.clip_gradients_(self.actor_optimizer, plan)
             self.actor_optimizer.step()
             self.actor_optimizer.zero_grad(set_to_none=True)
             # Targets move only after an actor step (TD3 paper, author code).
@@ -191,12 +245,6 @@ class DelayedUpdateHook(OptimizationStepper):
             self.num_actor_updates += 1
             self._last_actor_loss = a_loss.detach()
         self.num_updates = step
-
-        buffer = self.replay_buffer if self.replay_buffer is not None else getattr(trainer, "replay_buffer", None)
-        if buffer is not None and isinstance(getattr(buffer, "sampler", None), PrioritizedSampler):
-            # Max over critics: the most pessimistic error sets the priority.
-            batch.set(self.priority_key, q_meta["td_error"].detach().amax(0))
-            buffer.update_tensordict_priority(batch)
 
         actor_out = self._last_actor_loss if self._last_actor_loss is not None else torch.zeros_like(q_loss.detach())
         return TensorDict({"loss_qvalue": q_loss.detach(), "loss_actor": actor_out}, batch_size=[])

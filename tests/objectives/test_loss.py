@@ -212,14 +212,15 @@ def test_bad_arguments_fail_at_construction(kwargs, match):
         TD3Loss(make_actor(spec, OBS, hidden_sizes=(4,)), make_critic(spec, OBS, hidden_sizes=(4,)), **args)
 
 
-def test_actor_that_does_not_write_action_is_rejected():
+def test_actor_that_does_not_write_action_is_refused_at_the_first_loss():
     from tensordict.nn import TensorDictModule
 
     low, high = BOUNDS["unit"]
     spec = Bounded(low=low, high=high)
     bad = TensorDictModule(torch.nn.Linear(OBS, 2), in_keys=["observation"], out_keys=["act"])
-    with pytest.raises(ValueError, match="must write the action key"):
-        TD3Loss(bad, make_critic(spec, OBS, hidden_sizes=(4,)), action_spec=spec)
+    loss = TD3Loss(bad, make_critic(spec, OBS, hidden_sizes=(4,)), action_spec=spec)  # as TorchRL: accepted here
+    with pytest.raises(KeyError, match=r"set_keys\(action="):
+        loss.value_loss(make_batch(low, high))
 
 
 def test_bounds_argument_equals_spec():
@@ -307,7 +308,7 @@ def test_bf16_needs_the_fast_path_and_a_float_dtype():
     low, high = BOUNDS["unit"]
     spec = Bounded(low=low, high=high)
     nets = lambda: (make_actor(spec, OBS, hidden_sizes=(4,)), make_critic(spec, OBS, hidden_sizes=(4,)))  # noqa: E731
-    with pytest.raises(ValueError, match="needs the fast path"):
+    with pytest.raises(ValueError, match="needs the fast backend"):
         TD3Loss(*nets(), action_spec=spec, matmul_dtype=torch.bfloat16, fast_path=False)
     with pytest.raises(ValueError, match="matmul_dtype must be"):
         TD3Loss(*nets(), action_spec=spec, matmul_dtype=torch.int8)
@@ -324,5 +325,5 @@ def test_bf16_with_keys_that_rule_out_the_fast_path_is_a_clear_error():
         matmul_dtype=torch.bfloat16,
     )
     loss.set_keys(state_action_value="q")  # the critic still writes "state_action_value"
-    with pytest.raises(RuntimeError, match="needs the fast path"):
+    with pytest.raises(RuntimeError, match="needs the fast backend.*state_action_value='q'"):
         loss.value_loss(make_batch(low, high))

@@ -1,0 +1,46 @@
+"""``torch.compile`` of a TD3 loss's two losses, for a user's own loop.
+
+The trainer does not use it (docs/benchmarks.md has its figure). The smoothing noise
+is drawn by torch's own generator (inductor's ``fallback_random``), so a seeded
+compiled run draws eager's noise.
+
+Example:
+    >>> import torch
+    >>> from torchrl.data import Bounded
+    >>> from td3_rl import TD3Loss, make_actor, make_critic
+    >>> spec = Bounded(-1.0, 1.0, shape=(1,))
+    >>> loss = TD3Loss(make_actor(spec, 3, hidden_sizes=(8,)), make_critic(spec, 3, hidden_sizes=(8,)),
+    ...                action_spec=spec).compile_losses()
+    >>> loss.is_compiled
+    True
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+__all__ = ["compile_losses"]
+
+
+def compile_losses(loss: Any, **compile_kwargs: Any) -> Any:
+    """Replace ``loss.value_loss`` and ``loss.actor_loss`` by compiled versions.
+
+    Args:
+        loss: a :class:`~td3_rl.objectives.td3.TD3Loss`.
+        compile_kwargs: passed to ``torch.compile`` (default ``dynamic=False``;
+            ``options`` are merged with ``fallback_random=True``).
+
+    Returns:
+        ``loss``; its ``is_compiled`` is then True, which turns the update hook's
+        hand-written gradients off for it.
+    """
+    options = {"fallback_random": True, **compile_kwargs.pop("options", {})}
+    compile_kwargs.setdefault("dynamic", False)
+    # The class's methods, not loss.value_loss: a second call must not compile a compiled function.
+    eager_value, eager_actor = type(loss).value_loss.__get__(loss), type(loss).actor_loss.__get__(loss)
+    loss.value_loss = torch.compile(eager_value, options=options, **compile_kwargs)
+    loss.actor_loss = torch.compile(eager_actor, options=options, **compile_kwargs)
+    loss._losses_compiled = True
+    return loss

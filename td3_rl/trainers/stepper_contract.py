@@ -1,0 +1,230 @@
+"""What a torchrl ``Trainer`` expects of :class:`~td3_rl.trainers.hook.DelayedUpdateHook`.
+
+Given an ``optimization_stepper``, torchrl 0.15's ``Trainer.optim_steps`` calls
+``stepper.step(trainer, sub_batch)`` *in place of* its own loss forward and its
+``post_loss``, ``process_loss`` and ``optimizer`` stages; it still runs
+``process_optim_batch`` before and ``post_optim`` / ``post_optim_log`` after each step,
+and averages and logs what the step returns. So each Trainer option and hook point
+that would act inside the step is either done by the hook or refused here, with the
+fix in the message:
+
+==============================  ============================================================
+``clip_grad_norm``/``clip_norm`` honoured: each optimizer's parameters are clipped before
+                                its step, as ``TD3OptimizationStepper`` does
+``post_loss`` hooks             honoured: run after the critic loss, on the batch with the
+                                TD error written under the loss's priority key (TorchRL's
+                                ``ReplayBufferTrainer.update_priority`` among them)
+``replay_buffer``               honoured: the priorities of the Trainer's buffer, else of the
+                                ``ReplayBufferTrainer`` registered on it, are updated
+``process_loss`` hooks          refused (the critic and actor losses are separate here)
+``optimizer`` hooks             refused (the hook steps both optimizers itself)
+``optimizer=``                  refused unless it is one of the hook's own optimizers
+``loss_module=``                refused unless it is the hook's loss
+``target_net_updater=``         refused unless it is the hook's updater
+a ``TargetNetUpdaterHook``      refused: it would move the targets after every critic step
+==============================  ============================================================
+
+The other options (logger, ``log_interval``, ``progress_bar``, ``log_timings``,
+``optim_steps_per_batch``, ``num_epochs``, seeds, checkpoints) act around the step and
+are left to the Trainer. A batch that carries the sampler's ``priority_weight`` while no
+prioritized buffer is known is refused too: its priorities would silently stay fixed.
+
+Example:
+    >>> from types import SimpleNamespace
+    >>> plan = plan_for(None, SimpleNamespace(clip_norm=0.5, clip_grad_norm=True))
+    >>> plan.clip_norm, plan.buffer, plan.post_loss
+    (0.5, None, [])
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import unravel_key
+from torchrl.data.replay_buffers import PrioritizedSampler
+from torchrl.trainers.trainers import ReplayBufferTrainer, TargetNetUpdaterHook
+
+__all__ = ["StepPlan", "plan_for", "clip_gradients_", "refuse_unknown_prioritized_batch", "signature"]
+
+# The Trainer's hook lists (private attributes of torchrl 0.15's Trainer) read here;
+# tests/trainers/test_hook_trainer_contract.py checks that each still exists.
+OP_LISTS = (
+    "_batch_process_ops",
+    "_pre_epoch_ops",
+    "_process_optim_batch_ops",
+    "_post_loss_ops",
+    "_process_loss_ops",
+    "_optimizer_ops",
+    "_post_optim_ops",
+)
+
+
+@dataclass
+class StepPlan:
+    """What one step does besides the update itself, read once from the Trainer.
+
+    Attributes:
+        clip_grad_norm: clip the gradients' total norm (True) or each value (False).
+        clip_norm: the clip; None: no clipping.
+        buffer: a prioritized buffer whose priorities the step updates itself.
+        post_loss: the Trainer's ``post_loss`` hooks, ``(op, kwargs)`` pairs.
+        updates_priorities: whether a prioritized buffer's priorities are updated,
+            by the step itself or by a ``ReplayBufferTrainer`` among ``post_loss``.
+    """
+
+    clip_grad_norm: bool = True
+    clip_norm: float | None = None
+    buffer: Any | None = None
+    post_loss: list = field(default_factory=list)
+    updates_priorities: bool = False
+
+    @property
+    def writes_priority(self) -> bool:
+        return self.buffer is not None or bool(self.post_loss)
+
+
+def signature(trainer: Any) -> tuple:
+    """Changes whenever anything :func:`plan_for` reads from ``trainer`` may have changed."""
+    ops = tuple(len(getattr(trainer, name, ())) for name in OP_LISTS)
+    attrs = ("loss_module", "optimizer", "target_net_updater", "replay_buffer")
+    return (
+        id(trainer),
+        *(id(getattr(trainer, a, None)) for a in attrs),
+        getattr(trainer, "clip_grad_norm", True),
+        getattr(trainer, "clip_norm", None),
+        len(getattr(trainer, "_modules", ())),
+        *ops,
+    )
+
+
+def _ops(trainer: Any, name: str) -> list:
+    return list(getattr(trainer, name, ()))
+
+
+def _owner(op: Any) -> Any:
+    """The object a hook was bound to (through the Trainer's timing wrapper)."""
+    return getattr(inspect.unwrap(op), "__self__", inspect.unwrap(op))
+
+
+def _is_prioritized(buffer: Any) -> bool:
+    return isinstance(getattr(buffer, "sampler", None), PrioritizedSampler)
+
+
+def _registered_buffer(trainer: Any) -> Any | None:
+    """The Trainer's ``replay_buffer``, else the buffer of a ``ReplayBufferTrainer`` on it."""
+    buffer = getattr(trainer, "replay_buffer", None)
+    if buffer is not None:
+        return buffer
+    candidates = list(getattr(trainer, "_modules", {}).values())
+    candidates += [_owner(op) for name in OP_LISTS for op, _ in _ops(trainer, name)]
+    for obj in candidates:
+        if isinstance(obj, ReplayBufferTrainer):
+            return obj.replay_buffer
+    return None
+
+
+def _check_priority_key(buffer: Any, loss: Any) -> None:
+    key = getattr(getattr(loss, "tensor_keys", None), "priority", "td_error")
+    theirs = getattr(buffer, "priority_key", None)
+    if theirs is not None and unravel_key(theirs) != unravel_key(key):
+        raise ValueError(
+            f"the loss writes priorities under {key!r} but the replay buffer reads {theirs!r}: "
+            f"build the buffer with priority_key={key!r} or call loss.set_keys(priority={theirs!r})"
+        )
+
+
+def plan_for(hook: Any, trainer: Any) -> StepPlan:
+    """Check ``trainer`` against the hook and say what each step must do for it.
+
+    ``hook`` None (or a ``trainer`` that is not a torchrl Trainer, with only some of its
+    attributes) checks only what is there.
+
+    Raises:
+        ValueError: an option or hook point the step cannot honour, with the fix.
+    """
+    loss = getattr(hook, "loss_module", None)
+    own = getattr(trainer, "loss_module", None)
+    if hook is not None and own is not None and own is not loss:
+        raise ValueError(
+            "the Trainer's loss_module is not the DelayedUpdateHook's loss: pass the same loss "
+            "to Trainer(loss_module=...) and DelayedUpdateHook(...)"
+        )
+    optimizer = getattr(trainer, "optimizer", None)
+    if (
+        hook is not None
+        and optimizer is not None
+        and all(optimizer is not o for o in (hook.critic_optimizer, hook.actor_optimizer))
+    ):
+        raise ValueError(
+            "Trainer(optimizer=...) is never stepped when DelayedUpdateHook is the optimization_stepper "
+            "(the hook steps critic_optimizer and actor_optimizer): pass optimizer=None"
+        )
+    updater = getattr(trainer, "target_net_updater", None)
+    if hook is not None and updater is not None and updater is not hook.target_updater:
+        raise ValueError(
+            "Trainer(target_net_updater=...) is not the DelayedUpdateHook's target_updater, which alone "
+            "moves the targets (after each actor step): pass the same updater or none"
+        )
+    if _ops(trainer, "_optimizer_ops"):
+        raise ValueError(
+            "an 'optimizer' hook (e.g. OptimizerHook) never runs when the Trainer has an optimization_stepper; "
+            "DelayedUpdateHook steps both optimizers itself: remove the hook (pass optimizer=None)"
+        )
+    if _ops(trainer, "_process_loss_ops"):
+        raise ValueError(
+            "'process_loss' hooks never run when the Trainer has an optimization_stepper, and DelayedUpdateHook "
+            "computes the critic and actor losses separately: change the loss in a TD3Loss subclass "
+            "(value_loss / actor_loss) instead"
+        )
+    if any(isinstance(_owner(op), TargetNetUpdaterHook) for op, _ in _ops(trainer, "_post_optim_ops")):
+        raise ValueError(
+            "a TargetNetUpdaterHook at 'post_optim' would move the targets after every critic step; "
+            "DelayedUpdateHook moves them after each actor step: do not register it (TorchRL's TD3Trainer "
+            "registers one: build a plain torchrl Trainer with optimization_stepper=hook)"
+        )
+    post_loss = _ops(trainer, "_post_loss_ops")
+    buffer = getattr(hook, "replay_buffer", None)
+    if buffer is None:
+        buffer = _registered_buffer(trainer)
+    # A ReplayBufferTrainer's update_priority among the post_loss hooks updates its buffer itself.
+    updated_by_hooks = [_owner(op).replay_buffer for op, _ in post_loss if isinstance(_owner(op), ReplayBufferTrainer)]
+    for b in [buffer, *updated_by_hooks]:
+        if b is not None and _is_prioritized(b):
+            _check_priority_key(b, loss)
+    if not _is_prioritized(buffer) or any(buffer is b for b in updated_by_hooks):
+        buffer = None
+    return StepPlan(
+        clip_grad_norm=bool(getattr(trainer, "clip_grad_norm", True)),
+        clip_norm=getattr(trainer, "clip_norm", None),
+        buffer=buffer,
+        post_loss=post_loss,
+        updates_priorities=buffer is not None or any(_is_prioritized(b) for b in updated_by_hooks),
+    )
+
+
+def refuse_unknown_prioritized_batch(batch: TensorDictBase, loss: Any, plan: StepPlan) -> None:
+    """Refuse a batch from a prioritized sampler when no step updates its buffer."""
+    if plan.updates_priorities:
+        return
+    key = getattr(getattr(loss, "tensor_keys", None), "priority_weight", "priority_weight")
+    if batch.get(key, None) is not None:
+        raise ValueError(
+            f"the batch carries {key!r}, so it comes from a prioritized sampler, but DelayedUpdateHook knows "
+            "no prioritized buffer to update and its priorities would stay fixed: pass Trainer(replay_buffer=rb) "
+            "or DelayedUpdateHook(..., replay_buffer=rb), or register torchrl's ReplayBufferTrainer(rb)"
+        )
+
+
+def clip_gradients_(optimizer: Any, plan: StepPlan) -> None:
+    """Clip the gradients of ``optimizer``'s parameters as torchrl's ``TD3OptimizationStepper`` does."""
+    if plan.clip_norm is None:
+        return
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    if plan.clip_grad_norm:
+        torch.nn.utils.clip_grad_norm_(params, plan.clip_norm)
+    else:
+        torch.nn.utils.clip_grad_value_(params, plan.clip_norm)
