@@ -2,7 +2,8 @@
 #   make train   - train TD3 on HalfCheetahBulletEnv-v0 (1M steps; see recipes/)
 #   make test    - run the test suite
 # Each creates .venv on first use: a pinned torch first (so pip never picks a
-# build of its own), then `pip install -e .[dev]`.
+# build of its own), then `pip install -e .[dev,ray]` (Ray: the tests of
+# `td3-rl sweep --backend ray`).
 PYTHON ?= python3.11
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
@@ -17,7 +18,7 @@ $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) (pybullet ships wheels for Python <= 3.11)"; exit 1; }
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --disable-pip-version-check $(TORCH)
-	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev]"
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,ray]"
 	@touch $(STAMP)
 
 setup: $(STAMP)
@@ -36,12 +37,13 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
+# Everything, the tests marked slow included (pyproject's addopts leaves them out of a plain pytest).
 test: $(STAMP)
-	$(PY) -m pytest $(ARGS)
+	$(PY) -m pytest -m "" $(ARGS)
 
 # The suite without the tests marked slow (learning runs, fault injection, end-to-end).
 test-quick: $(STAMP)
-	$(PY) -m pytest -m "not slow" $(ARGS)
+	$(PY) -m pytest $(ARGS)
 
 bench: $(STAMP)
 	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,bench]"

@@ -108,7 +108,7 @@ def td3_rl_bf16_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDi
     """td3_rl with ``TD3Loss(matmul_dtype=torch.bfloat16)`` (config ``matmul_dtype='bfloat16'``).
 
     bf16 hidden-layer matrix products on fp32 master weights; output layers, target
-    and losses in fp32. Not a fp32 figure: the issue's fp32 targets compare the row above.
+    and losses in fp32. Not a fp32 figure: the fp32 comparisons use the row above.
     """
     return td3_rl_update(hidden, lr, matmul_dtype=torch.bfloat16)
 
@@ -129,7 +129,7 @@ def td3_rl_autograd_bmm_update(hidden: tuple[int, ...], lr: float) -> Callable[[
 
 
 def td3_rl_stock_plumbing_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
-    """Probe: td3_rl with the seventh session's two Python shortcuts undone.
+    """Probe: td3_rl with its two Python shortcuts undone.
 
     Parameters are read with ``TensorDictParams.get`` (not ``fused_mlp._direct_leaves``)
     and gradients cleared with the stock ``Optimizer.zero_grad`` (not ``LeanAdam``'s loop).
@@ -146,7 +146,7 @@ def td3_rl_stock_plumbing_update(hidden: tuple[int, ...], lr: float) -> Callable
 
 
 def td3_rl_fresh_buffers_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
-    """Probe: td3_rl with the eighth session's two allocation savings undone.
+    """Probe: td3_rl with its two allocation savings undone.
 
     No workspaces (every hidden layer, forward and backward, gets a fresh tensor) and
     the activations' backward out of place (``threshold_backward`` / ``tanh_backward``

@@ -4,7 +4,7 @@ The tiers, each a subpackage:
 
 * :mod:`td3_rl.objectives` - the algorithm: :class:`TD3Loss`, soft/hard target updates;
 * :mod:`td3_rl.modules` - actor, critic and critic-ensemble builders, exploration noise;
-* :mod:`td3_rl.trainers` - :class:`DelayedUpdateHook`, :class:`TD3Config`, :func:`train`,
+* :mod:`td3_rl.trainers` - :class:`DelayedUpdateHook`, :class:`TD3Config`, :func:`train`, :func:`load_policy`,
   checkpoints, evaluation;
 * :mod:`td3_rl.envs` - the task table and :func:`make_env`;
 * :mod:`td3_rl.data` - replay buffers;
@@ -38,7 +38,9 @@ _EXPORTS = {
     "TD3Config": "td3_rl.trainers.config",
     "train": "td3_rl.trainers.training",
     "build_trainer": "td3_rl.trainers.training",
-    "load_policy": "td3_rl.trainers.checkpoint",
+    "load_policy": "td3_rl.trainers.policy",
+    "Policy": "td3_rl.trainers.policy",
+    "export_policy": "td3_rl.trainers.export",
     "make_env": "td3_rl.envs.tasks",
     "TASKS": "td3_rl.envs.tasks",
     "make_replay_buffer": "td3_rl.data.replay",

@@ -1,4 +1,4 @@
-"""The two Adam optimizers of TD3, built the way that measures fastest here.
+"""The two Adam optimizers of TD3, on PyTorch's fused Adam kernel.
 
 :class:`LeanAdam` is ``torch.optim.Adam(fused=True)`` with a shorter way to its
 kernel: stock Adam regroups every tensor by device and dtype and re-reads the

@@ -7,19 +7,25 @@ Subcommands (one configure function and one run function each, registered in
   field is an option, generated from the dataclass (help text, default, choices);
   ``td3-rl train --run-dir RUN --resume --total-steps 2e6`` continues a run with its
   saved settings;
-* ``td3-rl eval RUN_DIR [--episodes 10] [--video out.mp4] [--seed S]``;
+* ``td3-rl eval RUN_DIR [--checkpoint latest|best|STEP|PATH] [--episodes 10] [--video out.mp4] [--seed S]``;
+* ``td3-rl export RUN_DIR -o actor.pt2 [--checkpoint ...] [--format export|torchscript]``;
 * ``td3-rl plot RUN_DIR [RUN_DIR ...] -o curves.png``.
 
-User mistakes (unknown task, bad value, missing run folder or checkpoint) end in
-one line on stderr and exit code 2, without a traceback.
+User mistakes (unknown task, bad value, missing run folder or checkpoint, options
+that clash, a run folder another process writes into) end in one line on stderr
+and exit code 2, without a traceback, before any work starts; argparse's own
+errors too (without the usage block). SIGINT/SIGTERM stop training after the
+batch in flight with a checkpoint (exit 130/143); see docs/reliability.md.
 
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,10 +36,11 @@ from td3_rl.cli.options import (
     add_config_arguments,
     check_config,
     parse_int,
+    parse_override,
     resolve_config,
     user_errors,
 )
-from td3_rl.trainers.config import TD3Config
+from td3_rl.trainers.config import MAX_COUNT, MAX_SEED, TD3Config
 
 __all__ = [
     "Subcommand",
@@ -45,20 +52,31 @@ __all__ = [
 ]
 
 
-def _train_and_report(config: TD3Config) -> dict[str, Any]:
-    """Run :func:`td3_rl.train.train` and print where the results went."""
+def _train_and_report(config: TD3Config, **options: Any) -> dict[str, Any]:
+    """Run :func:`td3_rl.trainers.training.train` and print where the results went."""
     from td3_rl.trainers import training
-
-    # Raised before any work: an occupied run folder, --resume without a run or with
-    # another config (ConfigMismatchError, a ValueError subclass).
-    mismatch = training.ConfigMismatchError
     from td3_rl.trainers.checkpoint import CheckpointError
+    from td3_rl.trainers.config import ConfigFileError
+    from td3_rl.trainers.health import DivergenceError
     from td3_rl.trainers.hook import NonFiniteLossError
+    from td3_rl.trainers.run_folder import RunFolderError
+    from td3_rl.trainers.run_lock import RunLockedError
 
-    # NaN losses and damaged checkpoints keep what was saved; a missing logger
-    # package (tensorboard, wandb) fails before any work.
-    with user_errors(FileNotFoundError, FileExistsError, mismatch, NonFiniteLossError, CheckpointError, ImportError):
-        summary = training.train(config)
+    before_work = (
+        FileNotFoundError,  # --resume without a run, --from an unknown checkpoint
+        FileExistsError,  # a fresh run into a saved one, without --overwrite
+        training.ConfigMismatchError,
+        training.RunSetupError,
+        ConfigFileError,
+        RunFolderError,
+        RunLockedError,
+        CheckpointError,  # every checkpoint damaged
+        ImportError,  # the logger's package (tensorboard, wandb)
+    )
+    # During training; what was saved is kept and the message names it.
+    stopped = (NonFiniteLossError, DivergenceError, OSError, MemoryError)  # OSError: a full disk
+    with user_errors(*before_work, *stopped):
+        summary = training.train(config, **options)
     final = summary.get("final_eval_mean")
     print(
         f"{config.task}: final evaluation return {final if final is None else f'{final:.1f}'}; "
@@ -80,19 +98,23 @@ def run_recipe(
     Returns:
         The summary dict of :func:`td3_rl.train.train`.
     """
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         description=description or f"Train TD3 on {config.task}.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_config_arguments(parser, config)
+    from td3_rl.trainers.signals import restore_default_sigint
+
+    restore_default_sigint()
     try:
-        cfg = resolve_config(parser.parse_args(argv), config)
-        check_config(cfg)
-        return _train_and_report(cfg)
+        with _one_line_warnings(parser.prog):
+            cfg = resolve_config(parser.parse_args(argv), config)
+            check_config(cfg)
+            return _train_and_report(cfg)
     except CommandError as err:
         parser.exit(2, f"{parser.prog}: error: {err}\n")
     except KeyboardInterrupt as err:  # td3_rl.trainers.training.TrainingInterrupted says where it saved
-        parser.exit(130, f"{parser.prog}: {err or 'interrupted'}\n")
+        parser.exit(getattr(err, "exit_code", 130), f"{parser.prog}: {err or 'interrupted'}\n")
 
 
 # --------------------------------------------------------------------------
@@ -128,7 +150,63 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
         metavar="CONFIG_JSON",
         help="Start from this saved config.json (e.g. of an earlier run); options override it.",
     )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="Start afresh in a run folder that holds a saved run, deleting that run's outputs "
+        "(config.json, evaluations.csv, logs/, checkpoints/, replay/, final.mp4). A folder whose run "
+        "never wrote a checkpoint starts afresh without it.",
+    )
+    p.add_argument(
+        "--from",
+        dest="from_checkpoint",
+        metavar="CHECKPOINT",
+        help="With --resume: continue from this checkpoint (step_N, interrupt_step_N, N or a path) instead "
+        "of the newest good one; newer checkpoints move to checkpoints/abandoned/.",
+    )
+    p.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="With --resume: change an algorithm setting from the checkpoint's (e.g. lr_critic=3e-4; "
+        "repeatable). Resume refuses other changes of the algorithm; runtime settings (threads, device, "
+        "eval and checkpoint intervals, total_steps, logger, progress) change freely.",
+    )
     add_config_arguments(p, TD3Config())
+
+
+def _train_options(args: argparse.Namespace, config: TD3Config) -> tuple[TD3Config, dict[str, Any]]:
+    """The config with ``--override`` applied and ``train``'s keyword arguments; clashes refused."""
+    from td3_rl.trainers.training import OVERRIDABLE_FIELDS, RUNTIME_FIELDS
+
+    if args.overwrite and config.resume:
+        raise CommandError("--overwrite and --resume clash: --overwrite starts the run afresh, --resume continues it")
+    if args.from_checkpoint is not None and not config.resume:
+        raise CommandError("--from names the checkpoint to resume from: it needs --resume")
+    if args.override and not config.resume:
+        raise CommandError("--override changes a setting on --resume; a new run takes the option itself")
+    if args.config is not None and config.resume:
+        raise CommandError("--config and --resume clash: a resumed run starts from its own config.json")
+    with user_errors(ValueError):
+        overrides = dict(parse_override(text) for text in args.override)
+    changes = {}
+    for name, value in overrides.items():
+        if name not in OVERRIDABLE_FIELDS and name not in RUNTIME_FIELDS:
+            raise CommandError(
+                f"--override {name}: it cannot change on resume (the saved networks, buffer or env depend on it); "
+                f"overridable: {', '.join(OVERRIDABLE_FIELDS)}"
+            )
+        given = hasattr(args, name)
+        if value is not ... and given and getattr(config, name) != value:
+            raise CommandError(
+                f"{name} is given twice, by --{name.replace('_', '-')} and by --override, with two values"
+            )
+        if value is not ...:
+            changes[name] = value
+    config = config.replace(**changes)
+    options = {"overwrite": args.overwrite, "checkpoint": args.from_checkpoint, "allow_changes": tuple(overrides)}
+    return config, options
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -138,8 +216,9 @@ def _run_train(args: argparse.Namespace) -> int:
         else:  # the task's recipe settings, as the recipes and `td3-rl sweep` use
             base = TD3Config.for_task(getattr(args, "task", TD3Config().task))
     config = resolve_config(args, base)
+    config, options = _train_options(args, config)
     check_config(config)
-    _train_and_report(config)
+    _train_and_report(config, **options)
     return 0
 
 
@@ -151,27 +230,124 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
         "--seed", type=parse_int, help="Seed of the evaluation env (default: the run's seed + 10000, as in training)."
     )
     p.add_argument("--device", default="cpu", help="Device of the policy (default: cpu).")
+    _add_checkpoint_argument(p)
+
+
+def _add_checkpoint_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--checkpoint",
+        default="latest",
+        metavar="WHICH",
+        help="Which checkpoint: latest (default), best (the best evaluation so far), a step (300000) "
+        "or a checkpoint file.",
+    )
+
+
+def _check_eval_args(args: argparse.Namespace) -> None:
+    """Every ``td3-rl eval`` argument checked before a checkpoint is read or an env built."""
+    from td3_rl.trainers.config import device_problem
+    from td3_rl.trainers.run_folder import check_writable_folder
+
+    if not 1 <= args.episodes <= MAX_COUNT:
+        raise CommandError(f"--episodes must lie in [1, {MAX_COUNT:.0e}], got {args.episodes}")
+    if args.seed is not None and not 0 <= args.seed <= MAX_SEED:
+        raise CommandError(f"--seed must lie in [0, 2**32 - 1], got {args.seed}")
+    problem = device_problem(args.device)
+    if problem:
+        raise CommandError(problem.replace("device", "--device", 1))
+    if args.run_dir.exists() and not args.run_dir.is_dir():
+        raise CommandError(f"run folder {args.run_dir} is a file, not a folder")
+    if args.video is not None:
+        if args.video.suffix.lower() != ".mp4":
+            raise CommandError(f"--video must name an .mp4 file, got {args.video}")
+        if args.video.is_dir():
+            raise CommandError(f"--video {args.video} is a folder, not a file")
+        with user_errors(ValueError):
+            check_writable_folder(args.video.parent, what="--video's folder")
+
+
+def _writes_into(path: Path | None, folder: Path) -> bool:
+    if path is None:
+        return False
+    try:
+        path.absolute().relative_to(folder.absolute())
+    except ValueError:
+        return False
+    return True
 
 
 def _run_eval(args: argparse.Namespace) -> int:
     from td3_rl.envs.tasks import make_env
     from td3_rl.trainers import checkpoint
+    from td3_rl.trainers import policy as policies
     from td3_rl.trainers.evaluate import evaluate_policy
+    from td3_rl.trainers.run_lock import RunLock, RunLockedError
 
-    damaged = checkpoint.CheckpointError  # a damaged or foreign checkpoint
-    with user_errors(FileNotFoundError, ValueError, damaged):
-        if args.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-        policy, config = checkpoint.load_policy(args.run_dir, device=args.device)
-        env = make_env(config.task, device=args.device, render=args.video is not None)
-    seed = config.seed + 10_000 if args.seed is None else args.seed
+    _check_eval_args(args)
+    damaged = checkpoint.CheckpointError  # every checkpoint damaged or foreign
+    # A video written into the run folder is a write: one writer at a time.
+    lock = RunLock(args.run_dir) if _writes_into(args.video, args.run_dir) and args.run_dir.is_dir() else None
+    with user_errors(RunLockedError):
+        if lock is not None:
+            lock.acquire()
     try:
-        result = evaluate_policy(policy, env, args.episodes, video_path=args.video, seed=seed)
+        with user_errors(FileNotFoundError, ValueError, damaged):
+            policy = policies.load_policy(args.run_dir, args.checkpoint, device=args.device)
+            config = policy.config
+        with user_errors(ValueError, ImportError):  # a task that needs a package not installed (MuJoCo)
+            env = make_env(config.task, device=args.device, render=args.video is not None)
+        seed = config.seed + 10_000 if args.seed is None else args.seed
+        try:
+            with user_errors(ImportError):  # a renderer's package (pygame) is missing: found on the first frame
+                result = evaluate_policy(policy.module, env, args.episodes, video_path=args.video, seed=seed)
+        finally:
+            env.close()
     finally:
-        env.close()
-    print(f"{config.task}: {result['mean']:.1f} ± {result['std']:.1f} over {args.episodes} episodes (seed {seed})")
+        if lock is not None:
+            lock.release()
+    source = f", {policy.path.name} (step {policy.step})" if policy.path is not None else ""
+    print(
+        f"{config.task}: {result['mean']:.1f} ± {result['std']:.1f} over {args.episodes} episodes (seed {seed}){source}"
+    )
     if args.video is not None:
         print(f"video: {args.video}")
+    return 0
+
+
+def _configure_export(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="Run folder with checkpoints/ (or a checkpoint file).")
+    p.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        metavar="FILE",
+        help="File to write (default: RUN_DIR/actor.pt2, or RUN_DIR/actor.ts with --format torchscript).",
+    )
+    p.add_argument(
+        "--format",
+        choices=("export", "torchscript"),
+        default="export",
+        help="torch.export program (default; load with torch.export.load(FILE).module()) or "
+        "TorchScript (torch.jit.load(FILE)).",
+    )
+    _add_checkpoint_argument(p)
+
+
+def _run_export(args: argparse.Namespace) -> int:
+    from td3_rl.trainers import checkpoint
+    from td3_rl.trainers import policy as policies
+    from td3_rl.trainers.export import export_policy
+
+    with user_errors(FileNotFoundError, ValueError, checkpoint.CheckpointError, OSError):
+        policy = policies.load_policy(args.run_dir, args.checkpoint)
+        folder = args.run_dir if args.run_dir.is_dir() else args.run_dir.parent
+        out = args.output or folder / ("actor.pt2" if args.format == "export" else "actor.ts")
+        export_policy(policy, out, format=args.format)
+    load = "torch.export.load(FILE).module()" if args.format == "export" else "torch.jit.load(FILE)"
+    print(
+        f"wrote {out}: {policy.config.task} actor of {policy.path.name} (step {policy.step}), "
+        f"float32 observations [batch, {policy.obs_dim}] -> actions [batch, {policy.act_dim}]; load with {load}"
+    )
     return 0
 
 
@@ -211,7 +387,16 @@ register_subcommand(
     _run_train,
 )
 register_subcommand(
-    "eval", "Evaluate a run's latest checkpoint; optionally record a video.", _configure_eval, _run_eval
+    "eval",
+    "Evaluate a run's checkpoint (latest, best or a chosen one); optionally record a video.",
+    _configure_eval,
+    _run_eval,
+)
+register_subcommand(
+    "export",
+    "Export a run's actor (torch.export or TorchScript) for use without td3_rl.",
+    _configure_export,
+    _run_export,
 )
 register_subcommand("plot", "Plot evaluation curves, mean ± std across runs of each task.", _configure_plot, _run_plot)
 
@@ -219,13 +404,35 @@ register_subcommand("plot", "Plot evaluation curves, mean ± std across runs of 
 # --------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     """The ``td3-rl`` parser with every registered subcommand."""
-    parser = argparse.ArgumentParser(prog="td3-rl", description="TD3 on PyBullet tasks with TorchRL.")
+    parser = _Parser(prog="td3-rl", description="TD3 on PyBullet tasks with TorchRL.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for cmd in SUBCOMMANDS.values():
         p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help)
         cmd.configure(p)
         p.set_defaults(_run=cmd.run)
     return parser
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse's errors as one line (``td3-rl train: error: ...``), without the usage block."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+@contextlib.contextmanager
+def _one_line_warnings(prefix: str) -> Iterator[None]:
+    """Warnings (a damaged checkpoint skipped, a folder started afresh) as one stderr line each."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"{prefix}: warning: {message}", file=sys.stderr if file is None else file)
+
+    previous = warnings.showwarning
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -235,16 +442,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         >>> main(["plot", "/no/such/run"])  # prints "td3-rl plot: error: ..." to stderr
         2
     """
+    from td3_rl.trainers.signals import restore_default_sigint
+
+    restore_default_sigint()  # started with SIGINT ignored (`cmd &` in a script): Ctrl-C works all the same
     parser = build_parser()
     args = parser.parse_args(argv)
+    prog = f"{parser.prog} {args.command}"
     try:
-        return int(args._run(args) or 0)
+        with _one_line_warnings(prog):
+            return int(args._run(args) or 0)
     except CommandError as err:
-        print(f"{parser.prog} {args.command}: error: {err}", file=sys.stderr)
+        print(f"{prog}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as err:  # training saved a checkpoint first (TrainingInterrupted)
-        print(f"{parser.prog} {args.command}: {err or 'interrupted'}", file=sys.stderr)
-        return 130
+        print(f"{prog}: {err or 'interrupted'}", file=sys.stderr)
+        return getattr(err, "exit_code", 130)
 
 
 # --------------------------------------------------------------------------
@@ -288,8 +500,10 @@ def _run_table(args: argparse.Namespace) -> int:
     from td3_rl.cli.results import markdown_table, summarize
 
     with user_errors(FileNotFoundError, ValueError):
-        if args.last < 1:
-            raise ValueError(f"--last must be >= 1, got {args.last}")
+        if not 1 <= args.last <= MAX_COUNT:
+            raise ValueError(f"--last must lie in [1, {MAX_COUNT:.0e}], got {args.last}")
+        if not 0 <= args.digits <= 12:
+            raise ValueError(f"--digits must lie in [0, 12], got {args.digits}")
         rows = summarize(args.paths, key=sweep.group_key(args.group_by), last=args.last)
     print(markdown_table(rows, sweep.table_columns(args.last, args.group_by), digits=args.digits))
     return 0

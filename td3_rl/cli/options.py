@@ -27,6 +27,7 @@ __all__ = [
     "CommandError",
     "user_errors",
     "parse_int",
+    "parse_override",
     "add_config_arguments",
     "config_from_args",
     "resolve_config",
@@ -59,6 +60,52 @@ def parse_int(text: str) -> int:
 
 
 parse_int.__name__ = "int"  # argparse names the type in "invalid int value: ..."
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``--override`` text: ``KEY=VALUE`` (the field set to VALUE) or ``KEY`` (the value given
+    by the field's own option), both naming a field a resume may change.
+
+    VALUE is read as the field's type: ``2e5`` for an integer, ``true``/``false`` for a
+    flag, widths separated by spaces or commas for ``hidden_sizes``.
+
+    Example:
+        >>> parse_override("lr-critic=3e-4"), parse_override("policy_delay=3"), parse_override("tau")
+        (('lr_critic', 0.0003), ('policy_delay', 3), ('tau', Ellipsis))
+        >>> parse_override("batch_size=1.5")
+        Traceback (most recent call last):
+        ...
+        ValueError: --override batch_size=1.5: batch_size must be an integer, got '1.5'
+
+    Returns:
+        ``(field, value)``; the value is ``...`` when only the key was given.
+
+    Raises:
+        ValueError: no such field, or a value that is not of its type.
+    """
+    key, sep, raw = text.partition("=")
+    name = key.strip().replace("-", "_")
+    hints = typing.get_type_hints(TD3Config)
+    if name not in hints:
+        raise ValueError(f"--override {text}: {name!r} is not a config field")
+    if not sep:
+        return name, ...
+    hint, raw = hints[name], raw.strip()
+    try:
+        if hint is bool:
+            if raw.lower() not in ("true", "false"):
+                raise ValueError
+            return name, raw.lower() == "true"
+        if hint is int:
+            return name, parse_int(raw)
+        if hint is float:
+            return name, float(raw)
+        if typing.get_origin(hint) is tuple:
+            return name, tuple(parse_int(part) for part in raw.replace(",", " ").split())
+        return name, raw
+    except ValueError:
+        want = {bool: "true or false", int: "an integer", float: "a number"}.get(hint, "a list of integers")
+        raise ValueError(f"--override {text}: {name} must be {want}, got {raw!r}") from None
 
 
 def _show(value: Any) -> str:
@@ -133,14 +180,21 @@ def resolve_config(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
 
 
 def check_config(config: TD3Config) -> None:
-    """Validate a config and its task before training starts.
+    """Validate a config, its run folder and its task before training starts.
+
+    The cheap checks come first; the task's action space needs its env built
+    (cheap too: pybullet connects only on reset), so it is checked last.
 
     Raises:
-        CommandError: a value is out of range, the task is unknown, or its action
-            space is not continuous.
+        CommandError: a value is out of range, the run folder cannot be written,
+            the task is unknown, its action space is not continuous, or it needs a
+            package that is not installed (MuJoCo).
     """
-    from td3_rl.envs.tasks import make_env
+    from td3_rl.envs.tasks import make_env, resolve_env_id
+    from td3_rl.trainers.run_folder import check_writable_folder
 
-    with user_errors(ValueError):
+    with user_errors(ValueError, ImportError):
         config.validate()
-        make_env(config.task).close()  # cheap: pybullet connects only on reset
+        check_writable_folder(config.resolved_run_dir)
+        resolve_env_id(config.task)
+        make_env(config.task).close()

@@ -3,7 +3,10 @@
 :func:`run_jobs` runs :class:`Job` commands (``td3-rl train ...`` or any other
 command writing into a run folder) a few at a time, prints a progress line per
 run from its folder (:func:`run_progress`), and on Ctrl-C or SIGTERM stops every
-child with SIGINT so that each writes a checkpoint first. ``td3-rl sweep`` and
+child with SIGINT, as a terminal's Ctrl-C would: each finishes the batch in
+flight, writes an interrupt checkpoint and exits, and the pool waits for that. A
+second Ctrl-C (or SIGTERM) passes a second SIGINT on, which makes the children
+abort at once, keeping their last checkpoints. ``td3-rl sweep`` and
 ``benchmarks/bench_returns.py`` both use it.
 """
 
@@ -30,8 +33,9 @@ LOG_FILE = "stdout.log"
 def checkpoint_step(run_dir: str | Path) -> int | None:
     """Step of a run's newest checkpoint (from its file name), ``None`` without one.
 
-    Reads the names ``td3_rl.trainers.checkpoint`` writes (``checkpoints/step_<N>.pt``)
-    without importing torch, so the sweep's parent process stays light.
+    Reads the names ``td3_rl.trainers.checkpoint`` writes (``checkpoints/step_<N>.pt``
+    and ``checkpoints/interrupt_step_<N>.pt``) without importing torch, so the sweep's
+    parent process stays light.
 
     Example:
         >>> import tempfile
@@ -43,11 +47,15 @@ def checkpoint_step(run_dir: str | Path) -> int | None:
         ...     _ = (run / "checkpoints" / name).write_bytes(b"")
         >>> checkpoint_step(run)
         1200
+        >>> _ = (run / "checkpoints" / "interrupt_step_000001250.pt").write_bytes(b"")
+        >>> checkpoint_step(run)
+        1250
     """
     steps = []
-    for p in (Path(run_dir) / "checkpoints").glob("step_*.pt"):
-        with contextlib.suppress(ValueError):
-            steps.append(int(p.stem[len("step_") :]))
+    for pattern in ("step_*.pt", "interrupt_step_*.pt"):
+        for p in (Path(run_dir) / "checkpoints").glob(pattern):
+            with contextlib.suppress(ValueError):
+                steps.append(int(p.stem.rsplit("step_", 1)[1]))
     return max(steps) if steps else None
 
 
@@ -165,18 +173,34 @@ def _log_tail(path: Path, lines: int = 3) -> str:
     return "\n".join("    " + line for line in tail)
 
 
-def _stop(running: dict[subprocess.Popen, tuple[Job, Any, float]], grace_s: float = 60.0) -> None:
+def _signal_all(running: dict[subprocess.Popen, tuple[Job, Any, float]], sig: int) -> None:
     for proc in running:
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, signal.SIGINT)  # td3-rl train saves a checkpoint, then exits
-    deadline = time.monotonic() + grace_s
-    for proc, (_, log, _) in running.items():
-        try:
-            proc.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
+        if proc.poll() is None:
             with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+                os.killpg(proc.pid, sig)
+
+
+def _stop(running: dict[subprocess.Popen, tuple[Job, Any, float]], grace_s: float = 60.0) -> None:
+    """SIGINT to every child (each finishes its batch and saves), then wait for them.
+
+    Another Ctrl-C or SIGTERM while waiting sends a second SIGINT (the children abort at
+    once, keeping their last checkpoints); after ``grace_s`` the rest get SIGKILL.
+    """
+    _signal_all(running, signal.SIGINT)  # td3-rl train saves a checkpoint at the batch boundary, then exits
+    deadline = time.monotonic() + grace_s
+    aborted = False
+    while True:
+        try:
+            if all(proc.poll() is not None for proc in running) or time.monotonic() >= deadline:
+                break
+            time.sleep(0.05)
+        except (KeyboardInterrupt, _Terminated):
+            if not aborted:
+                aborted = True
+                _signal_all(running, signal.SIGINT)
+    _signal_all(running, signal.SIGKILL)
+    for proc, (_, log, _) in running.items():
+        proc.wait()
         log.close()
 
 
@@ -261,8 +285,14 @@ def run_jobs(
                 for job, _, _ in running.values():
                     out(_progress_line(job))
     except (KeyboardInterrupt, _Terminated):
-        out(f"interrupted: stopping {len(running)} run(s) (each saves a checkpoint)")
+        out(
+            f"interrupted: stopping {len(running)} run(s); each finishes its batch and saves a checkpoint "
+            "(interrupt again to abort them at once, keeping their last checkpoints)"
+        )
         _stop(running)
+        for job, _, _ in running.values():
+            step = checkpoint_step(job.run_dir)
+            out(f"{job.name}: stopped; {'no checkpoint yet' if step is None else f'checkpoint at step {step}'}")
         raise KeyboardInterrupt("interrupted; run the same command again to resume") from None
     except BaseException:  # a bug or a closed stdout: leave no run behind
         _stop(running)

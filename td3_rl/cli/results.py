@@ -53,6 +53,7 @@ __all__ = [
     "summarize",
     "markdown_table",
     "plot_runs",
+    "make_figure",
 ]
 
 EVALUATIONS_FILE = "evaluations.csv"
@@ -148,27 +149,28 @@ def load_curves(run_dirs: Iterable[str | Path], key: str | Callable[[Curve], str
 
 
 def aggregate(curves: Sequence[Curve]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(steps, mean, std)`` across runs at the evaluation steps all runs share.
+    """``(steps, mean, std)`` across runs, over the range of steps all runs cover.
 
-    Runs of one protocol evaluate at the same steps; a run still in progress only
-    shortens the common range. Runs whose steps never coincide are interpolated
-    onto the first run's steps within the range they all cover.
+    Runs of one protocol evaluate at the same steps: their values are used as they
+    are, and a run still in progress only shortens the common range. Runs whose
+    evaluation steps differ in that range (another ``eval_every``, a missed
+    evaluation) are interpolated linearly onto every step any of them evaluated at
+    there, so the mean is a line even where the grids share one step or none.
 
     Raises:
         ValueError: no curves, or curves that do not overlap at all.
     """
     if not curves:
         raise ValueError("no curves to aggregate")
-    common = curves[0].steps
-    for c in curves[1:]:
-        common = np.intersect1d(common, c.steps)
-    if len(common):
+    lo, hi = max(c.steps[0] for c in curves), min(c.steps[-1] for c in curves)
+    if lo > hi:
+        raise ValueError("the runs' evaluation steps do not overlap")
+    grids = [c.steps[(c.steps >= lo) & (c.steps <= hi)] for c in curves]
+    if all(np.array_equal(g, grids[0]) for g in grids[1:]):
+        common = grids[0]
         values = np.stack([c.returns[np.searchsorted(c.steps, common)] for c in curves])
     else:
-        lo, hi = max(c.steps[0] for c in curves), min(c.steps[-1] for c in curves)
-        common = curves[0].steps[(curves[0].steps >= lo) & (curves[0].steps <= hi)]
-        if not len(common):
-            raise ValueError("the runs' evaluation steps do not overlap")
+        common = np.unique(np.concatenate(grids))
         values = np.stack([np.interp(common, c.steps, c.returns) for c in curves])
     return common, values.mean(axis=0), values.std(axis=0)
 
@@ -270,11 +272,31 @@ def plot_runs(
 ) -> Path:
     """Plot evaluation return vs env steps, one panel per group, mean ± std band across runs.
 
-    Each run is drawn as a thin line under its group's mean. Uses matplotlib's Agg
-    canvas directly, so it works headless and leaves pyplot's backend alone.
+    Each run is drawn as a thin line under its group's mean (see :func:`aggregate`
+    for runs on different evaluation grids). Uses matplotlib's Agg canvas directly,
+    so it works headless and leaves pyplot's backend alone.
 
     Returns:
         The path of the written PNG.
+
+    Raises:
+        FileNotFoundError: see :func:`find_runs`.
+        ValueError: no run has evaluated yet.
+    """
+    fig = make_figure(run_dirs, key=key, title=title)
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    return out
+
+
+def make_figure(
+    run_dirs: Iterable[str | Path],
+    *,
+    key: str | Callable[[Curve], str] = "task",
+    title: str | None = None,
+) -> Any:
+    """The matplotlib ``Figure`` that :func:`plot_runs` saves (one axes per group).
 
     Raises:
         FileNotFoundError: see :func:`find_runs`.
@@ -311,7 +333,4 @@ def plot_runs(
         ax.set_visible(False)
     if title:
         fig.suptitle(title)
-    out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    return out
+    return fig

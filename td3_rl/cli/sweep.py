@@ -14,7 +14,9 @@ newest checkpoint reached ``total_steps`` is skipped, a run with an older
 checkpoint is resumed (``train --resume``), a run that never wrote a checkpoint
 starts again in a cleared folder. Another task, ablation or setting in the same
 sweep folder is refused; a larger ``--total-steps`` extends every run, and more
-seeds join the sweep. The process pool is :mod:`td3_rl.cli.pool`.
+seeds join the sweep. The process pool is :mod:`td3_rl.cli.pool`; ``--backend ray``
+runs the same commands into the same folders as Ray Tune trials, on this machine
+or a cluster (:mod:`td3_rl.cli.ray_sweep`).
 
 Example:
     >>> sweep = Sweep("hopper", [0, 1], ablation="no_cdq", overrides={"total_steps": 2000})
@@ -143,27 +145,25 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
 
 @contextlib.contextmanager
 def sweep_lock(folder: str | Path) -> Iterator[None]:
-    """Hold ``<folder>/.lock`` so that two sweeps never run in one folder at once.
+    """Hold ``<folder>/.lock`` so that two sweeps never run in one folder at once
+    (a :class:`~td3_rl.trainers.run_lock.RunLock`; each run folder has its own).
 
     Raises:
-        SweepError: another process holds the lock.
+        SweepError: another process holds the lock (the message names its PID).
     """
+    from td3_rl.trainers.run_lock import RunLock, RunLockedError
+
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(folder, what="sweep folder")
     try:
-        import fcntl
-    except ImportError:  # pragma: no cover (Windows: no lock)
+        lock.acquire()
+    except RunLockedError as err:
+        raise SweepError(f"another sweep is running: {err}") from None
+    try:
         yield
-        return
-    with open(folder / ".lock", "w") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            raise SweepError(f"another sweep is running in {folder} (it holds {folder / '.lock'})") from None
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+    finally:
+        lock.release()
 
 
 # --------------------------------------------------------------------------- sweeps
@@ -208,6 +208,8 @@ class Sweep:
         self.sweep_dir = Path(self.sweep_dir) if self.sweep_dir else Path("runs") / "sweeps" / name
         try:
             self.template.validate()
+            for seed in self.seeds:
+                self.template.replace(seed=seed).validate()
         except ValueError as err:
             raise SweepError(str(err)) from err
 
@@ -315,6 +317,18 @@ class Sweep:
         return jobs
 
 
+def _threads_each(jobs: list[Job], default: int) -> str:
+    """The threads the jobs that run will use (``--threads``, a resumed run's own), for the header.
+
+    Example:
+        >>> job = lambda n: Job("seed 0", Path("r"), 1, ["train"], "starting", bool, env={"OMP_NUM_THREADS": str(n)})
+        >>> _threads_each([job(1), job(1)], 2), _threads_each([job(1), job(2)], 2), _threads_each([], 2)
+        ('1', '1-2', '2')
+    """
+    counts = sorted({int(j.env.get("OMP_NUM_THREADS", default)) for j in jobs if j.argv is not None}) or [default]
+    return str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
+
+
 def _reached(run_dir: Path, total: int) -> bool:
     """Whether the newest checkpoint of ``run_dir`` has ``total`` steps."""
     return (checkpoint_step(run_dir) or 0) >= total
@@ -396,6 +410,16 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="SECONDS",
         help="Seconds between progress lines (default: 30).",
     )
+    parser.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local: a process pool on this machine (the default); ray: one Ray Tune trial per run, "
+        "on this machine or a Ray cluster (pip install 'td3_rl[ray]'; docs/ray.md).",
+    )
+    from td3_rl.cli.ray_sweep import add_ray_arguments  # imports no Ray
+
+    add_ray_arguments(parser)
     add_config_arguments(parser, TD3Config())
     for action in parser._actions:
         if action.dest in _SWEEP_OWNED + ("progress",):  # set by the sweep: hidden, refused
@@ -422,20 +446,29 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     overrides = {k: getattr(given, k) for k in names - {"task", "progress"} if hasattr(args, k)}
     try:
         resolve_env_id(args.task)
-    except ValueError as err:
+    except (ValueError, ImportError) as err:  # unknown, or its package (MuJoCo, pybullet) missing
         raise SweepError(str(err)) from err
+    if not 0 < args.progress_every < float("inf"):  # also refuses NaN
+        raise SweepError(f"--progress-every must be a positive number of seconds, got {args.progress_every}")
     sweep = Sweep(args.task, list(args.seeds), ablation=args.ablation, overrides=overrides, sweep_dir=args.sweep_dir)
-    workers = args.workers or min(len(sweep.seeds), cpu_count())
-    if workers < 1:
-        raise SweepError(f"--workers must be >= 1, got {workers}")
-    threads = max(1, cpu_count() // workers)
-    with sweep_lock(sweep.sweep_dir):
-        sweep.record()
-        print(
-            f"sweep {sweep.sweep_dir}: {args.task}, ablation {sweep.ablation}, seeds {sweep.seeds}, "
-            f"{workers} at a time, {threads} thread(s) each"
-        )
-        codes = run_jobs(sweep.jobs(threads), workers, progress_every=args.progress_every)
+    from td3_rl.cli import ray_sweep  # imports Ray only for --backend ray
+
+    if getattr(args, "backend", "local") == "ray":
+        codes = ray_sweep.run_ray_sweep(sweep, args)
+    else:
+        ray_sweep.refuse_ray_options(args)
+        workers = args.workers if args.workers is not None else min(len(sweep.seeds), cpu_count())
+        if workers < 1:
+            raise SweepError(f"--workers must be >= 1, got {workers}")
+        threads = max(1, cpu_count() // workers)
+        with sweep_lock(sweep.sweep_dir):
+            sweep.record()
+            jobs = sweep.jobs(threads)
+            print(
+                f"sweep {sweep.sweep_dir}: {args.task}, ablation {sweep.ablation}, seeds {sweep.seeds}, "
+                f"{workers} at a time, {_threads_each(jobs, threads)} thread(s) each"
+            )
+            codes = run_jobs(jobs, workers, progress_every=args.progress_every)
     _print_table(sweep.sweep_dir)
     failed = [name for name, code in codes.items() if code not in (None, 0)]
     if failed:

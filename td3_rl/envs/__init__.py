@@ -1,10 +1,12 @@
-"""Tasks: the PyBullet task table and ``make_env`` (TorchRL ``GymEnv`` with the standard transforms)."""
+"""Tasks: the task table (PyBullet and MuJoCo) and ``make_env`` (TorchRL ``GymEnv`` with the standard transforms)."""
 
 from td3_rl._lazy import lazy_exports
 
 _EXPORTS = {
     "TASKS": ".tasks",
     "TaskSpec": ".tasks",
+    "SUITES": ".tasks",
+    "find_task": ".tasks",
     "make_env": ".tasks",
     "resolve_env_id": ".tasks",
     "register_pybullet": ".tasks",

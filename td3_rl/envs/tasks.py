@@ -1,4 +1,4 @@
-"""The PyBullet task table and :func:`make_env`.
+"""The task table (PyBullet and MuJoCo) and :func:`make_env`.
 
 :data:`TASKS` maps a short task name (``"halfcheetah"``) to its gymnasium id,
 its observation and action sizes and a few notes; :func:`make_env` turns a task
@@ -11,6 +11,12 @@ TorchRL env with the transforms every part of td3_rl expects::
 
 Time limits come from gymnasium's ``TimeLimit`` and arrive as ``truncated``,
 never as ``terminated``, so the TD3 target bootstraps through them.
+
+Two suites (:data:`SUITES`) share the table: the eight PyBullet tasks (``"hopper"``,
+...; pybullet is a dependency on Python < 3.12) and the TD3 paper's own MuJoCo
+benchmark as gymnasium's v5 tasks (``"mujoco_hopper"``, ...; ``pip install
+'td3_rl[mujoco]'``). MuJoCo is also the route on Python >= 3.12, for which pybullet
+ships no wheel.
 
 Example:
     >>> from td3_rl.envs.tasks import TASKS, make_env
@@ -29,8 +35,10 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import importlib.util
 import os
 import sys
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -48,7 +56,19 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
-__all__ = ["TaskSpec", "TASKS", "register_pybullet", "resolve_env_id", "make_env", "render_frame"]
+__all__ = [
+    "TaskSpec",
+    "TASKS",
+    "SUITES",
+    "find_task",
+    "register_pybullet",
+    "pybullet_available",
+    "resolve_env_id",
+    "make_env",
+    "render_frame",
+]
+
+SUITES = ("pybullet", "mujoco")
 
 
 @dataclass(frozen=True)
@@ -57,13 +77,15 @@ class TaskSpec:
 
     Attributes:
         name: short name used on the command line and in run folders.
-        env_id: the gymnasium id registered by ``pybullet_envs_gymnasium``.
+        env_id: the gymnasium id (PyBullet's are registered by ``pybullet_envs_gymnasium``).
         obs_dim: size of the flat observation vector.
-        act_dim: size of the action vector (every action lies in [-1, 1]).
+        act_dim: size of the action vector.
         max_episode_steps: the registered time limit (reported as truncation).
         init_random_steps: suggested steps of uniform random actions before the
             policy acts (TD3 paper: 1e4 for HalfCheetah and Ant, 1e3 otherwise).
         notes: anything a user should know about the task.
+        suite: ``"pybullet"`` or ``"mujoco"`` (needs ``pip install 'td3_rl[mujoco]'``).
+        action_bound: every action lies in ``[-action_bound, action_bound]``.
     """
 
     name: str
@@ -73,6 +95,8 @@ class TaskSpec:
     max_episode_steps: int = 1000
     init_random_steps: int = 1_000
     notes: str = ""
+    suite: str = "pybullet"
+    action_bound: float = 1.0
 
 
 TASKS: dict[str, TaskSpec] = {
@@ -122,8 +146,78 @@ TASKS: dict[str, TaskSpec] = {
             max_episode_steps=150,
             notes="150-step time limit; returns are small (threshold 18).",
         ),
+        # The paper's own benchmark, as gymnasium's v5 MuJoCo tasks.
+        TaskSpec(
+            "mujoco_halfcheetah",
+            "HalfCheetah-v5",
+            17,
+            6,
+            init_random_steps=10_000,
+            notes="Never terminates; every episode ends by the 1000-step time limit.",
+            suite="mujoco",
+        ),
+        TaskSpec(
+            "mujoco_ant",
+            "Ant-v5",
+            105,
+            8,
+            init_random_steps=10_000,
+            notes="Terminates when the torso leaves its healthy height; the observation includes contact forces.",
+            suite="mujoco",
+        ),
+        TaskSpec("mujoco_walker2d", "Walker2d-v5", 17, 6, notes="Terminates when the walker falls.", suite="mujoco"),
+        TaskSpec("mujoco_hopper", "Hopper-v5", 11, 3, notes="Terminates when the hopper falls.", suite="mujoco"),
+        # Not in the paper's table; 1e4 random steps as for the PyBullet humanoid.
+        TaskSpec(
+            "mujoco_humanoid",
+            "Humanoid-v5",
+            348,
+            17,
+            init_random_steps=10_000,
+            notes="Hardest task; needs long runs. Actions lie in [-0.4, 0.4].",
+            suite="mujoco",
+            action_bound=0.4,
+        ),
+        TaskSpec(
+            "mujoco_inverted_pendulum",
+            "InvertedPendulum-v5",
+            4,
+            1,
+            notes="Reward 1 per balanced step: the maximum return is 1000. Actions lie in [-3, 3].",
+            suite="mujoco",
+            action_bound=3.0,
+        ),
+        TaskSpec(
+            "mujoco_inverted_double_pendulum",
+            "InvertedDoublePendulum-v5",
+            9,
+            1,
+            notes="Terminates when the tip of the second pole falls below 1 m.",
+            suite="mujoco",
+        ),
+        TaskSpec(
+            "mujoco_reacher",
+            "Reacher-v5",
+            10,
+            2,
+            max_episode_steps=50,
+            notes="50-step time limit; never terminates.",
+            suite="mujoco",
+        ),
     )
 }
+
+
+def find_task(task: str) -> TaskSpec | None:
+    """The table row of a task name or of its gymnasium id; ``None`` for anything else.
+
+    Example:
+        >>> find_task("mujoco_hopper").env_id, find_task("Hopper-v5").name, find_task("Pendulum-v1")
+        ('Hopper-v5', 'mujoco_hopper', None)
+    """
+    if task in TASKS:
+        return TASKS[task]
+    return next((t for t in TASKS.values() if t.env_id == task), None)
 
 
 # --------------------------------------------------------------------------
@@ -193,12 +287,18 @@ def register_pybullet() -> None:
     ``pybullet_envs_gymnasium`` registers its ids as an import side effect; every
     process that builds an env (ParallelEnv workers included) must run this, which
     :func:`make_env` does. The old gym-based ``pybullet_envs`` is never imported.
+    Without pybullet (Python >= 3.12, where it has no wheel) there is nothing to register.
     """
-    if "pybullet_envs_gymnasium" in sys.modules:
+    if "pybullet_envs_gymnasium" in sys.modules or not pybullet_available():
         return
     with _quiet_fds(1, 2):  # only the build-time banner is printed here
         import pybullet  # noqa: F401
     import pybullet_envs_gymnasium  # noqa: F401  (registration side effect)
+
+
+def pybullet_available() -> bool:
+    """Whether pybullet and its gymnasium tasks are installed (not on Python >= 3.12: no wheel)."""
+    return all(importlib.util.find_spec(m) is not None for m in ("pybullet", "pybullet_envs_gymnasium"))
 
 
 def resolve_env_id(task: str) -> str:
@@ -206,6 +306,7 @@ def resolve_env_id(task: str) -> str:
 
     Raises:
         ValueError: ``task`` is neither a known task name nor a registered id.
+        ImportError: a PyBullet task without pybullet installed.
 
     Example:
         >>> resolve_env_id("halfcheetah"), resolve_env_id("Pendulum-v1")
@@ -213,10 +314,52 @@ def resolve_env_id(task: str) -> str:
     """
     register_pybullet()  # here, so that it runs in every process that builds an env
     if task in TASKS:
-        return TASKS[task].env_id
-    if task in gym.registry:
-        return task
-    raise ValueError(f"unknown task {task!r}: use one of {', '.join(TASKS)} or a registered gymnasium id")
+        env_id = TASKS[task].env_id
+        if TASKS[task].suite == "pybullet" and not pybullet_available():
+            raise ImportError(
+                f"task {task!r} needs pybullet, which is not installed (it has no wheel for Python >= 3.12): "
+                f"pip install 'pybullet>=3.2,<3.3' pybullet-envs-gymnasium, or use the MuJoCo tasks (mujoco_*)"
+            )
+    elif task in gym.registry:
+        env_id = task
+    else:
+        raise ValueError(f"unknown task {task!r}: use one of {', '.join(TASKS)} or a registered gymnasium id")
+    if _is_mujoco(env_id) and importlib.util.find_spec("mujoco") is None:
+        raise ImportError(f"task {task!r} needs MuJoCo, which is not installed: pip install 'td3_rl[mujoco]'")
+    return env_id
+
+
+# --------------------------------------------------------------------------
+# MuJoCo: a missing package is a one-line error; its C warnings become Python
+# warnings (it would write them to stderr and to MUJOCO_LOG.TXT in the working
+# folder); headless Linux renders through EGL.
+# --------------------------------------------------------------------------
+# A deprecation inside gymnasium's own model files (HalfCheetah): nothing a user can act on.
+_IGNORED_MUJOCO_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
+
+
+def _is_mujoco(env_id: str) -> bool:
+    entry = gym.spec(env_id).entry_point
+    return isinstance(entry, str) and entry.startswith("gymnasium.envs.mujoco")
+
+
+def _mujoco_warning(message: str) -> None:
+    if not message.startswith(_IGNORED_MUJOCO_WARNINGS):
+        warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+
+
+def _prepare_mujoco(render: bool) -> None:
+    """Route MuJoCo's warnings; pick a headless renderer (:func:`resolve_env_id` checked it is installed)."""
+    import mujoco
+
+    if mujoco.get_mju_user_warning() is None:  # a handler of the user's own stays
+        mujoco.set_mju_user_warning(_mujoco_warning)
+    if render and _headless():
+        os.environ.setdefault("MUJOCO_GL", "egl")  # read when the first renderer is made
+
+
+def _headless() -> bool:
+    return sys.platform.startswith("linux") and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY")
 
 
 def _float64_keys(env: EnvBase) -> list:
@@ -239,8 +382,8 @@ def make_env(
     """Build the TorchRL env of a task, with td3_rl's standard transforms.
 
     Args:
-        task: a name from :data:`TASKS` (``"hopper"``) or any registered gymnasium
-            id with a continuous ``Box`` action space (``"Pendulum-v1"``).
+        task: a name from :data:`TASKS` (``"hopper"``, ``"mujoco_hopper"``) or any
+            registered gymnasium id with a continuous ``Box`` action space (``"Pendulum-v1"``).
         seed: seed of the env (``None`` leaves it unseeded).
         device: device of the env's output tensors.
         from_pixels: add the rendered RGB frame as ``"pixels"`` to every observation.
@@ -256,6 +399,8 @@ def make_env(
 
     Raises:
         ValueError: unknown task, or an action space that is not continuous.
+        ImportError: the task needs a package that is not installed (MuJoCo, or
+            pygame to render a classic-control task).
 
     Example:
         >>> from torchrl.envs.utils import check_env_specs
@@ -266,12 +411,19 @@ def make_env(
         >>> env.close()
     """
     env_id = resolve_env_id(task)
+    if _is_mujoco(env_id):
+        _prepare_mujoco(from_pixels or render)
     kwargs: dict = {"disable_env_checker": True}
     if max_episode_steps is not None:
         kwargs["max_episode_steps"] = int(max_episode_steps)
     if from_pixels or render:
         kwargs["render_mode"] = "rgb_array"
-    gym_env = gym.make(env_id, **kwargs)
+        if _headless():  # pygame (classic control) draws off-screen without a display server
+            os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    try:
+        gym_env = gym.make(env_id, **kwargs)
+    except gym.error.DependencyNotInstalled as err:
+        raise ImportError(f"task {task!r} needs a package that is not installed: {err}") from err
     space = gym_env.action_space
     if not (isinstance(space, gym.spaces.Box) and np.issubdtype(space.dtype, np.floating)):
         gym_env.close()
@@ -291,7 +443,12 @@ def render_frame(env: EnvBase) -> np.ndarray:
     """An RGB frame (``H x W x 3`` uint8) of the current state of an env from :func:`make_env`.
 
     The env must have been made with ``render=True`` or ``from_pixels=True``.
-    PyBullet renders in software when headless (no display needed).
+    PyBullet renders in software when headless (no display needed), MuJoCo through
+    EGL, gymnasium's classic-control tasks through pygame (``pip install pygame-ce``).
+
+    Raises:
+        ValueError: the env was not made to render.
+        ImportError: the renderer's package is not installed (pygame for classic control).
 
     Example:
         >>> env = make_env("reacher", render=True)
@@ -304,4 +461,8 @@ def render_frame(env: EnvBase) -> np.ndarray:
     gym_env = getattr(base, "_env", None)
     if gym_env is None or getattr(gym_env, "render_mode", None) != "rgb_array":
         raise ValueError("render_frame needs an env made with make_env(..., render=True)")
-    return np.asarray(gym_env.render(), dtype=np.uint8)
+    try:
+        frame = gym_env.render()
+    except gym.error.DependencyNotInstalled as err:  # raised on the first frame, not by make_env
+        raise ImportError(f"cannot render {gym_env.spec.id if gym_env.spec else 'this env'}: {err}") from err
+    return np.asarray(frame, dtype=np.uint8)

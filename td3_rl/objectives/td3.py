@@ -243,6 +243,7 @@ class TD3Loss(LossModule):
             raise TypeError("actor_network must be a TensorDictModule (with in_keys/out_keys)")
         super().__init__()
         self.use_prioritized_weights = use_prioritized_weights
+        self._losses_compiled = False  # set by compile_losses
         self._in_keys = None
         self._set_deprecated_ctor_keys(priority=priority_key)
         self._composite_spec = action_spec if isinstance(action_spec, Composite) else None
@@ -473,7 +474,7 @@ class TD3Loss(LossModule):
     @property
     def is_compiled(self) -> bool:
         """Whether :meth:`compile_losses` was called."""
-        return getattr(self, "_losses_compiled", False)
+        return self._losses_compiled
 
     @property
     def losses_are_reference(self) -> bool:

@@ -1,5 +1,5 @@
 """Training: the delayed-update hook, the run's config, ``train``/``build_trainer``,
-checkpoints and evaluation."""
+checkpoints, evaluation, and the trained policy (``load_policy``, ``export_policy``)."""
 
 from td3_rl._lazy import lazy_exports
 
@@ -9,7 +9,9 @@ _EXPORTS = {
     "TD3Config": ".config",
     "train": ".training",
     "build_trainer": ".training",
-    "load_policy": ".checkpoint",
+    "load_policy": ".policy",
+    "Policy": ".policy",
+    "export_policy": ".export",
     "evaluate_policy": ".evaluate",
 }
 __all__ = list(_EXPORTS)

@@ -1,42 +1,57 @@
-"""Checkpoints of a TD3 run: atomic writes, rotation, validation, resume and policy loading.
+"""Checkpoints of a TD3 run: atomic writes, rotation, verification, resume and policy loading.
 
-A checkpoint is one ``torch.save`` file ``<run_dir>/checkpoints/step_<N>.pt``
-holding a dict (see :func:`make_payload`): the loss module's state (online *and*
-target networks), the hook's state (delay counter and both optimizers), the
-collector's and trainer's frame counters, the config, the RNG states of torch,
-numpy and ``random``, what is needed to rebuild the actor on its own, and
-optionally the replay buffer.
+A checkpoint is one ``torch.save`` file in ``<run_dir>/checkpoints/`` holding a
+dict (see :func:`make_payload`): the loss module's state (online *and* target
+networks), the hook's state (delay counter and both optimizers), the collector's
+and trainer's frame counters, the config, the RNG states of torch, numpy and
+``random``, what is needed to rebuild the actor on its own, and optionally the
+replay buffer. Three kinds share the folder:
+
+* ``step_<N>.pt``, written on the checkpoint schedule and at the end; the newest
+  ``keep`` stay (rotation);
+* ``interrupt_step_<N>.pt``, written when SIGINT/SIGTERM stopped the run at a
+  batch boundary. Rotation of the periodic ones never counts or deletes them;
+  they are deleted once a newer periodic checkpoint supersedes them;
+* ``best.pt``, the state at the best evaluation so far (:func:`save_best`), never
+  rotated; :func:`td3_rl.trainers.policy.load_policy` loads it with ``which="best"``.
 
 Writes go to a temporary file in the same folder, are flushed to disk, then
-``os.replace``-d into place, so a crash never leaves a half-written checkpoint
-under a checkpoint's name; older checkpoints are deleted only after the new one
-is in place (the last ``keep`` stay). Files are read with ``weights_only=True``:
-a foreign or tampered file cannot run code, it raises :class:`CheckpointError`.
+``os.replace``-d into place (:mod:`td3_rl.trainers.atomic`), so a crash never
+leaves a half-written checkpoint under a checkpoint's name; older checkpoints are
+deleted only after the new one is in place. On load, every entry of the file is
+checked against the CRC-32 its zip container records (``torch.load`` alone does
+not), so a flipped byte is caught; :func:`load_latest` then says so in one
+warning and falls back on the previous good checkpoint. Files are read with
+``weights_only=True``: a foreign or tampered file cannot run code, it raises
+:class:`CheckpointError`.
 
 Example:
-    >>> import tempfile, torch
+    >>> import tempfile, warnings
     >>> run = tempfile.mkdtemp()
     >>> for step in (100, 200, 300):
     ...     _ = save_checkpoint(run, {"format": FORMAT, "version": VERSION, "step": step}, step, keep=2)
+    >>> _ = save_checkpoint(run, {"format": FORMAT, "version": VERSION, "step": 350}, 350, kind="interrupt")
     >>> [p.name for p in list_checkpoints(run)]
-    ['step_000000200.pt', 'step_000000300.pt']
+    ['step_000000200.pt', 'step_000000300.pt', 'interrupt_step_000000350.pt']
     >>> load_latest(run)["step"]
-    300
+    350
     >>> _ = open(list_checkpoints(run)[-1], "wb").write(b"garbage")
-    >>> try:
-    ...     load_latest(run)
-    ... except CheckpointError as err:
-    ...     print("truncated or corrupt" in str(err))
+    >>> with warnings.catch_warnings(record=True) as caught:
+    ...     warnings.simplefilter("always")
+    ...     load_latest(run)["step"]
+    300
+    >>> "is truncated or corrupt" in str(caught[0].message)
     True
 """
 
 from __future__ import annotations
 
 import copy
-import os
 import random
 import re
+import shutil
 import warnings
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -46,16 +61,29 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase, TransformedEnv
 
+from td3_rl.trainers.atomic import atomic_write
+
 __all__ = [
     "FORMAT",
     "VERSION",
+    "KINDS",
     "CheckpointError",
+    "CheckpointWriteError",
+    "CheckpointWarning",
     "checkpoint_dir",
+    "checkpoint_name",
+    "checkpoint_step_of",
     "list_checkpoints",
     "save_checkpoint",
+    "verify_checkpoint",
     "load_checkpoint",
     "load_latest",
+    "find_checkpoint",
+    "set_aside_newer",
     "load_policy",
+    "actor_from_payload",
+    "BEST",
+    "save_best",
     "make_payload",
     "rng_state",
     "set_rng_state",
@@ -65,14 +93,24 @@ __all__ = [
     "load_buffer_state",
 ]
 
-# The payload tag of every checkpoint (kept as the first release wrote it, so older runs still load).
-FORMAT = "td3_rl.checkpoint"
+FORMAT = "td3_rl.trainers.checkpoint"
 VERSION = 1
-_NAME = re.compile(r"^step_(\d+)\.pt$")
+KINDS = ("periodic", "interrupt")
+_PREFIX = {"periodic": "step_", "interrupt": "interrupt_step_"}
+_NAME = re.compile(r"^(interrupt_)?step_(\d+)\.pt$")
+ABANDONED = "abandoned"  # checkpoints/abandoned/: newer checkpoints set aside by a resume from an older one
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint file is truncated, corrupt, foreign or from an incompatible version."""
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint could not be written (full disk, read-only or vanished folder); nothing was replaced."""
+
+
+class CheckpointWarning(UserWarning):
+    """A damaged checkpoint was skipped in favour of an older one."""
 
 
 # --------------------------------------------------------------------------- files
@@ -81,51 +119,103 @@ def checkpoint_dir(run_dir: str | Path) -> Path:
     return Path(run_dir) / "checkpoints"
 
 
-def list_checkpoints(run_dir: str | Path) -> list[Path]:
-    """The run's checkpoint files, oldest (lowest step) first; temp files are ignored."""
+def checkpoint_name(step: int, kind: str = "periodic") -> str:
+    """The file name of a checkpoint (``step_000000300.pt``, ``interrupt_step_000000350.pt``)."""
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    return f"{_PREFIX[kind]}{int(step):09d}.pt"
+
+
+def checkpoint_step_of(path: str | Path) -> int | None:
+    """The step in a checkpoint's file name, ``None`` for any other name."""
+    m = _NAME.match(Path(path).name)
+    return int(m.group(2)) if m else None
+
+
+def list_checkpoints(run_dir: str | Path, kind: str | None = None) -> list[Path]:
+    """The run's checkpoint files, oldest (lowest step) first; temp files are ignored.
+
+    Args:
+        run_dir: the run folder.
+        kind: ``"periodic"`` or ``"interrupt"`` for one kind; ``None`` for both (at one
+            step a periodic checkpoint sorts before an interrupt one).
+    """
     folder = checkpoint_dir(run_dir)
     if not folder.is_dir():
         return []
-    found = [(int(m.group(1)), p) for p in folder.iterdir() if (m := _NAME.match(p.name))]
-    return [p for _, p in sorted(found)]
+    found = []
+    for p in folder.iterdir():
+        m = _NAME.match(p.name)
+        if not m or not p.is_file():
+            continue
+        this = "interrupt" if m.group(1) else "periodic"
+        if kind is None or kind == this:
+            found.append((int(m.group(2)), this == "interrupt", p))
+    return [p for *_, p in sorted(found)]
 
 
-def save_checkpoint(run_dir: str | Path, payload: dict[str, Any], step: int, *, keep: int = 2) -> Path:
+def save_checkpoint(
+    run_dir: str | Path, payload: dict[str, Any], step: int, *, keep: int = 2, kind: str = "periodic"
+) -> Path:
     """Atomically write ``payload`` as the checkpoint of ``step``, then rotate.
 
     Args:
         run_dir: the run folder; ``checkpoints/`` is created inside.
         payload: the dict to save (see :func:`make_payload`).
         step: env steps so far; names the file.
-        keep: how many of the newest checkpoints to keep (>= 1).
+        keep: how many of the newest checkpoints of this kind to keep (>= 1).
+        kind: ``"periodic"`` (the schedule, the end) or ``"interrupt"`` (a signal).
+            Writing a periodic one also deletes the interrupt checkpoints it supersedes.
 
     Returns:
         The path written.
+
+    Raises:
+        CheckpointWriteError: the file could not be written; the existing
+            checkpoints are untouched.
     """
     if keep < 1:
         raise ValueError(f"keep must be >= 1, got {keep}")
     folder = checkpoint_dir(run_dir)
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"step_{int(step):09d}.pt"
-    tmp = folder / f".{path.name}.tmp-{os.getpid()}"
+    path = folder / checkpoint_name(step, kind)
     try:
-        with open(tmp, "wb") as f:
+        folder.mkdir(parents=True, exist_ok=True)
+        with atomic_write(path) as f:
             torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    except (OSError, RuntimeError) as err:  # a full disk is a RuntimeError inside torch's zip writer
+        detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointWriteError(
+            f"could not write checkpoint {path} ({detail}); the earlier checkpoints are untouched"
+        ) from err
     # Rotate only once the new file is in place: a failure above keeps the old ones.
-    for old in list_checkpoints(run_dir)[:-keep]:
+    for old in list_checkpoints(run_dir, kind)[:-keep]:
         if old != path:
             old.unlink(missing_ok=True)
+    if kind == "periodic":
+        for old in list_checkpoints(run_dir, "interrupt"):
+            if checkpoint_step_of(old) <= step:
+                old.unlink(missing_ok=True)
     return path
 
 
+def verify_checkpoint(path: str | Path) -> None:
+    """Check every entry of a checkpoint file against the CRC-32 its zip records.
+
+    Raises:
+        CheckpointError: the file is not a zip (truncated, garbage) or an entry is damaged.
+    """
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, RuntimeError) as err:
+        raise CheckpointError(f"checkpoint {path} is truncated or corrupt ({type(err).__name__}: {err})") from err
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {path} is truncated or corrupt (its entry {bad} fails its CRC check)")
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read and validate one checkpoint file.
+    """Read, verify and validate one checkpoint file.
 
     Raises:
         FileNotFoundError: no such file.
@@ -134,6 +224,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint file at {path}")
+    verify_checkpoint(path)
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # zip/pickle errors differ by torch version and damage
@@ -151,13 +242,22 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return payload
 
 
-def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """The newest checkpoint of a run folder, validated (``payload["path"]`` says which).
+def load_latest(
+    run_dir: str | Path, map_location: str | torch.device = "cpu", *, fallback: bool = True
+) -> dict[str, Any]:
+    """The newest good checkpoint of a run folder (``payload["path"]`` says which).
+
+    A damaged newest checkpoint is reported in one :class:`CheckpointWarning` and
+    the previous one is tried, down to the oldest.
+
+    Args:
+        run_dir: the run folder.
+        map_location: where tensors are loaded.
+        fallback: ``False``: raise on a damaged newest checkpoint instead.
 
     Raises:
         FileNotFoundError: the folder does not exist or holds no checkpoint.
-        CheckpointError: the newest checkpoint is damaged or foreign (it is not
-            skipped silently: delete it to fall back on the previous one).
+        CheckpointError: every checkpoint is damaged or foreign (or the newest, without ``fallback``).
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -167,7 +267,73 @@ def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -
         raise FileNotFoundError(
             f"run folder {run_dir} holds no checkpoint (looked for {checkpoint_dir(run_dir)}/step_*.pt)"
         )
-    return load_checkpoint(files[-1], map_location=map_location)
+    errors: list[CheckpointError] = []
+    for path in reversed(files):
+        try:
+            payload = load_checkpoint(path, map_location=map_location)
+        except CheckpointError as err:
+            if not fallback:
+                raise
+            errors.append(err)
+            continue
+        for err in errors:
+            warnings.warn(
+                f"{str(err).split('; delete or move')[0]}; using {path.name} instead", CheckpointWarning, stacklevel=2
+            )
+        return payload
+    if len(errors) == 1:
+        raise errors[0]
+    raise CheckpointError(f"all {len(errors)} checkpoints of {run_dir} are damaged or foreign; the newest: {errors[0]}")
+
+
+def find_checkpoint(run_dir: str | Path, which: str | int) -> Path:
+    """The checkpoint file of ``run_dir`` that ``which`` names.
+
+    ``which`` is a step (``300``), a name with or without zero padding and suffix
+    (``step_300``, ``interrupt_step_000000350.pt``) or a path to the file.
+
+    Example:
+        >>> import tempfile
+        >>> run = tempfile.mkdtemp()
+        >>> _ = save_checkpoint(run, {"format": FORMAT, "version": VERSION, "step": 300}, 300)
+        >>> find_checkpoint(run, "step_300").name, find_checkpoint(run, 300).name
+        ('step_000000300.pt', 'step_000000300.pt')
+
+    Raises:
+        FileNotFoundError: no such checkpoint (the message lists the ones there are).
+    """
+    files = list_checkpoints(run_dir)
+    text = str(which).strip()
+    candidate = Path(text)
+    if candidate.is_file() and checkpoint_step_of(candidate) is not None:
+        return candidate
+    m = re.fullmatch(r"(interrupt_)?(?:step_)?(\d+)(?:\.pt)?", candidate.name)
+    if m:
+        step, interrupt = int(m.group(2)), bool(m.group(1))
+        matches = [p for p in files if checkpoint_step_of(p) == step and p.name.startswith("interrupt_") == interrupt]
+        if not matches and not m.group(1) and not text.startswith("step_"):  # a bare number: either kind
+            matches = [p for p in files if checkpoint_step_of(p) == step]
+        if matches:
+            return matches[0]
+    have = ", ".join(p.stem for p in files) or "none"
+    raise FileNotFoundError(f"run folder {run_dir} has no checkpoint {text!r} (it has: {have})")
+
+
+def set_aside_newer(run_dir: str | Path, step: int) -> list[Path]:
+    """Move the checkpoints newer than ``step`` to ``checkpoints/abandoned/`` (a resume from an
+    older checkpoint starts a new branch: rotation must not keep the old branch's newer files)."""
+    moved = []
+    newer = [p for p in list_checkpoints(run_dir) if checkpoint_step_of(p) > step]
+    if newer:
+        folder = checkpoint_dir(run_dir) / ABANDONED
+        folder.mkdir(exist_ok=True)
+        for p in newer:
+            target = folder / p.name
+            if target.exists():
+                target.unlink()
+            shutil.move(str(p), str(target))
+            moved.append(target)
+    return moved
 
 
 # --------------------------------------------------------------------------- RNG
@@ -442,12 +608,21 @@ def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> tupl
         CheckpointError: the newest checkpoint is damaged, foreign, or its actor
             does not fit the config.
     """
+    actor, config = actor_from_payload(load_latest(run_dir))
+    return actor.to(device).eval(), config
+
+
+def actor_from_payload(payload: dict[str, Any]) -> tuple[TensorDictModule, Any]:
+    """The actor (on the CPU, in eval mode) and the config of a loaded checkpoint.
+
+    Raises:
+        CheckpointError: the payload's actor does not fit its config.
+    """
     from torchrl.data import Bounded
 
     from td3_rl.modules.networks import make_actor
     from td3_rl.trainers.config import TD3Config
 
-    payload = load_latest(run_dir)
     try:
         config = TD3Config.from_dict(payload["config"])
         meta = payload["policy"]
@@ -456,5 +631,27 @@ def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> tupl
         actor = make_actor(spec, int(meta["obs_dim"]), hidden_sizes=config.hidden_sizes)
         actor.load_state_dict(meta["state_dict"])
     except (KeyError, ValueError, RuntimeError, TypeError) as err:
-        raise CheckpointError(f"cannot rebuild the actor from {payload['path']}: {err}") from err
-    return actor.to(device).eval(), config
+        raise CheckpointError(f"cannot rebuild the actor from {payload.get('path')}: {err}") from err
+    return actor.eval(), config
+
+
+# --------------------------------------------------------------------------- best
+BEST = "best.pt"  # checkpoints/best.pt: not a step_*.pt name, so rotation never deletes it
+
+
+def save_best(run_dir: str | Path, payload: dict[str, Any]) -> Path:
+    """Atomically write ``payload`` as the run's best-by-evaluation checkpoint (``checkpoints/best.pt``).
+
+    It replaces the previous best; the rotated ``step_*.pt`` checkpoints are untouched.
+
+    Raises:
+        CheckpointWriteError: the file could not be written; the previous best is untouched.
+    """
+    path = checkpoint_dir(run_dir) / BEST
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_write(path) as f:
+            torch.save(payload, f)
+    except (OSError, RuntimeError) as err:
+        raise CheckpointWriteError(f"could not write the best checkpoint {path} ({err})") from err
+    return path

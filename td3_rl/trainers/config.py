@@ -16,18 +16,134 @@ Example:
     Traceback (most recent call last):
     ...
     ValueError: tau must lie in (0, 1], got 1.5
+
+Config files are read strictly: every value must have its field's type (no
+``"64"`` for a list of widths, no ``"false"`` for a flag, no ``16.7`` for an
+integer) and unknown keys are refused, each error naming the file:
+
+    >>> TD3Config.from_dict({"hidden_sizes": "64"}, source="my.json")
+    Traceback (most recent call last):
+    ...
+    td3_rl.trainers.config.ConfigFileError: my.json: hidden_sizes must be a list of integers, got '64'
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
+import os
+import shutil
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["TD3Config"]
+__all__ = ["TD3Config", "ConfigFileError", "device_problem", "MAX_SEED", "MAX_COUNT", "MAX_THREADS"]
+
+MAX_SEED = 2**32 - 1  # seeds are 32-bit: numpy's legacy RNG takes no more
+MAX_COUNT = 10**15  # any step count, size or interval beyond this is a typo, not a plan
+MAX_THREADS = 1024
+
+
+class ConfigFileError(ValueError):
+    """A config file or dict that cannot be read as a :class:`TD3Config` (the message names the file)."""
+
+
+@functools.cache
+def _hints() -> dict[str, Any]:
+    return typing.get_type_hints(TD3Config)
+
+
+def _kind(hint: Any) -> str:
+    """``"bool"``, ``"int"``, ``"float"``, ``"str"`` or ``"ints"`` (a tuple of ints)."""
+    if typing.get_origin(hint) is tuple:
+        return "ints"
+    return {bool: "bool", int: "int", float: "float", str: "str"}[hint]
+
+
+def _type_error(name: str, kind: str, value: Any) -> str | None:
+    """Why ``value`` does not fit a field of this kind (``None``: it fits)."""
+    is_int = isinstance(value, int) and not isinstance(value, bool)
+    if kind == "bool":
+        ok = isinstance(value, bool)
+        want = "true or false"
+    elif kind == "int":
+        ok, want = is_int, "an integer"
+    elif kind == "float":
+        ok = is_int or isinstance(value, float)
+        want = "a number"
+    elif kind == "str":
+        ok, want = isinstance(value, str), "a string"
+    else:
+        ok = isinstance(value, (list, tuple)) and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+        want = "a list of integers"
+    return None if ok else f"{name} must be {want}, got {value!r}"
+
+
+def _from_json(name: str, kind: str, value: Any) -> Any:
+    """A JSON value as the field's type; an integral float (``1e6``) counts as an integer."""
+    if kind == "int" and isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if kind == "ints" and isinstance(value, list):
+        value = [int(v) if isinstance(v, float) and v.is_integer() else v for v in value]
+    error = _type_error(name, kind, value)
+    if error:
+        raise ValueError(error)
+    if kind == "float":
+        return float(value)
+    return tuple(value) if kind == "ints" else value
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB", "PB"):
+        if n < 1000 or unit == "PB":
+            return f"{n:.3g} {unit}"
+        n /= 1000
+    return f"{n:.3g} PB"  # pragma: no cover
+
+
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, OSError, ValueError):  # pragma: no cover (not POSIX)
+        return None
+
+
+def _free_disk(path: Path) -> int | None:
+    path = path.absolute()
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    try:
+        return shutil.disk_usage(path).free
+    except OSError:
+        return None
+
+
+def device_problem(device: str) -> str | None:
+    """Why ``device`` cannot hold the networks here (``None``: it can)."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        return f"device must be cpu, cuda, cuda:N or mps, got {device!r}"
+    if dev.type == "cpu":
+        return None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            return f"device {device!r} was asked for, but this machine has no usable CUDA GPU (use --device cpu)"
+        count = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= count:
+            return (
+                f"device {device!r} does not exist: this machine has {count} CUDA GPU(s) (cuda:0 to cuda:{count - 1})"
+            )
+        return None
+    if dev.type == "mps":
+        ok = getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
+        return None if ok else f"device {device!r} was asked for, but MPS is not available here (use --device cpu)"
+    return f"device must be cpu, cuda, cuda:N or mps, got {device!r}"
 
 
 def _f(default: Any, help: str, **kwargs: Any) -> Any:
@@ -115,7 +231,7 @@ class TD3Config:
     )
     flush_denormal: bool = _f(
         True,
-        "Flush subnormal floats to zero (FTZ/DAZ) while training, on every torch thread (td3_rl.set_flush_denormal). Adam's moments of inactive units decay into the subnormal range, where this CPU computes many times slower; values below 1.2e-38 become 0, which moves no weight (docs/benchmarks.md). Switched back off when training ends.",
+        "Flush subnormal floats to zero (FTZ/DAZ) while training, on every torch thread (td3_rl._fast.denormal.set_flush_denormal). Adam's moments of inactive units decay into the subnormal range, where many CPUs compute many times more slowly; values below 1.2e-38 become 0, which moves no weight (docs/benchmarks.md). Switched back off when training ends.",
     )
     manual_grads: bool = _f(
         True,
@@ -129,13 +245,29 @@ class TD3Config:
 
     # ------------------------------------------------------------------------
     def validate(self) -> None:
-        """Raise ``ValueError`` naming the first field whose value is out of range."""
+        """Raise ``ValueError`` naming the first field whose value is of the wrong type or out of range.
+
+        Beyond each field's range it checks what would only fail later: the
+        device exists, ``frames_per_batch * updates_per_step`` gives at least one
+        update, and the networks and replay buffer fit this machine's memory (or
+        disk, for memmap storage) at the least they could take.
+        """
 
         def need(ok: bool, msg: str) -> None:
             if not ok:
                 raise ValueError(msg)
 
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            kind = _kind(_hints()[f.name])
+            error = _type_error(f.name, kind, value)
+            need(error is None, error or "")
+            if kind == "float":
+                need(math.isfinite(value), f"{f.name} must be a finite number, got {value}")
+            elif kind == "int" and f.name not in ("seed", "threads"):
+                need(value <= MAX_COUNT, f"{f.name} must be at most {MAX_COUNT:.0e}, got {value}")
         need(isinstance(self.task, str) and bool(self.task), f"task must be a non-empty task name, got {self.task!r}")
+        need(0 <= self.seed <= MAX_SEED, f"seed must lie in [0, 2**32 - 1], got {self.seed}")
         need(self.total_steps >= 1, f"total_steps must be >= 1, got {self.total_steps}")
         need(self.init_random_steps >= 0, f"init_random_steps must be >= 0, got {self.init_random_steps}")
         need(self.frames_per_batch >= 1, f"frames_per_batch must be >= 1, got {self.frames_per_batch}")
@@ -144,8 +276,13 @@ class TD3Config:
             f"updates_per_step must be > 0, got {self.updates_per_step}",
         )
         need(
+            round(self.frames_per_batch * self.updates_per_step) >= 1,
+            f"frames_per_batch * updates_per_step = {self.frames_per_batch * self.updates_per_step:g} "
+            "rounds to 0 updates per batch; raise frames_per_batch or updates_per_step",
+        )
+        need(
             len(self.hidden_sizes) >= 1 and all(int(h) >= 1 for h in self.hidden_sizes),
-            f"hidden_sizes must be one or more positive widths, got {self.hidden_sizes}",
+            f"hidden_sizes must be one or more positive widths, got {tuple(self.hidden_sizes)}",
         )
         need(self.num_critics >= 1, f"num_critics must be >= 1, got {self.num_critics}")
         need(self.lr_actor > 0, f"lr_actor must be > 0, got {self.lr_actor}")
@@ -179,26 +316,69 @@ class TD3Config:
             self.matmul_dtype in ("float32", "bfloat16"),
             f"matmul_dtype must be 'float32' or 'bfloat16', got {self.matmul_dtype!r}",
         )
-        need(self.threads >= 0, f"threads must be >= 0, got {self.threads}")
+        need(0 <= self.threads <= MAX_THREADS, f"threads must lie in [0, {MAX_THREADS}], got {self.threads}")
+        device_error = device_problem(self.device)
+        need(device_error is None, device_error or "")
+        self._check_memory()
+
+    def _check_memory(self) -> None:
+        """Refuse sizes that cannot fit at the least they would take (input/output layers aside)."""
+        widths = [int(h) for h in self.hidden_sizes]
+        nets = 1 + self.num_critics  # the actor and the critics
+        # Each network: weights, targets, gradients and two Adam moments, in float32.
+        weights = sum(a * b for a, b in zip(widths, widths[1:])) + sum(widths)
+        network_bytes = 4 * nets * (5 * weights + self.batch_size * sum(widths))
+        # A transition holds at least an observation, the next one, an action and a reward.
+        buffer_bytes = 16 * (self.buffer_size + self.frames_per_batch)
+        memory = _physical_memory()
+        if self.device.startswith("cuda"):
+            import torch
+
+            index = torch.device(self.device).index or 0
+            device_memory, where = torch.cuda.get_device_properties(index).total_memory, f"GPU {self.device}"
+        else:
+            device_memory, where = memory, "this machine"
+        if device_memory is not None and network_bytes > device_memory:
+            raise ValueError(
+                f"hidden_sizes {tuple(widths)} with {self.num_critics} critic(s) and batch_size {self.batch_size} "
+                f"need at least {_size(network_bytes)} for the networks, their targets, gradients and Adam "
+                f"moments; {where} has {_size(device_memory)}"
+            )
+        if self.buffer_storage == "memmap":
+            disk = _free_disk(self.resolved_run_dir)
+            if disk is not None and buffer_bytes > disk:
+                raise ValueError(
+                    f"buffer_size {self.buffer_size} needs at least {_size(buffer_bytes)} on disk "
+                    f"(16 bytes or more per transition); {self.resolved_run_dir} has {_size(disk)} free"
+                )
+        elif memory is not None and buffer_bytes > memory:
+            raise ValueError(
+                f"buffer_size {self.buffer_size} (with frames_per_batch {self.frames_per_batch}) needs at least "
+                f"{_size(buffer_bytes)} of memory (16 bytes or more per transition); this machine has {_size(memory)}"
+            )
 
     @classmethod
     def for_task(cls, task: str, **changes: Any) -> TD3Config:
         """The recipe settings of ``task``: the paper's defaults with the task's random start steps.
 
         The task table (:data:`td3_rl.envs.TASKS`) is the one place a task's own settings
-        live; the recipes, ``td3-rl train --task`` and sweeps all start from here. A
-        gymnasium id outside the table gets 1e3 random steps, the paper's value for every
-        task but HalfCheetah and Ant.
+        live; the recipes, ``td3-rl train --task`` and sweeps all start from here. A table
+        task's gymnasium id gets that task's settings (``HalfCheetah-v5`` those of
+        ``mujoco_halfcheetah``); any other gymnasium id gets 1e3 random steps, the paper's
+        value for every task but HalfCheetah and Ant.
 
         Example:
             >>> TD3Config.for_task("halfcheetah").init_random_steps, TD3Config.for_task("walker2d").init_random_steps
             (10000, 1000)
+            >>> TD3Config.for_task("mujoco_ant").init_random_steps, TD3Config.for_task("HalfCheetah-v5").init_random_steps
+            (10000, 10000)
             >>> TD3Config.for_task("Pendulum-v1", seed=3).init_random_steps
             1000
         """
-        from td3_rl.envs.tasks import TASKS, TaskSpec
+        from td3_rl.envs.tasks import TaskSpec, find_task
 
-        steps = TASKS[task].init_random_steps if task in TASKS else TaskSpec.init_random_steps
+        spec = find_task(task)
+        steps = spec.init_random_steps if spec is not None else TaskSpec.init_random_steps
         return cls(**{"task": task, "init_random_steps": steps, **changes})
 
     @property
@@ -226,25 +406,65 @@ class TD3Config:
         return {**cls().to_dict(), **data}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TD3Config:
-        """Build a config from :meth:`to_dict` output; unknown keys are an error."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
+    def from_dict(cls, data: dict[str, Any], *, source: str | Path | None = None) -> TD3Config:
+        """Build a config from :meth:`to_dict` output (a parsed config file), strictly.
+
+        Every value must have its field's type (an integral float such as ``1e6``
+        counts as an integer); unknown keys are refused; missing ones take their
+        defaults. Ranges are :meth:`validate`'s job.
+
+        Args:
+            data: field name -> JSON value.
+            source: the file it came from, named in every error.
+
+        Raises:
+            ConfigFileError: not a dict, an unknown key, or a value of the wrong type.
+        """
+        where = f"{source}: " if source is not None else ""
+        if not isinstance(data, dict):
+            raise ConfigFileError(f"{where}a config must be a JSON object of fields, got a {type(data).__name__}")
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(data) - set(names), key=str)
         if unknown:
-            raise ValueError(f"unknown config fields: {', '.join(unknown)}")
-        data = dict(data)
-        if "hidden_sizes" in data:
-            data["hidden_sizes"] = tuple(int(h) for h in data["hidden_sizes"])
-        return cls(**data)
+            raise ConfigFileError(f"{where}unknown config fields: {', '.join(map(str, unknown))}")
+        values = {}
+        for name in names:
+            if name in data:
+                try:
+                    values[name] = _from_json(name, _kind(_hints()[name]), data[name])
+                except ValueError as err:
+                    raise ConfigFileError(f"{where}{err}") from None
+        return cls(**values)
 
     def save(self, path: str | Path) -> None:
-        """Write the config as JSON."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+        """Write the config as JSON, atomically (a reader never sees half a file)."""
+        from td3_rl.trainers.atomic import write_text_atomic
+
+        write_text_atomic(Path(path), json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> TD3Config:
-        """Read a config written by :meth:`save`."""
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """Read a config written by :meth:`save` (or by hand), strictly (see :meth:`from_dict`).
+
+        Raises:
+            FileNotFoundError: no such file.
+            ConfigFileError: a folder, unreadable, not JSON, or not a valid config; the
+                message names the file.
+        """
+        path = Path(path)
+        if path.is_dir():
+            raise ConfigFileError(f"{path} is a folder, not a config file")
+        try:
+            text = path.read_text()
+        except FileNotFoundError:
+            raise FileNotFoundError(f"config file {path} does not exist") from None
+        except (OSError, UnicodeDecodeError) as err:
+            raise ConfigFileError(f"cannot read config file {path}: {err}") from None
+        try:
+            data = json.loads(text)
+        except ValueError as err:
+            raise ConfigFileError(f"{path} is not valid JSON: {err}") from None
+        return cls.from_dict(data, source=path)
 
     def replace(self, **changes: Any) -> TD3Config:
         """A copy with some fields changed."""

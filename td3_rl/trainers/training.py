@@ -14,6 +14,24 @@ before calling ``trainer.train()``. The run's pieces are on ``trainer.td3``
 (a :class:`TD3Run`). :func:`train` is ``build_trainer`` + ``trainer.train()`` +
 a summary.
 
+What a run guarantees (docs/reliability.md):
+
+* **One writer.** ``build_trainer`` locks the run folder
+  (:mod:`~td3_rl.trainers.run_lock`) until training ends (``train`` returns,
+  ``trainer.train()`` shuts down, or ``trainer.td3.close()``).
+* **Stops at a batch boundary.** Under :func:`train`, SIGINT/SIGTERM let the batch
+  in flight finish, write ``checkpoints/interrupt_step_<N>.pt`` and raise
+  :class:`TrainingInterrupted`; a resume from it is bit-identical to a run that
+  was never stopped. A second signal aborts at once, keeping the last checkpoint.
+* **Nothing spoiled is saved.** Before every evaluation and checkpoint (and every
+  :data:`HEALTH_EVERY` batches between them), parameters and optimizer states are
+  checked (:mod:`~td3_rl.trainers.health`); a diverged run stops with
+  :class:`~td3_rl.trainers.health.DivergenceError` naming the last good checkpoint,
+  from which ``resume=True, checkpoint=..., allow_changes=("lr_critic",)``
+  continues with a changed setting.
+* **Never bricked.** A folder whose run wrote no checkpoint starts afresh;
+  ``overwrite=True`` replaces a saved run.
+
 Example (a few hundred steps of Pendulum; a real run uses a recipe):
     >>> import tempfile
     >>> from td3_rl.trainers.config import TD3Config
@@ -29,9 +47,11 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import io
 import math
 import random
 import warnings
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,26 +77,92 @@ from td3_rl.modules.networks import action_bounds, make_actor, make_critic
 from td3_rl.objectives.target_update import TargetUpdater
 from td3_rl.objectives.td3 import TD3Loss
 from td3_rl.trainers import checkpoint as ckpt
+from td3_rl.trainers.atomic import atomic_write, remove_temp_files
 from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.evaluate import evaluate_policy
+from td3_rl.trainers.health import DivergenceError, find_divergence
 from td3_rl.trainers.hook import DelayedUpdateHook, NonFiniteLossError
+from td3_rl.trainers.run_folder import check_writable_folder, clear_outputs, folder_state
+from td3_rl.trainers.run_lock import RunLock
+from td3_rl.trainers.signals import GracefulStop, exit_code
 
-__all__ = ["TD3Run", "build_trainer", "train", "ConfigMismatchError", "TrainingInterrupted", "EVAL_SEED_OFFSET"]
+__all__ = [
+    "TD3Run",
+    "build_trainer",
+    "train",
+    "ConfigMismatchError",
+    "RunSetupError",
+    "TrainingInterrupted",
+    "DivergenceError",
+    "EVAL_SEED_OFFSET",
+    "RUNTIME_FIELDS",
+    "OVERRIDABLE_FIELDS",
+]
 
 EVAL_SEED_OFFSET = 10_000
-# Fields a resumed run may change; anything else must match the saved run.
+# Fields a resumed run may change freely: they move no number of the training itself.
 # flush_denormal moves no weight (tests/test_optim.py); manual_grads gives autograd's
-# gradients up to rounding (tests/test_manual_grad.py): a resume may switch either.
-RESUMABLE_FIELDS = ("resume", "total_steps", "progress", "run_dir", "flush_denormal", "manual_grads")
+# gradients up to rounding (tests/test_manual_grad.py); evaluations are reseeded and
+# draw from no RNG of the training.
+RUNTIME_FIELDS = (
+    "resume",
+    "total_steps",
+    "progress",
+    "run_dir",
+    "flush_denormal",
+    "manual_grads",
+    "threads",
+    "device",
+    "eval_every",
+    "eval_episodes",
+    "logger",
+    "checkpoint_every",
+    "save_buffer",
+    "video",
+)
+RESUMABLE_FIELDS = RUNTIME_FIELDS  # the older name
+# Algorithm settings a resume may change only when asked to (allow_changes / --override):
+# the run continues from the checkpoint with the new value.
+OVERRIDABLE_FIELDS = (
+    "lr_actor",
+    "lr_critic",
+    "tau",
+    "gamma",
+    "policy_noise",
+    "noise_clip",
+    "exploration_noise",
+    "policy_delay",
+    "batch_size",
+    "updates_per_step",
+    "frames_per_batch",
+    "init_random_steps",
+    "priority_beta",
+    "matmul_dtype",
+)
 EVAL_COLUMNS = ("step", "mean_return", "std_return")
+HEALTH_EVERY = 20  # batches between divergence checks when no evaluation or checkpoint is due
 
 
 class TrainingInterrupted(KeyboardInterrupt):
-    """Training was interrupted (Ctrl-C) after writing a checkpoint of the current step."""
+    """Training stopped on a signal (or Ctrl-C); the message says what was kept.
+
+    Attributes:
+        exit_code: the process exit status that reports it (130 for SIGINT, 143 for SIGTERM).
+        checkpoint: the checkpoint to resume from (``None`` when none was written).
+    """
+
+    def __init__(self, message: str, *, signum: int | None = None, checkpoint: str | None = None) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code(signum)
+        self.checkpoint = checkpoint
 
 
 class ConfigMismatchError(ValueError):
     """``resume=True`` with a config that differs from the run folder's."""
+
+
+class RunSetupError(ValueError):
+    """Arguments of a run that clash (``overwrite`` with ``resume``, ...) or name what cannot change."""
 
 
 @dataclass
@@ -107,6 +193,18 @@ class TD3Run:
     last_checkpoint: str | None = None
     last_checkpoint_step: int = -1
     evaluations: list[dict[str, float]] = field(default_factory=list)
+    best_eval_mean: float = -math.inf  # the best evaluation so far: checkpoints/best.pt holds its state
+    best_eval_step: int = -1
+    lock: RunLock | None = None  # the run folder's lock, held while the run may write
+    stop: GracefulStop | None = None  # set by train(): signals stop at a batch boundary
+    interrupt_checkpoint: str | None = None  # written when a signal stopped the run
+    check_health: bool = True  # the divergence check before evaluations and checkpoints (td3_rl.trainers.health)
+
+    def close(self) -> None:
+        """Close the evaluation env and release the run folder's lock (idempotent)."""
+        self.eval_env.close()
+        if self.lock is not None:
+            self.lock.release()
 
 
 # --------------------------------------------------------------------------- hooks
@@ -153,23 +251,43 @@ class _Schedule:
     """``post_steps`` / ``post_steps_log``: evaluations and checkpoints by env step.
 
     After the last batch it runs the final evaluation (and video) and writes the
-    final checkpoint, so ``trainer.train()`` alone completes a run.
+    final checkpoint, so ``trainer.train()`` alone completes a run. An evaluation
+    that beats the best so far also writes ``checkpoints/best.pt`` (no replay buffer;
+    never rotated), which ``load_policy(run, "best")`` loads.
     """
 
     def __init__(self, trainer: Trainer, run: TD3Run) -> None:
         self.trainer = trainer
         self.run = run
         self._new_eval = False  # an evaluation not yet logged
+        self._batches = 0  # batches seen (the divergence check's cadence)
         self._flushing = False  # whether setup turned on flush-to-zero
 
     @staticmethod
     def _due(now: int, last: int, every: int) -> bool:
         return every > 0 and now // every > max(last, 0) // every
 
+    def _check_health(self, now: int) -> None:
+        run = self.run
+        if run.check_health:
+            problem = find_divergence(run.loss, [run.hook.critic_optimizer, run.hook.actor_optimizer])
+            if problem is not None:
+                raise DivergenceError(f"training diverged by env step {now}: {problem}")
+
     def after_batch(self) -> None:
         cfg, run, now = self.run.config, self.run, int(self.trainer.collected_frames)
         final = now >= self.trainer.total_frames or getattr(self.trainer, "_stop_training", False)
-        if (self._due(now, run.last_eval_step, cfg.eval_every) or final) and run.last_eval_step != now:
+        eval_due = (self._due(now, run.last_eval_step, cfg.eval_every) or final) and run.last_eval_step != now
+        save_due = (self._due(now, run.last_checkpoint_step, cfg.checkpoint_every) or final) and (
+            run.last_checkpoint_step != now
+        )
+        self._batches += 1
+        # Before this batch's numbers reach an evaluation or a checkpoint; between those,
+        # every HEALTH_EVERY batches, so a diverged run stops soon without a check per batch.
+        checked = eval_due or save_due or self._batches % HEALTH_EVERY == 0
+        if checked:
+            self._check_health(now)
+        if eval_due:
             self.evaluate(now)
         if final and cfg.video:
             env = make_env(cfg.task, seed=cfg.seed + EVAL_SEED_OFFSET, render=True)
@@ -177,10 +295,18 @@ class _Schedule:
                 evaluate_policy(run.actor, env, 1, video_path=run.run_dir / "final.mp4")
             finally:
                 env.close()
-        if (
-            self._due(now, run.last_checkpoint_step, cfg.checkpoint_every) or final
-        ) and run.last_checkpoint_step != now:
+        if save_due:
             self.save(now)
+        if run.stop is not None and run.stop.requested:
+            # A batch boundary: the state is whole. Checked last, so a signal that came
+            # while this batch ran is answered here and not a batch later.
+            if run.last_checkpoint_step != now:
+                if not checked:
+                    self._check_health(now)
+                run.interrupt_checkpoint = str(self.save(now, kind="interrupt"))
+            else:
+                run.interrupt_checkpoint = run.last_checkpoint
+            self.trainer.request_stop(f"received {run.stop.name}")
 
     def evaluate(self, now: int) -> dict[str, Any]:
         run = self.run
@@ -193,6 +319,9 @@ class _Schedule:
         run.evaluations.append(row)
         _append_eval_row(run.run_dir / "evaluations.csv", row)
         self._new_eval = True
+        if result["mean"] > run.best_eval_mean:  # a new best: keep its state beside the rotated ones
+            run.best_eval_mean, run.best_eval_step = float(result["mean"]), now
+            ckpt.save_best(run.run_dir, self._payload(now, with_buffer=False))
         return result
 
     def log(self, batch: TensorDictBase) -> dict[str, Any] | None:
@@ -206,7 +335,13 @@ class _Schedule:
         """Its std, logged but kept off the bar (registered before :meth:`log`)."""
         return {"eval_return_std": self.run.last_eval["std"]} if self._new_eval else None
 
-    def save(self, now: int) -> Path:
+    def save(self, now: int, kind: str = "periodic") -> Path:
+        run = self.run
+        path = ckpt.save_checkpoint(run.run_dir, self._payload(now, with_buffer=run.config.save_buffer), now, kind=kind)
+        run.last_checkpoint, run.last_checkpoint_step = str(path), now
+        return path
+
+    def _payload(self, now: int, *, with_buffer: bool) -> dict[str, Any]:
         run = self.run
         payload = ckpt.make_payload(
             step=now,
@@ -219,16 +354,21 @@ class _Schedule:
             obs_dim=run.obs_dim,
             collector=run.collector,
             trainer=self.trainer,
-            replay_buffer=run.replay_buffer if run.config.save_buffer else None,
+            replay_buffer=run.replay_buffer if with_buffer else None,
             env=ckpt.env_state(run.env, getattr(run.collector, "_carrier", None)),
         )
-        payload["evaluation"] = {"last_eval_step": run.last_eval_step, "last_eval": run.last_eval}
-        path = ckpt.save_checkpoint(run.run_dir, payload, now)
-        run.last_checkpoint, run.last_checkpoint_step = str(path), now
-        return path
+        payload["evaluation"] = {
+            "last_eval_step": run.last_eval_step,
+            "last_eval": run.last_eval,
+            "best_eval_mean": run.best_eval_mean,
+            "best_eval_step": run.best_eval_step,
+        }
+        return payload
 
     def setup(self) -> None:
         run = self.run
+        if run.lock is not None:
+            run.lock.acquire()  # again, when trainer.train() runs after a shutdown released it
         # Per-thread CPU state: set here, in the thread that trains (and its OpenMP team), undone in shutdown.
         self._flushing = run.config.flush_denormal and set_flush_denormal(True) > 0
         if run.resumed_from is not None:
@@ -248,23 +388,34 @@ class _Schedule:
         pbar = getattr(self.trainer, "_pbar", None)
         if pbar is not None:  # the Trainer leaves its bar open
             pbar.close()
+        if self.run.lock is not None:
+            self.run.lock.release()
 
 
 # --------------------------------------------------------------------------- helpers
 def _append_eval_row(path: Path, row: dict[str, float]) -> None:
-    new = not path.exists()
+    """One row, written whole: built in memory, then appended with one write."""
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=EVAL_COLUMNS)
+    if not path.exists():
+        writer.writeheader()
+    writer.writerow(row)
     with open(path, "a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=EVAL_COLUMNS)
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
+        f.write(text.getvalue())
 
 
 def _truncate_csv(path: Path, max_step: int, has_header: bool) -> None:
-    """Drop rows logged after ``max_step`` (a resumed run logs them again)."""
+    """Drop rows logged after ``max_step`` (a resumed run logs them again), atomically.
+
+    A last line without its newline was cut short by a kill: it is dropped too.
+    """
     if not path.is_file():
         return
-    lines = path.read_text().splitlines(keepends=True)
+    with open(path, newline="") as f:  # keep the csv module's \r\n line ends as they are
+        original = f.read()
+    lines = original.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines.pop()
     head, body = (lines[:1], lines[1:]) if has_header else ([], lines)
     keep = []
     for line in body:
@@ -273,7 +424,10 @@ def _truncate_csv(path: Path, max_step: int, has_header: bool) -> None:
                 keep.append(line)
         except ValueError:
             keep.append(line)
-    path.write_text("".join(head + keep))
+    text = "".join(head + keep)
+    if text != original:
+        with atomic_write(path, "w", newline="") as f:
+            f.write(text)
 
 
 def _make_logger(cfg: TD3Config, run_dir: Path) -> Logger:
@@ -295,35 +449,117 @@ def _check_logger_package(cfg: TD3Config) -> None:
         )
 
 
-def _config_diff(saved: TD3Config, given: TD3Config) -> list[str]:
+def _config_diff(saved: TD3Config, given: TD3Config, allowed: Collection[str] = ()) -> list[str]:
     a, b = saved.to_dict(), given.to_dict()
-    return [f"{k}: saved {a[k]!r}, given {b[k]!r}" for k in a if k not in RESUMABLE_FIELDS and a[k] != b.get(k)]
+    return [
+        f"{k}: saved {a[k]!r}, given {b[k]!r}"
+        for k in a
+        if k not in RUNTIME_FIELDS and k not in allowed and a[k] != b.get(k)
+    ]
 
 
-def _prepare_run_dir(cfg: TD3Config) -> tuple[Path, dict[str, Any] | None]:
-    """Check the run folder against ``resume``; return it and the checkpoint to resume."""
-    run_dir = cfg.resolved_run_dir
-    config_file = run_dir / "config.json"
-    if not cfg.resume:
-        if config_file.exists() or ckpt.list_checkpoints(run_dir):
-            raise FileExistsError(
-                f"run folder {run_dir} already holds a run; pass resume=True to continue it "
-                "or choose another run_dir (nothing was changed)"
+def _mismatch(what: str, diffs: list[str]) -> ConfigMismatchError:
+    names = [d.split(":", 1)[0] for d in diffs]
+    changeable = [f for f in names if f in OVERRIDABLE_FIELDS]
+    hint = (
+        f"; to change {', '.join(changeable)} on resume, name it: --override {changeable[0]}=VALUE "
+        f"(allow_changes=({changeable[0]!r},))"
+        if changeable
+        else ""
+    )
+    fixed = [f for f in names if f not in OVERRIDABLE_FIELDS]
+    if fixed:
+        hint += f"; {', '.join(fixed)} cannot change on resume: start a new run (another run_dir)"
+    return ConfigMismatchError(f"cannot resume {what} with a different config: " + "; ".join(diffs) + hint)
+
+
+def _check_allow_changes(allow_changes: Collection[str]) -> tuple[str, ...]:
+    names = {f for f in TD3Config.__dataclass_fields__}
+    allowed = tuple(dict.fromkeys(str(a).replace("-", "_") for a in allow_changes))
+    for name in allowed:
+        if name not in names:
+            raise RunSetupError(f"cannot override {name!r}: not a config field")
+        if name not in OVERRIDABLE_FIELDS and name not in RUNTIME_FIELDS:
+            raise RunSetupError(
+                f"cannot override {name} on resume: the saved networks, buffer or env depend on it "
+                f"(overridable: {', '.join(OVERRIDABLE_FIELDS)}); start a new run instead"
             )
-        return run_dir, None
-    if not config_file.is_file():
-        raise FileNotFoundError(f"cannot resume: {config_file} does not exist (no run in {run_dir})")
-    diffs = _config_diff(TD3Config.load(config_file), cfg)
-    if diffs:
-        raise ConfigMismatchError(
-            f"cannot resume {run_dir} with a different config (only {', '.join(RESUMABLE_FIELDS)} "
-            "may change): " + "; ".join(diffs)
-        )
-    payload = ckpt.load_latest(run_dir)
-    diffs = _config_diff(TD3Config.from_dict(payload["config"]), cfg)
-    if diffs:
-        raise ConfigMismatchError(f"checkpoint {payload['path']} was written by another config: " + "; ".join(diffs))
-    return run_dir, payload
+    return allowed
+
+
+@dataclass
+class _Plan:
+    """What :func:`_prepare_run_dir` decided: the checkpoint to resume and what to clear."""
+
+    run_dir: Path
+    lock: RunLock
+    payload: dict[str, Any] | None = None
+    clear: str | None = None  # why the folder's outputs are cleared before starting, if they are
+    changed: tuple[str, ...] = ()  # overridden fields whose value differs from the checkpoint's
+    chosen: bool = False  # the checkpoint was named (`checkpoint=`), not the newest good one
+
+
+def _prepare_run_dir(
+    cfg: TD3Config,
+    *,
+    overwrite: bool = False,
+    checkpoint: str | Path | int | None = None,
+    allow_changes: Collection[str] = (),
+) -> _Plan:
+    """Check the run folder against ``resume``, lock it, pick the checkpoint to resume.
+
+    Nothing is written before every check passed, except the lock file.
+    """
+    run_dir = cfg.resolved_run_dir
+    allowed = _check_allow_changes(allow_changes)
+    if overwrite and cfg.resume:
+        raise RunSetupError("overwrite and resume clash: overwrite starts the run afresh, resume continues it")
+    if checkpoint is not None and not cfg.resume:
+        raise RunSetupError("a checkpoint to resume from (--from) needs resume=True (--resume)")
+    if allowed and not cfg.resume:
+        raise RunSetupError("allow_changes (--override) applies to resume=True (--resume); a fresh run takes any value")
+    check_writable_folder(run_dir)
+    if cfg.resume and folder_state(run_dir) in ("absent", "empty"):
+        raise FileNotFoundError(f"cannot resume: {run_dir / 'config.json'} does not exist (no run in {run_dir})")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(run_dir).acquire()
+    try:
+        plan = _Plan(run_dir, lock)
+        state = folder_state(run_dir)  # again, now that no one else writes here
+        if not cfg.resume:
+            if state == "saved" and not overwrite:
+                raise FileExistsError(
+                    f"run folder {run_dir} already holds a run; pass resume=True (--resume) to continue it, "
+                    "overwrite=True (--overwrite) to replace it, or choose another run_dir (nothing was changed)"
+                )
+            if state == "saved":
+                plan.clear = "overwriting the run it held (overwrite)"
+            elif state == "unsaved":
+                plan.clear = "its earlier run stopped before writing a checkpoint: starting afresh"
+            return plan
+        config_file = run_dir / "config.json"
+        if config_file.is_file():
+            diffs = _config_diff(TD3Config.load(config_file), cfg, allowed)
+            if diffs and state == "saved":
+                raise _mismatch(str(run_dir), diffs)
+        if state == "unsaved":
+            plan.clear = "it holds no checkpoint (its run stopped before the first): starting from step 0"
+            return plan
+        if checkpoint is not None:
+            path = ckpt.find_checkpoint(run_dir, checkpoint)
+            payload = ckpt.load_checkpoint(path)
+        else:
+            payload = ckpt.load_latest(run_dir)
+        saved = TD3Config.from_dict(payload["config"], source=payload["path"])
+        diffs = _config_diff(saved, cfg, allowed)
+        if diffs:
+            raise _mismatch(f"from checkpoint {payload['path']}", diffs)
+        plan.payload, plan.chosen = payload, checkpoint is not None
+        plan.changed = tuple(k for k in allowed if getattr(saved, k) != getattr(cfg, k))
+        return plan
+    except BaseException:
+        lock.release()
+        raise
 
 
 def _seed_everything(seed: int) -> None:
@@ -332,11 +568,38 @@ def _seed_everything(seed: int) -> None:
     random.seed(seed)
 
 
-def _restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any]) -> None:
-    """Load a checkpoint into freshly built pieces (RNG states last)."""
+def _apply_changes(run: TD3Run, trainer: Trainer, changed: Collection[str]) -> None:
+    """Put overridden settings back on the pieces whose loaded state carries the saved value.
+
+    Everything else of :data:`OVERRIDABLE_FIELDS` is read from the config when the
+    pieces are built, and no checkpoint state overrides it.
+    """
+    cfg = run.config
+    if "lr_critic" in changed:
+        for group in run.hook.critic_optimizer.param_groups:
+            group["lr"] = cfg.lr_critic
+    if "lr_actor" in changed:
+        for group in run.hook.actor_optimizer.param_groups:
+            group["lr"] = cfg.lr_actor
+    if "tau" in changed:
+        run.updater.tau = cfg.tau
+    if "gamma" in changed:
+        with torch.no_grad():
+            run.loss._value_estimator.gamma.fill_(cfg.gamma)
+    if "batch_size" in changed:
+        run.replay_buffer._batch_size = cfg.batch_size
+    if "priority_beta" in changed and hasattr(run.replay_buffer.sampler, "_beta"):
+        run.replay_buffer.sampler._beta = cfg.priority_beta
+
+
+def _restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any], changed: Collection[str] = ()) -> None:
+    """Load a checkpoint into freshly built pieces (RNG states last), then the overridden settings."""
     try:
         run.loss.load_state_dict(payload["loss"])
-        run.hook.load_state_dict(payload["hook"])
+        hook_state = payload["hook"]
+        if "policy_delay" in changed:  # the delay phase (num_updates) carries on under the new delay
+            hook_state = {**hook_state, "policy_delay": run.hook.policy_delay}
+        run.hook.load_state_dict(hook_state)
         if payload.get("collector") is not None:
             run.collector.load_state_dict(payload["collector"])
         counters = payload.get("trainer") or {}
@@ -360,8 +623,11 @@ def _restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any]) -> None:
     evaluation = payload.get("evaluation") or {}
     run.last_eval_step = int(evaluation.get("last_eval_step", -1))
     run.last_eval = evaluation.get("last_eval")
+    run.best_eval_mean = float(evaluation.get("best_eval_mean", -math.inf))
+    run.best_eval_step = int(evaluation.get("best_eval_step", -1))
     run.last_checkpoint, run.last_checkpoint_step = payload["path"], int(payload["step"])
     run.resumed_from, run.resume_step = payload["path"], int(payload["step"])
+    _apply_changes(run, trainer, changed)
     ckpt.set_rng_state(payload["rng"])
 
 
@@ -396,25 +662,39 @@ def _make_collector(
 
 
 # --------------------------------------------------------------------------- API
-def build_trainer(config: TD3Config) -> Trainer:
+def build_trainer(
+    config: TD3Config,
+    *,
+    overwrite: bool = False,
+    checkpoint: str | Path | int | None = None,
+    allow_changes: Collection[str] = (),
+) -> Trainer:
     """Build the whole TD3 run as a ``torchrl.trainers.Trainer`` (nothing runs yet).
 
-    The config is validated, the task resolved and the run folder checked before
-    anything is created or written; with ``config.resume`` the run folder's
-    latest checkpoint is loaded into the new pieces.
+    The config is validated, the task resolved and the run folder checked and
+    locked before anything is created or written; with ``config.resume`` the run
+    folder's newest good checkpoint (or ``checkpoint``) is loaded into the new pieces.
 
     Args:
         config: the run's settings.
+        overwrite: a fresh run may replace the saved run in ``run_dir`` (its outputs are deleted).
+        checkpoint: with ``resume``, the checkpoint to continue from (a step, a name
+            such as ``"step_300"``, or a path) instead of the newest. Newer
+            checkpoints are moved to ``checkpoints/abandoned/``.
+        allow_changes: with ``resume``, fields of :data:`OVERRIDABLE_FIELDS` that may
+            differ from the checkpoint's config (the run continues with the new values).
 
     Returns:
         A Trainer; call ``trainer.train()``. Its pieces are on ``trainer.td3``.
 
     Raises:
-        ValueError: an invalid config value or an unknown task.
-        FileExistsError: a fresh run into a folder that holds a run.
-        FileNotFoundError: ``resume`` without a run or checkpoint in the folder.
+        ValueError: an invalid config value, an unknown task, clashing arguments
+            or an unusable run folder (:class:`~td3_rl.trainers.run_folder.RunFolderError`).
+        FileExistsError: a fresh run into a folder that holds a saved run, without ``overwrite``.
+        FileNotFoundError: ``resume`` without a run in the folder, or an unknown ``checkpoint``.
         ConfigMismatchError: ``resume`` with a config that differs from the run's.
-        td3_rl.trainers.checkpoint.CheckpointError: a truncated or foreign checkpoint.
+        td3_rl.trainers.run_lock.RunLockedError: another process writes into the folder.
+        td3_rl.trainers.checkpoint.CheckpointError: every checkpoint is damaged or foreign.
         ImportError: the logger's package is missing.
     """
     if not isinstance(config, TD3Config):
@@ -424,12 +704,36 @@ def build_trainer(config: TD3Config) -> Trainer:
     resolve_env_id(cfg.task)  # unknown task: fail before touching the disk
     _check_logger_package(cfg)
     updates = round(cfg.frames_per_batch * cfg.updates_per_step)
-    if updates < 1:
-        raise ValueError(
-            f"frames_per_batch * updates_per_step = {cfg.frames_per_batch * cfg.updates_per_step} "
-            "rounds to 0 updates per batch; raise frames_per_batch or updates_per_step"
-        )
-    run_dir, payload = _prepare_run_dir(cfg)
+    plan = _prepare_run_dir(cfg, overwrite=overwrite, checkpoint=checkpoint, allow_changes=allow_changes)
+    try:
+        return _build(cfg, plan, updates)
+    except BaseException:
+        plan.lock.release()
+        raise
+
+
+def _clean_run_dir(plan: _Plan) -> None:
+    """The writes of a start, all checks passed: stale temporary files, a cleared or branched folder."""
+    run_dir = plan.run_dir
+    remove_temp_files(run_dir)
+    if plan.clear is not None:
+        removed = clear_outputs(run_dir)
+        if removed:
+            warnings.warn(f"run folder {run_dir}: {plan.clear}", stacklevel=4)
+    if plan.payload is not None:
+        moved = ckpt.set_aside_newer(run_dir, int(plan.payload["step"]))
+        # Without `checkpoint`, the newer ones were damaged: load_latest's warning named them.
+        if moved and plan.chosen:
+            warnings.warn(
+                f"resuming {run_dir} from {Path(plan.payload['path']).name}: its {len(moved)} newer checkpoint(s) "
+                f"moved to {moved[0].parent}",
+                stacklevel=4,
+            )
+
+
+def _build(cfg: TD3Config, plan: _Plan, updates: int) -> Trainer:
+    run_dir, payload = plan.run_dir, plan.payload
+    _clean_run_dir(plan)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     device = torch.device(cfg.device)
@@ -503,6 +807,7 @@ def build_trainer(config: TD3Config) -> Trainer:
         obs_dim=obs_dim,
         batch_reader=UniformBatchReader(replay_buffer),
     )
+    run.lock = plan.lock
     trainer.td3 = run
     schedule = _Schedule(trainer, run)
     trainer.register_op("batch_process", _Extend(replay_buffer))
@@ -515,14 +820,27 @@ def build_trainer(config: TD3Config) -> Trainer:
     trainer.register_op("shutdown", schedule.shutdown)
 
     if payload is not None:
-        _restore(trainer, run, payload)
-    run_dir.mkdir(parents=True, exist_ok=True)
+        _restore(trainer, run, payload, plan.changed)
     cfg.save(run_dir / "config.json")
     return trainer
 
 
-def train(config: TD3Config) -> dict[str, Any]:
-    """Train TD3 as ``config`` says; see :func:`build_trainer` for the errors raised.
+def _newest_checkpoint(run_dir: Path) -> str:
+    files = ckpt.list_checkpoints(run_dir)
+    return str(files[-1]) if files else "none (no checkpoint was written yet; a new start begins at step 0)"
+
+
+def train(
+    config: TD3Config,
+    *,
+    overwrite: bool = False,
+    checkpoint: str | Path | int | None = None,
+    allow_changes: Collection[str] = (),
+) -> dict[str, Any]:
+    """Train TD3 as ``config`` says; see :func:`build_trainer` for the arguments and errors.
+
+    SIGINT and SIGTERM stop the run at the end of the batch in flight, with an
+    interrupt checkpoint (see the module doc).
 
     Returns:
         ``{"final_eval_mean", "final_eval_std", "run_dir", "steps"}``.
@@ -530,32 +848,71 @@ def train(config: TD3Config) -> dict[str, Any]:
     Raises:
         NonFiniteLossError: a loss became NaN/inf; the run stopped, the checkpoints
             already written are kept (the message names the last good one).
-        TrainingInterrupted: Ctrl-C (KeyboardInterrupt); a checkpoint of the current
-            step was written first, so ``resume=True`` continues the run.
+        DivergenceError: parameters or optimizer states became non-finite or
+            exploded; nothing of it was saved (the message names the last good checkpoint).
+        td3_rl.trainers.checkpoint.CheckpointWriteError: a checkpoint could not be
+            written (full disk); the earlier ones are kept.
+        TrainingInterrupted: a signal stopped the run at a batch boundary after writing
+            a checkpoint; a second signal aborted at once, keeping the last checkpoint.
     """
     threads = torch.get_num_threads()  # config.threads is for this run only
-    try:
-        trainer = build_trainer(config)
-        run: TD3Run = trainer.td3
+    with GracefulStop() as stop:
         try:
-            if trainer.collected_frames < trainer.total_frames:  # a resumed run may be done
-                trainer.train()
-        except NonFiniteLossError as err:
-            last = run.last_checkpoint or "none (no checkpoint was written yet)"
-            raise NonFiniteLossError(
-                f"{err}. Training stopped at env step {trainer.collected_frames}; the last good checkpoint is {last}"
-            ) from err
-        except KeyboardInterrupt:
-            now = int(trainer.collected_frames)
-            path = _Schedule(trainer, run).save(now)
-            raise TrainingInterrupted(
-                f"interrupted at env step {now}; checkpoint {path} written; "
-                f"continue with resume=True (td3-rl train --run-dir {run.run_dir} --resume)"
-            ) from None
+            trainer = build_trainer(config, overwrite=overwrite, checkpoint=checkpoint, allow_changes=allow_changes)
+            run: TD3Run = trainer.td3
+            run.stop = stop
+            try:
+                if trainer.collected_frames < trainer.total_frames:  # a resumed run may be done
+                    trainer.train()
+            except (NonFiniteLossError, DivergenceError) as err:
+                resume = (
+                    f"td3-rl train --run-dir {run.run_dir} --resume --from {Path(run.last_checkpoint).stem} "
+                    "--override lr_critic=... (or another setting)"
+                    if run.last_checkpoint
+                    else "a new start in the same folder begins at step 0"
+                )
+                raise type(err)(
+                    f"{err}. Training stopped at env step {trainer.collected_frames}; the last good checkpoint is "
+                    f"{run.last_checkpoint or 'none (no checkpoint was written yet)'}; continue with changed settings: "
+                    f"{resume}"
+                ) from err
+            except ckpt.CheckpointWriteError as err:
+                raise ckpt.CheckpointWriteError(
+                    f"{err}. Training stopped at env step {trainer.collected_frames}; "
+                    f"the last checkpoint is {_newest_checkpoint(run.run_dir)}"
+                ) from err
+            except (MemoryError, RuntimeError) as err:
+                text = str(err)
+                if not isinstance(err, MemoryError) and "allocate" not in text and "out of memory" not in text:
+                    raise
+                detail = text.strip().splitlines()[0] if text.strip() else type(err).__name__
+                raise MemoryError(
+                    f"out of memory at env step {trainer.collected_frames} ({detail}); the last checkpoint is "
+                    f"{_newest_checkpoint(run.run_dir)}: resume with a smaller buffer_size, batch_size or network"
+                ) from err
+            except TrainingInterrupted:
+                raise
+            except KeyboardInterrupt as err:  # a second signal, or Ctrl-C outside the main thread's handler
+                why = str(err) or "interrupted"
+                raise TrainingInterrupted(
+                    f"{why} during the batch after env step {trainer.collected_frames}; nothing of that batch "
+                    f"was saved; kept: the last checkpoint, {_newest_checkpoint(run.run_dir)}; continue with "
+                    f"resume=True (td3-rl train --run-dir {run.run_dir} --resume)",
+                    signum=stop.signum,
+                ) from None
+            finally:
+                run.close()
         finally:
-            run.eval_env.close()
-    finally:
-        torch.set_num_threads(threads)
+            torch.set_num_threads(threads)
+    if run.interrupt_checkpoint is not None and trainer.collected_frames < trainer.total_frames:
+        now = int(trainer.collected_frames)
+        raise TrainingInterrupted(
+            f"{stop.name}: stopped at env step {now}, after the batch in flight; checkpoint "
+            f"{run.interrupt_checkpoint} written; continue with resume=True "
+            f"(td3-rl train --run-dir {run.run_dir} --resume)",
+            signum=stop.signum,
+            checkpoint=run.interrupt_checkpoint,
+        )
     ev = run.last_eval or {"mean": float("nan"), "std": float("nan")}
     return {
         "final_eval_mean": float(ev["mean"]),

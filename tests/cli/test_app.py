@@ -25,7 +25,7 @@ def fake_train(monkeypatch):
     """Replace td3_rl.trainers.training.train with one that records the config it gets."""
     calls: list[TD3Config] = []
 
-    def train(config: TD3Config) -> dict:
+    def train(config: TD3Config, **options) -> dict:
         calls.append(config)
         return {"final_eval_mean": 12.5, "run_dir": str(config.resolved_run_dir)}
 
@@ -39,18 +39,19 @@ def fake_train(monkeypatch):
 def fake_checkpoint(monkeypatch):
     """load_policy: a zero-action policy for inverted_pendulum, or FileNotFoundError like the real one."""
 
-    def load_policy(run_dir, device="cpu"):
+    from td3_rl.trainers import policy
+
+    def load_policy(run_dir, which="latest", device="cpu"):
         run_dir = Path(run_dir)
         if not run_dir.is_dir():
             raise FileNotFoundError(f"run folder not found: {run_dir}")
         if not (run_dir / "checkpoints").is_dir():
             raise FileNotFoundError(f"no checkpoints in {run_dir}")
         zero = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 1), ["observation"], ["action"])
-        return zero, TD3Config(task="inverted_pendulum", seed=1)
+        config = TD3Config(task="inverted_pendulum", seed=1)
+        return policy.Policy(zero, config, obs_dim=5, action_low=-torch.ones(1), action_high=torch.ones(1))
 
-    from td3_rl.trainers import checkpoint
-
-    monkeypatch.setattr(checkpoint, "load_policy", load_policy)
+    monkeypatch.setattr(policy, "load_policy", load_policy)
 
 
 def _help_of(defaults: TD3Config) -> str:
@@ -123,7 +124,7 @@ def test_train_starts_from_a_saved_config(fake_train, tmp_path):
         (["train", "--tau", "1.5"], "tau must lie in (0, 1], got 1.5"),
         (["train", "--task", "cheetah"], "unknown task 'cheetah'"),
         (["train", "--task", "CartPole-v1"], "TD3 needs a continuous Box"),
-        (["train", "--config", "/no/such/config.json"], "No such file"),
+        (["train", "--config", "/no/such/config.json"], "config file /no/such/config.json does not exist"),
         (["eval", "/no/such/run"], "run folder not found"),
         (["plot", "/no/such/run"], "run folder not found"),
     ],

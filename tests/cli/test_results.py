@@ -14,6 +14,7 @@ from td3_rl.cli.results import (
     last_evaluations_return,
     load_curve,
     load_curves,
+    make_figure,
     markdown_table,
     max_average_return,
     plot_runs,
@@ -97,8 +98,8 @@ def test_aggregate_interpolates_runs_on_different_grids(tmp_path):
     a = load_curve(make_run(tmp_path, "ant", 0, [0, 10, 20, 30], every=3000))
     b = load_curve(make_run(tmp_path, "ant", 1, [0, 20], every=7000))
     steps, mean, _ = aggregate([a, b])
-    assert steps.tolist() == [9000, 12000]
-    assert mean[0] == pytest.approx((20 + 40 / 7) / 2)  # b at 9000: 0 + 20 * 2/7
+    assert steps.tolist() == [7000, 9000, 12000]  # every evaluation step of either run in the common range
+    assert mean[1] == pytest.approx((20 + 40 / 7) / 2)  # b at 9000: 0 + 20 * 2/7
     with pytest.raises(ValueError, match="no curves"):
         aggregate([])
 
@@ -144,3 +145,23 @@ def test_plot_runs_writes_a_png_per_task_panels(runs, tmp_path):
 
     height, width, _ = mpimg.imread(out).shape
     assert width > height  # two panels side by side
+
+
+def test_runs_on_different_grids_sharing_one_step_still_get_a_mean_line(tmp_path):
+    # eval_every 3000 and 5000 over 15000 steps: only step 15000 is common to both grids
+    make_run(tmp_path, "hopper", 0, [1, 2, 3, 4, 5], every=3000)
+    make_run(tmp_path, "hopper", 1, [10, 20, 30], every=5000)
+    steps, mean, std = aggregate(load_curves([tmp_path])["hopper"])
+    assert steps.tolist() == [5000, 6000, 9000, 10000, 12000, 15000]
+    assert mean[-1] == pytest.approx((5 + 30) / 2) and std[-1] == pytest.approx(12.5)
+    assert mean[0] == pytest.approx((1 + 2 / 3 + 10) / 2)  # run 0 between 3000 (1) and 6000 (2)
+    (ax,) = make_figure([tmp_path]).axes
+    (line,) = [ln for ln in ax.lines if ln.get_label() == "mean of 2 run(s)"]
+    assert line.get_xdata().tolist() == steps.tolist()
+
+
+def test_same_grids_keep_their_exact_values(tmp_path):
+    a = load_curve(make_run(tmp_path, "ant", 0, [1.0, 2.0, 3.0]))
+    b = load_curve(make_run(tmp_path, "ant", 1, [3.0, 4.0, 5.0]))
+    steps, mean, _ = aggregate([a, b])
+    assert steps.tolist() == [5000, 10000, 15000] and mean.tolist() == [2.0, 3.0, 4.0]

@@ -79,7 +79,11 @@ def test_sweep_runs_each_seed_into_its_folder(sweep):
             [32, 32],
         )
         assert cfg["threads"] >= 1 and cfg["progress"] is False
-        assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["step_000000300.pt", "step_000000600.pt"]
+        assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
+            "best.pt",
+            "step_000000300.pt",
+            "step_000000600.pt",
+        ]
         assert _eval_steps(run) == [300, 600] and _starts(run) == 1
     saved = json.loads((sweep_dir / "sweep.json").read_text())
     assert (saved["task"], saved["ablation"], saved["seeds"], saved["total_steps"]) == (
@@ -197,7 +201,21 @@ def test_pool_reports_failures_and_stops_children_on_ctrl_c(tmp_path):
     with pytest.raises(KeyboardInterrupt, match="run the same command again"):
         run_jobs([sleeper], 1, out=lines.append)
     timer.cancel()
-    assert "interrupted: stopping 1 run(s)" in lines[-1]
+    assert any("interrupted: stopping 1 run(s)" in line for line in lines)
+    assert lines[-1] == "sleeper: stopped; no checkpoint yet"
     assert saved.is_file()  # the child got SIGINT, not SIGKILL
     with pytest.raises(ProcessLookupError):
         os.kill(int(pid_file.read_text()), 0)  # and it is gone (reaped)
+
+
+@pytest.mark.parametrize(("given", "expected"), [(["--threads", "1"], "1 thread(s) each"), ([], "2 thread(s) each")])
+def test_sweep_header_says_the_threads_each_run_gets(given, expected, tmp_path, monkeypatch):
+    import td3_rl.cli.sweep as sweep_module
+
+    started: list[Job] = []
+    monkeypatch.setattr(sweep_module, "cpu_count", lambda: 2)
+    monkeypatch.setattr(sweep_module, "run_jobs", lambda jobs, workers, **kw: started.extend(jobs) or {})
+    code, out, err = _run(["sweep", *TINY, "--seeds", "0", "--sweep-dir", str(tmp_path / "s"), *given])
+    assert code == 0, err
+    assert f"1 at a time, {expected}" in out.splitlines()[0]
+    assert started[0].env["OMP_NUM_THREADS"] == expected.split()[0]  # what the run really gets

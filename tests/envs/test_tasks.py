@@ -16,8 +16,10 @@ from torchrl.envs.utils import check_env_specs
 
 from td3_rl.envs.tasks import TASKS, make_env, render_frame, resolve_env_id
 
+PYBULLET = [name for name, task in TASKS.items() if task.suite == "pybullet"]  # MuJoCo's: tests/envs/test_mujoco.py
 
-@pytest.mark.parametrize("name", list(TASKS))
+
+@pytest.mark.parametrize("name", PYBULLET)
 def test_every_task_passes_check_env_specs_with_the_table_dims(name):
     task = TASKS[name]
     env = make_env(name, seed=0, max_episode_steps=8)
@@ -35,7 +37,7 @@ def test_every_task_passes_check_env_specs_with_the_table_dims(name):
 
 
 def test_table_is_the_eight_design_tasks_with_paper_start_steps():
-    assert len(TASKS) == 8
+    assert len(PYBULLET) == 8 and {t.suite for t in TASKS.values()} == {"pybullet", "mujoco"}
     assert TASKS["halfcheetah"].init_random_steps == TASKS["ant"].init_random_steps == 10_000
     assert TASKS["hopper"].init_random_steps == 1_000
     assert TASKS["reacher"].max_episode_steps == 150

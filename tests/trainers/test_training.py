@@ -184,19 +184,18 @@ def test_existing_run_and_mismatched_resume(tmp_path, full_run):
     # total_steps may change on resume: already done at 400, nothing more to do.
     more = build_trainer(_cfg(run_dir, resume=True, total_steps=450))
     assert more.collected_frames == 400
+    more.td3.close()  # a built trainer holds the run folder's lock until it trains or closes
     done = train(_cfg(run_dir, resume=True))  # already at total_steps: nothing to run
     assert done["steps"] == 400 and done["final_eval_mean"] == pytest.approx(float(_evals(run_dir)[-1]["mean_return"]))
 
 
-def test_corrupt_checkpoint_is_a_clear_error(tmp_path, full_run):
+def test_corrupt_checkpoint_falls_back_on_the_previous_one(tmp_path, full_run):
     run_dir = tmp_path / "copy"
     shutil.copytree(full_run[0], run_dir)
     latest = ck.list_checkpoints(run_dir)[-1]
     latest.write_bytes(latest.read_bytes()[:1000])
-    with pytest.raises(ck.CheckpointError, match="truncated or corrupt"):
-        build_trainer(_cfg(run_dir, resume=True))
-    latest.unlink()  # the previous checkpoint is still there to resume from
-    resumed = build_trainer(_cfg(run_dir, resume=True))
+    with pytest.warns(ck.CheckpointWarning, match=r"step_000000400\.pt is truncated or corrupt.*using step_000000300"):
+        resumed = build_trainer(_cfg(run_dir, resume=True))
     assert resumed.collected_frames == 300
     resumed.train()
     # Rows after step 300 were dropped and logged again: no duplicates, same numbers.

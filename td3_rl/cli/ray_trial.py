@@ -1,0 +1,316 @@
+"""One Ray Tune trial of td3_rl: a run folder trained by a child ``td3-rl train``.
+
+The worker side of :mod:`td3_rl.cli.ray_sweep`. A trial (:func:`trial_class`)
+waits for its run folder's lock, works out the command from the folder as
+:meth:`Sweep.jobs <td3_rl.cli.sweep.Sweep.jobs>` does (start, resume, skip),
+starts it, and returns each new row of ``evaluations.csv`` to Tune as a result.
+Tune stopping the trial (a scheduler, the sweep's Ctrl-C) stops the training with
+SIGINT, so it writes a checkpoint first. The training inherits the lock
+(``<run_dir>/.trial.lock``, a ``flock``): it stays held until the training exits,
+even if the Ray worker dies, so a retry never runs beside it. Only
+:func:`trial_class` imports Ray.
+
+Example:
+    A trial's work without Ray, on a run that an earlier attempt finished:
+
+    >>> import tempfile
+    >>> sweep = Sweep("Pendulum-v1", [0], sweep_dir=Path(tempfile.mkdtemp()), overrides={"total_steps": 600})
+    >>> (sweep.run_dir(0) / "checkpoints").mkdir(parents=True)
+    >>> _ = (sweep.run_dir(0) / "checkpoints" / "step_000000600.pt").write_bytes(b"")
+    >>> _ = (sweep.run_dir(0) / "evaluations.csv").write_text("step,mean_return,std_return\\n600,-150.5,2.0\\n")
+    >>> run = ChildRun(sweep, 0, threads=1)
+    >>> run.status, run.proc is None
+    ('finished (600/600 steps), skipped', True)
+    >>> run.next_result()  # a trial's last Tune result
+    {'step': 600, 'eval_return': -150.5, 'eval_return_std': 2.0, 'done': True}
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from td3_rl.cli.pool import LOG_FILE, Job, _child_setup, checkpoint_step
+from td3_rl.cli.sweep import Sweep, clear_run_dir
+
+__all__ = ["LOCK_FILE", "ChildRun", "SearchTrials", "trial_class", "wait_for_runs"]
+
+LOCK_FILE = ".trial.lock"
+
+
+@contextlib.contextmanager
+def _flock(path: Path, timeout_s: float) -> Iterator[int]:
+    """Hold ``flock`` on ``path`` (created if missing); yield its descriptor.
+
+    Raises:
+        TimeoutError: another process held it for ``timeout_s``.
+    """
+    import fcntl
+
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(
+                        f"{path} is still held after {timeout_s:.0f} s (a training still runs)"
+                    ) from None
+                time.sleep(0.2)
+        yield fd
+    finally:
+        os.close(fd)  # releases the lock unless a child still has the descriptor
+
+
+def wait_for_runs(run_dirs: Sequence[Path], timeout_s: float = 120.0) -> list[Path]:
+    """Wait until no training holds the lock of these run folders; return those still held."""
+    held = []
+    deadline = time.monotonic() + timeout_s
+    for run_dir in run_dirs:
+        if not (run_dir / LOCK_FILE).is_file():
+            continue
+        try:
+            with _flock(run_dir / LOCK_FILE, max(0.0, deadline - time.monotonic())):
+                pass
+        except TimeoutError:
+            held.append(run_dir)
+    return held
+
+
+def _read_evaluations(path: Path) -> list[tuple[int, float, float]]:
+    """``(step, mean_return, std_return)`` of the complete lines of ``evaluations.csv``."""
+    try:
+        text = path.read_text()
+    except OSError:
+        return []
+    rows = []
+    for line in text.splitlines(keepends=True):
+        cells = line.rstrip("\n").split(",")
+        if not line.endswith("\n") or len(cells) < 3 or cells[0] == "step":
+            continue
+        with contextlib.suppress(ValueError):
+            rows.append((int(float(cells[0])), float(cells[1]), float(cells[2])))
+    return rows
+
+
+def _drop_rows_after(path: Path, step: int) -> None:
+    """Drop evaluation rows past ``step`` (a dead training's rows after its last checkpoint),
+    so that the resumed training's rows are the only ones reported."""
+    try:
+        lines = path.read_text().splitlines(keepends=True)
+    except OSError:
+        return
+    keep = [line for line in lines if not line[:1].isdigit() or int(float(line.split(",")[0])) <= step]
+    if len(keep) != len(lines):
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        tmp.write_text("".join(keep))
+        os.replace(tmp, path)
+
+
+def _metrics(row: tuple[int, float, float]) -> dict[str, Any]:
+    return {"step": row[0], "eval_return": row[1], "eval_return_std": row[2]}
+
+
+def _log_tail(path: Path, lines: int = 3) -> str:
+    with contextlib.suppress(OSError):
+        return " | ".join(path.read_text(errors="replace").strip().splitlines()[-lines:])
+    return ""
+
+
+class ChildRun:
+    """One run of a sweep, trained by a child ``td3-rl train`` process: what a trial does.
+
+    Creating it waits for the run folder's lock (an earlier attempt's training may
+    still be writing its checkpoint), works out the command from the folder as
+    :meth:`Sweep.jobs` does (start, resume or skip), and starts it. The lock passes
+    to the child, so it is held until the training exits, even if this process dies.
+
+    Args:
+        sweep: the sweep of the run.
+        seed: its seed.
+        threads: torch threads of the training (unless the sweep's options set them).
+        lock_timeout_s: how long to wait for the run folder's lock.
+    """
+
+    def __init__(self, sweep: Sweep, seed: int, threads: int, lock_timeout_s: float = 300.0) -> None:
+        self.sweep = dataclasses.replace(sweep, seeds=[seed])
+        self.run_dir = self.sweep.run_dir(seed).resolve()
+        self.total = self.sweep.template.total_steps
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._lock = _flock(self.run_dir / LOCK_FILE, lock_timeout_s)
+        lock_fd = self._lock.__enter__()
+        self.proc: subprocess.Popen | None = None
+        try:
+            self.job: Job = self.sweep.jobs(threads)[0]
+            self.status = self.job.status
+            if self.job.before is not None:  # a stale folder: clear it, keeping the lock
+                clear_run_dir(self.run_dir, keep=(LOG_FILE, LOCK_FILE))
+            resumed = checkpoint_step(self.run_dir)
+            self._reported = -1 if resumed is None else resumed
+            evaluations = self.run_dir / "evaluations.csv"
+            if resumed is not None and self.job.argv is not None:
+                _drop_rows_after(evaluations, resumed)
+            self._evaluations = evaluations
+            self._last: dict[str, Any] | None = None
+            if self.job.argv is not None:
+                self._start(lock_fd)
+        except BaseException:
+            self._lock.__exit__(None, None, None)
+            raise
+
+    def _start(self, lock_fd: int) -> None:
+        with open(self.run_dir / LOG_FILE, "a") as log:
+            log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(self.job.argv or [])}\n")
+            log.flush()
+            self.proc = subprocess.Popen(
+                self.job.argv,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env={**os.environ, "PYTHONUNBUFFERED": "1", **self.job.env},
+                start_new_session=True,  # signals reach it from this object only (or on this process's death)
+                preexec_fn=_child_setup,
+                pass_fds=(lock_fd,),
+            )
+
+    def _new_rows(self) -> list[tuple[int, float, float]]:
+        return [row for row in _read_evaluations(self._evaluations) if row[0] > self._reported]
+
+    def next_result(self, poll_s: float = 0.2, should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+        """Block until the next evaluation (or the end) and return it as Tune metrics.
+
+        The last one has ``done=True``: the training exited and its run is finished,
+        or ``should_stop()`` turned true and the training stopped with a checkpoint.
+
+        Raises:
+            RuntimeError: the training exited before its last step.
+        """
+        while True:
+            code = 0 if self.proc is None else self.proc.poll()
+            rows = self._new_rows()  # after poll: an exited training's rows are all there
+            if rows and not (len(rows) == 1 and code is None and rows[0][0] >= self.total):
+                self._reported, self._last = rows[0][0], _metrics(rows[0])
+                if len(rows) > 1 or code is None:
+                    return self._last
+                return self._finish(code)
+            if not rows and code is not None:
+                return self._finish(code)
+            if should_stop is not None and should_stop():
+                self.stop()
+                return {**(self._last or {}), "done": True, "stopped": True}
+            time.sleep(poll_s)
+
+    def _finish(self, code: int | None) -> dict[str, Any]:
+        self._release()
+        if (code or 0) != 0 or not self.job.finished():
+            why = f"exit {code}" if code else f"exited before step {self.total}"
+            raise RuntimeError(
+                f"training in {self.run_dir} failed ({why}); {self.run_dir / LOG_FILE}: {_log_tail(self.run_dir / LOG_FILE)}"
+            )
+        if self._last is None:  # nothing new this attempt: report the newest evaluation
+            rows = _read_evaluations(self._evaluations)
+            self._last = _metrics(rows[-1]) if rows else {"step": self.total}
+        return {**self._last, "done": True}
+
+    def stop(self, grace_s: float = 60.0) -> None:
+        """Stop the training with SIGINT (it writes a checkpoint), SIGKILL after ``grace_s``."""
+        if self.proc is not None and self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self.proc.pid, signal.SIGINT)
+            try:
+                self.proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        self._release()
+
+    def _release(self) -> None:
+        if self._lock is not None:
+            self._lock.__exit__(None, None, None)
+            self._lock = None
+
+
+class _TrialBody:
+    """The Tune ``Trainable`` methods (the class itself is made once Ray is imported)."""
+
+    def setup(
+        self,
+        config: dict[str, Any],
+        runs: Mapping[str, tuple[Sweep, int, int]] | None = None,
+        search: SearchTrials | None = None,
+        stop_file: Path | None = None,
+    ) -> None:
+        if runs is not None:
+            sweep, seed, threads = runs[config["run"]]
+        else:
+            sweep, seed, threads = search.trial(config, self.trial_id)
+        self._stop_file = stop_file
+        # A trial that starts after Ctrl-C has nothing to do.
+        self._child = None if self._should_stop() else ChildRun(sweep, seed, threads)
+
+    def _should_stop(self) -> bool:
+        return self._stop_file is not None and self._stop_file.exists()
+
+    def step(self) -> dict[str, Any]:
+        if self._child is None:
+            return {"done": True, "stopped": True}
+        return self._child.next_result(should_stop=self._should_stop)
+
+    def cleanup(self) -> None:  # Tune stopped the trial (a scheduler's decision, the end)
+        if getattr(self, "_child", None) is not None:
+            self._child.stop()
+
+    # The run folder holds the real checkpoints: a restored trial resumes from them.
+    def save_checkpoint(self, checkpoint_dir: str) -> None:
+        return None
+
+    def load_checkpoint(self, checkpoint: Any) -> None:
+        return None
+
+
+@functools.cache
+def trial_class() -> type:
+    """The Tune ``Trainable`` class of td3_rl's trials (imports Ray)."""
+    from ray import tune
+
+    return type("TD3Trial", (_TrialBody, tune.Trainable), {"__module__": __name__})
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchTrials:
+    """Turns a Tune trial's sampled config into a one-seed sweep under ``root``.
+
+    Example:
+        >>> import tempfile
+        >>> search = SearchTrials("Pendulum-v1", Path(tempfile.mkdtemp()), 0, 1, {"total_steps": 600})
+        >>> sweep, seed, threads = search.trial({"lr_actor": 3e-4, "hidden_sizes": [64, 64]}, "ab12_00000")
+        >>> sweep.sweep_dir.name, seed, sweep.template.lr_actor, sweep.template.hidden_sizes
+        ('trial_ab12_00000', 0, 0.0003, (64, 64))
+        >>> (sweep.sweep_dir / "sweep.json").is_file()
+        True
+    """
+
+    task: str
+    root: Path
+    seed: int
+    threads: int
+    fixed: dict[str, Any]
+
+    def trial(self, config: Mapping[str, Any], trial_id: str) -> tuple[Sweep, int, int]:
+        sampled = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
+        seed = int(sampled.pop("seed", self.seed))  # a searched seed picks the run folder
+        sweep = Sweep(self.task, [seed], overrides={**self.fixed, **sampled}, sweep_dir=self.root / f"trial_{trial_id}")
+        sweep.record()
+        return sweep, seed, self.threads

@@ -1,0 +1,109 @@
+"""Atomic file writes: a temporary file in the same folder, flushed, then renamed.
+
+A reader (or a run resumed after a crash) sees either the old file or the new
+one, never half of either: ``os.replace`` within one folder is atomic on POSIX
+and Windows. The temporary name is ``.<name>.tmp-<pid>``; :func:`remove_temp_files`
+clears the ones a killed process left behind (call it while holding the run
+folder's lock, so no live writer owns them).
+
+Example:
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> folder = Path(tempfile.mkdtemp())
+    >>> write_text_atomic(folder / "config.json", '{"seed": 0}\\n')
+    >>> (folder / "config.json").read_text()
+    '{"seed": 0}\\n'
+    >>> with atomic_write(folder / "data.bin") as f:
+    ...     _ = f.write(b"abc")
+    >>> (folder / "data.bin").read_bytes()
+    b'abc'
+    >>> _ = (folder / ".data.bin.tmp-99999").write_bytes(b"left by a kill -9")
+    >>> [p.name for p in remove_temp_files(folder)]
+    ['.data.bin.tmp-99999']
+    >>> sorted(p.name for p in folder.iterdir())
+    ['config.json', 'data.bin']
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO
+
+__all__ = ["atomic_write", "write_text_atomic", "temp_path", "remove_temp_files"]
+
+_TEMP = re.compile(r"^\..+\.tmp-\d+$")
+
+
+def temp_path(path: str | Path) -> Path:
+    """The temporary file :func:`atomic_write` uses for ``path`` in this process."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make the rename itself durable (POSIX; a no-op where folders cannot be opened)."""
+    with contextlib.suppress(OSError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | Path, mode: str = "wb", *, fsync: bool = True, **open_kwargs) -> Iterator[IO]:
+    """Open a temporary file for writing; on success rename it to ``path``.
+
+    On any exception (a full disk, Ctrl-C) the temporary file is removed and
+    ``path`` is left as it was.
+
+    Args:
+        path: the file to (re)place.
+        mode: ``"wb"`` or ``"w"`` (text; ``open_kwargs`` such as ``newline=""`` pass on).
+        fsync: flush to disk before the rename (a crash after it keeps the new content).
+    """
+    if mode not in ("w", "wb"):
+        raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
+    path = Path(path)
+    tmp = temp_path(path)
+    try:
+        with open(tmp, mode, **open_kwargs) as f:
+            yield f
+            f.flush()
+            if fsync:
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+    if fsync:
+        _fsync_dir(path.parent)
+
+
+def write_text_atomic(path: str | Path, text: str, *, fsync: bool = True) -> None:
+    """Replace ``path`` with ``text`` atomically (see :func:`atomic_write`)."""
+    with atomic_write(path, "w", fsync=fsync) as f:
+        f.write(text)
+
+
+def remove_temp_files(folder: str | Path, *, recursive: bool = True) -> list[Path]:
+    """Delete temporary files (``.<name>.tmp-<pid>``) under ``folder``; return them.
+
+    Only call this while no other process writes into ``folder`` (hold its
+    :class:`~td3_rl.trainers.run_lock.RunLock`).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    found = folder.rglob(".*.tmp-*") if recursive else folder.glob(".*.tmp-*")
+    removed = []
+    for p in sorted(found):
+        if _TEMP.match(p.name) and p.is_file():
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+                removed.append(p)
+    return removed

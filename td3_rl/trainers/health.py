@@ -1,0 +1,101 @@
+"""Divergence checks: non-finite or exploding numbers are caught before a checkpoint holds them.
+
+:func:`find_divergence` looks at everything a checkpoint saves that a diverging
+run spoils: the loss module's tensors (online and target networks, buffers) must
+be finite and no larger than :data:`PARAMETER_LIMIT` in magnitude, and the
+optimizers' state (Adam's moments) must be finite. A run whose Adam second moment
+overflowed to ``inf`` keeps finite losses while its network stops learning, so the
+losses alone do not tell. The trainer runs the check at the end of a batch before
+any evaluation or checkpoint of it (and every few batches between them), and stops
+the run naming the last checkpoint written before the divergence.
+
+Example:
+    >>> import torch
+    >>> net = torch.nn.Linear(2, 1)
+    >>> opt = torch.optim.Adam(net.parameters())
+    >>> find_divergence(net, [opt]) is None
+    True
+    >>> with torch.no_grad():
+    ...     net.weight[0, 1] = 1e9
+    >>> find_divergence(net, [opt])
+    'weight holds a value of magnitude 1e+09 (limit 1e+06)'
+    >>> net.weight.grad = torch.ones_like(net.weight); net.bias.grad = torch.ones_like(net.bias)
+    >>> opt.step(); opt.state[net.bias]["exp_avg_sq"].fill_(float("inf"))
+    tensor([inf])
+    >>> find_divergence(torch.nn.Identity(), [opt])
+    "optimizer 0's exp_avg_sq of parameter 1 holds inf"
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+
+__all__ = ["PARAMETER_LIMIT", "DivergenceError", "find_divergence"]
+
+# No sane TD3 weight comes near this: initial weights are O(1), and even the last
+# layer of a critic whose Q-values reach 1e5 stays orders of magnitude below it.
+PARAMETER_LIMIT = 1e6
+
+
+class DivergenceError(FloatingPointError):
+    """Training diverged (a NaN/inf or exploding value); nothing of it was checkpointed."""
+
+
+def _max_abs(tensors: list[torch.Tensor]) -> list[float]:
+    """Largest magnitude of each tensor (NaN where it holds a NaN), with one host sync.
+
+    ``aminmax`` per tensor is the cheapest reduction found for this (one pass, NaN
+    propagating): about a millisecond for the 1.6M numbers of a 400-300 run on one core.
+    """
+    tensors = [t.detach() for t in tensors if t.numel()]
+    if not tensors:
+        return []
+    pairs = [torch.aminmax(t) for t in tensors]
+    low = torch.stack([lo.float() for lo, _ in pairs])
+    high = torch.stack([hi.float() for _, hi in pairs])
+    return torch.maximum(low.abs(), high.abs()).cpu().tolist()
+
+
+def _describe(value: float) -> str:
+    return "nan" if value != value else ("inf" if value == float("inf") else f"a value of magnitude {value:.3g}")
+
+
+def find_divergence(
+    module: torch.nn.Module, optimizers: Sequence[Any] = (), *, limit: float = PARAMETER_LIMIT
+) -> str | None:
+    """``None`` when ``module``'s tensors and the optimizers' states are sane, else what is not.
+
+    Args:
+        module: its floating-point ``state_dict`` entries must be finite and at most
+            ``limit`` in magnitude.
+        optimizers: their floating-point state tensors (Adam's ``exp_avg``,
+            ``exp_avg_sq``) must be finite.
+        limit: the largest magnitude a parameter may have.
+
+    Returns:
+        One line naming the first offending tensor, or ``None``.
+    """
+    named = [
+        (k, v)
+        for k, v in module.state_dict(keep_vars=True).items()
+        if torch.is_tensor(v) and v.is_floating_point() and v.numel()
+    ]
+    values = _max_abs([v for _, v in named])
+    for (name, _), value in zip(named, values):
+        if not value <= limit:  # also true for NaN
+            return f"{name} holds {_describe(value)} (limit {limit:.0e})"
+    for i, opt in enumerate(optimizers):
+        state = [
+            (j, key, t)
+            for group in opt.param_groups
+            for j, p in enumerate(group["params"])
+            for key, t in opt.state.get(p, {}).items()
+            if torch.is_tensor(t) and t.is_floating_point() and t.dim() > 0 and t.numel()
+        ]
+        for (j, key, _), value in zip(state, _max_abs([t for _, _, t in state])):
+            if value != value or value == float("inf"):
+                return f"optimizer {i}'s {key} of parameter {j} holds {_describe(value)}"
+    return None

@@ -1,0 +1,103 @@
+"""What a run folder holds, whether it can be written, and clearing it for a fresh start.
+
+A run folder is in one of four states (:func:`folder_state`):
+
+* ``"absent"`` / ``"empty"``: nothing of a run; a fresh run starts in it;
+* ``"unsaved"``: a run's outputs but no checkpoint (it stopped before its first
+  one: a kill, an early divergence, an allocation failure). Nothing in it can be
+  continued, so a fresh run or a resume starts it again from step 0 after
+  :func:`clear_outputs`: the folder is never left needing hand work;
+* ``"saved"``: at least one checkpoint: resume it, or start afresh with
+  ``overwrite`` (which clears the run's outputs first).
+
+Only the files a run writes (:data:`OUTPUTS`) are ever deleted; anything else a
+user keeps in the folder stays.
+
+Example:
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> run = Path(tempfile.mkdtemp())
+    >>> folder_state(run)
+    'empty'
+    >>> _ = (run / "config.json").write_text("{}")
+    >>> _ = (run / "notes.txt").write_text("mine")
+    >>> folder_state(run)
+    'unsaved'
+    >>> [p.name for p in clear_outputs(run)], folder_state(run), (run / "notes.txt").exists()
+    (['config.json'], 'empty', True)
+    >>> check_writable_folder(run / "notes.txt")
+    Traceback (most recent call last):
+    ...
+    td3_rl.trainers.run_folder.RunFolderError: run_dir .../notes.txt is a file, not a folder
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+from td3_rl.trainers.checkpoint import list_checkpoints
+
+__all__ = ["OUTPUTS", "RunFolderError", "folder_state", "clear_outputs", "check_writable_folder"]
+
+# Everything a run writes into its folder (the lock file and a sweep's stdout.log stay).
+OUTPUTS = ("config.json", "evaluations.csv", "logs", "checkpoints", "final.mp4", "replay", "wandb")
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be used: a file, unwritable, on a read-only file system."""
+
+
+def folder_state(run_dir: str | Path) -> str:
+    """``"absent"``, ``"empty"``, ``"unsaved"`` or ``"saved"`` (see the module doc)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return "absent"
+    if list_checkpoints(run_dir):
+        return "saved"
+    return "unsaved" if any((run_dir / name).exists() for name in OUTPUTS) else "empty"
+
+
+def clear_outputs(run_dir: str | Path) -> list[Path]:
+    """Delete the run's own outputs (:data:`OUTPUTS`) from ``run_dir``; return what was deleted."""
+    removed = []
+    for name in OUTPUTS:
+        p = Path(run_dir) / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+        else:
+            continue
+        removed.append(p)
+    return removed
+
+
+def check_writable_folder(path: str | Path, what: str = "run_dir") -> None:
+    """Raise :class:`RunFolderError` unless ``path`` is (or can be created as) a writable folder.
+
+    Checked without writing anything: an existing path must be a folder we may
+    write into; a missing one needs its nearest existing parent to be such a folder.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise RunFolderError(f"{what} {path} is a file, not a folder")
+    probe = path
+    while not probe.exists():
+        if probe == probe.parent:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise RunFolderError(f"{what} {path} cannot be created: {probe} is a file, not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        reason = "is read-only" if _read_only_fs(probe) else "is not writable by this user"
+        where = "" if probe == path else f" (its parent {probe} {reason})"
+        raise RunFolderError(f"{what} {path} cannot be written{where}" + ("" if where else f": the folder {reason}"))
+
+
+def _read_only_fs(path: Path) -> bool:
+    try:
+        return bool(os.statvfs(path).f_flag & os.ST_RDONLY)
+    except (AttributeError, OSError):  # pragma: no cover (not POSIX)
+        return False

@@ -1,0 +1,96 @@
+"""Graceful stops: SIGINT and SIGTERM ask training to stop at the next batch boundary.
+
+While :class:`GracefulStop` is active, the first SIGINT (Ctrl-C) or SIGTERM only
+records the request and prints one line; the training loop finishes the batch
+in flight (collection, its updates, a due evaluation or checkpoint), writes an
+interrupt checkpoint and returns. A second signal raises ``KeyboardInterrupt``
+at once: the batch in flight is dropped and the run resumes from its last
+checkpoint. The previous handlers are restored on exit.
+
+A process started in the background by a script (``cmd &``) inherits SIGINT
+*ignored*; the handler installed here replaces that, so such a run stops on
+SIGINT like any other, and :func:`restore_default_sigint` does the same for a
+whole command.
+
+Example:
+    >>> import os, signal
+    >>> before = signal.getsignal(signal.SIGTERM)
+    >>> with GracefulStop(announce=False) as stop:
+    ...     os.kill(os.getpid(), signal.SIGTERM)
+    ...     stop.requested, stop.name
+    (True, 'SIGTERM')
+    >>> signal.getsignal(signal.SIGTERM) == before
+    True
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from typing import Any
+
+__all__ = ["GracefulStop", "restore_default_sigint", "exit_code"]
+
+_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def exit_code(signum: int | None) -> int:
+    """The shell's exit status for a process stopped by ``signum`` (130 for SIGINT, 143 for SIGTERM)."""
+    return 128 + int(signum if signum is not None else signal.SIGINT)
+
+
+def restore_default_sigint() -> None:
+    """Make Ctrl-C raise ``KeyboardInterrupt`` even when the parent ignored SIGINT (``cmd &``)."""
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+class GracefulStop:
+    """Turn SIGINT/SIGTERM into a stop request; a second signal aborts.
+
+    Outside the main thread (where Python cannot set handlers) it is inactive and
+    :attr:`requested` stays ``False``.
+
+    Args:
+        announce: print one line to stderr when a stop is requested.
+
+    Attributes:
+        requested: whether a signal asked for a stop.
+        signum: the first signal received (``None`` before one).
+    """
+
+    def __init__(self, announce: bool = True) -> None:
+        self.announce = announce
+        self.requested = False
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    @property
+    def name(self) -> str | None:
+        """``"SIGINT"`` or ``"SIGTERM"`` once requested."""
+        return None if self.signum is None else signal.Signals(self.signum).name
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}: aborted at once")
+        self.requested, self.signum = True, signum
+        if self.announce:
+            print(
+                f"td3-rl: {self.name} received: stopping after the batch in flight and writing a checkpoint "
+                "(send it again to abort at once, keeping the last checkpoint)",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    def __enter__(self) -> GracefulStop:
+        if threading.current_thread() is threading.main_thread():
+            for sig in _SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, handler in self._previous.items():
+            # A handler installed from C (None) cannot be put back from Python: use the default.
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+        self._previous.clear()

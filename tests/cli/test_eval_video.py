@@ -1,0 +1,46 @@
+"""``td3-rl eval --video`` on a classic-control task: an MP4 with pygame, one line without it."""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+
+from td3_rl.cli import main
+from td3_rl.trainers.config import TD3Config
+from td3_rl.trainers.training import train
+
+
+@pytest.fixture(scope="module")
+def pendulum_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("pendulum") / "run"
+    cfg = TD3Config(
+        task="Pendulum-v1",
+        total_steps=100,
+        init_random_steps=100,
+        hidden_sizes=(8,),
+        eval_every=0,
+        eval_episodes=1,
+        progress=False,
+        threads=1,
+        run_dir=str(run_dir),
+    )
+    train(cfg)
+    return run_dir
+
+
+def test_eval_video_of_pendulum_writes_an_mp4(pendulum_run, tmp_path, capsys):
+    pytest.importorskip("pygame", reason="classic-control videos need pygame: pip install 'td3_rl[classic-control]'")
+    video = tmp_path / "pendulum.mp4"
+    assert main(["eval", str(pendulum_run), "--episodes", "1", "--video", str(video)]) == 0
+    assert video.stat().st_size > 1000 and f"video: {video}" in capsys.readouterr().out
+
+
+def test_eval_video_without_pygame_is_one_line(pendulum_run, tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pygame", None)  # `import pygame` raises ImportError
+    video = tmp_path / "pendulum.mp4"
+    assert main(["eval", str(pendulum_run), "--episodes", "1", "--video", str(video)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("td3-rl eval: error: cannot render Pendulum-v1: pygame is not installed")
+    assert "\n" not in err and "Traceback" not in err
+    assert not video.exists()
