@@ -26,8 +26,6 @@ Implementations:
      hand-written backward needs the programs, so autograd runs too;
    - ``td3_rl_without_manual_grads`` (also ``td3_rl_autograd``): ``manual_grads=False``,
      autograd's backward on the fused programs;
-   - ``td3_rl_without_workspaces``: every hidden layer gets a fresh tensor
-     instead of a reused buffer;
    - ``td3_rl_without_lean_adam``: stock ``torch.optim.Adam(fused=True)`` (the same
      kernel, parameters and hyperparameters) instead of ``LeanAdam``;
    - ``td3_rl_without_replay_reader``: training batches from ``buffer.sample()``
@@ -36,8 +34,6 @@ Implementations:
      (subnormal floats computed, PyTorch's default);
    - ``td3_rl_without_lean_collector``: ``collector='torchrl'`` (TorchRL's
      ``Collector``) instead of ``TransitionCollector``;
-   - ``td3_rl_with_malloc_tuning``: the one the trainer leaves off, switched on:
-     ``tune_malloc()`` first in the measurement's process.
 
    ``--internals`` runs 1. and every internals row, then prints for each internal
    what it buys (steps/s with it / steps/s without it) and whether that is at
@@ -118,11 +114,6 @@ def _without_fused_program(trainer) -> None:
     trainer.td3.loss._fused_calls = None
 
 
-def _without_workspaces(trainer) -> None:
-    fused = trainer.td3.loss._fused_calls
-    fused.workspaces = dict.fromkeys(fused.workspaces)  # None: a fresh tensor per hidden layer
-
-
 def stock_fused_adam(lean):
     """``torch.optim.Adam(fused=True)`` over ``lean``'s parameter groups, learning rates and
     hyperparameters (checked equal); ``lean`` must not have stepped yet."""
@@ -149,13 +140,6 @@ def _without_replay_reader(trainer) -> None:
     reader.sample = reader.buffer.sample
 
 
-def _tune_malloc() -> None:
-    from td3_rl._fast import allocator
-
-    if not allocator.tune_malloc():
-        raise RuntimeError("tune_malloc() changed nothing here (glibc's mallopt is not available)")
-
-
 _NO_FLUSH = Variant(
     "flush_denormal=False (subnormal floats computed)",
     config={"flush_denormal": False},
@@ -177,17 +161,11 @@ TD3_RL_ROWS: dict[str, Variant] = {
         internal="fused program",
     ),
     "td3_rl_without_manual_grads": _AUTOGRAD,
-    "td3_rl_without_workspaces": Variant(
-        "fresh tensors for every hidden layer", patch=_without_workspaces, internal="workspaces"
-    ),
     "td3_rl_without_lean_adam": Variant("torch.optim.Adam(fused=True)", patch=_without_lean_adam, internal="LeanAdam"),
     "td3_rl_without_replay_reader": Variant("buffer.sample()", patch=_without_replay_reader, internal="replay reader"),
     "td3_rl_without_flush": _NO_FLUSH,
     "td3_rl_without_lean_collector": Variant(
         "collector='torchrl' (torchrl.collectors.Collector)", config={"collector": "torchrl"}, internal="lean collector"
-    ),
-    "td3_rl_with_malloc_tuning": Variant(
-        "tune_malloc() first", before=_tune_malloc, internal="malloc tuning", on_in_row=True
     ),
 }
 # --internals: td3_rl and one row per internal (the aliases td3_rl_autograd / td3_rl_no_flush left out).
@@ -501,9 +479,9 @@ def what_internals_buy(rates: dict[str, list[float]]) -> list[dict[str, Any]]:
 
     Example:
         >>> rows = what_internals_buy({"td3_rl": [100.0, 110.0], "td3_rl_without_lean_adam": [95.0, 100.0],
-        ...                            "td3_rl_with_malloc_tuning": [101.0, 110.0]})
+        ...                            "td3_rl_without_flush": [99.0, 109.0]})
         >>> [(r["internal"], round(r["buys"], 3), r["keep"]) for r in rows]
-        [('LeanAdam', 1.076, True), ('malloc tuning', 1.005, False)]
+        [('LeanAdam', 1.076, True), ('subnormal flushing', 1.01, False)]
     """
     ref = rates["td3_rl"]
     out = []

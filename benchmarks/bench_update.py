@@ -13,7 +13,6 @@ afresh). Run:
 
     .venv/bin/python benchmarks/bench_update.py                 # defaults below
     .venv/bin/python benchmarks/bench_update.py --repeats 9 --updates 200
-    .venv/bin/python benchmarks/bench_update.py --tune-malloc   # glibc keeps freed memory, all rows alike
     .venv/bin/python benchmarks/bench_update.py --isolate       # each measurement in a fresh process
 """
 
@@ -145,18 +144,12 @@ def td3_rl_stock_plumbing_update(hidden: tuple[int, ...], lr: float) -> Callable
     )
 
 
-def td3_rl_fresh_buffers_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
-    """Probe: td3_rl with its two allocation savings undone.
-
-    No workspaces (every hidden layer, forward and backward, gets a fresh tensor) and
-    the activations' backward out of place (``threshold_backward`` / ``tanh_backward``
-    allocating their result) instead of into the incoming gradient.
-    """
+def td3_rl_out_of_place_backward_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
+    """Probe: td3_rl with the activations' backward out of place (``threshold_backward`` /
+    ``tanh_backward`` allocating their result) instead of into the incoming gradient."""
     import td3_rl._fast.manual_grad as mg
 
     step = td3_rl_update(hidden, lr)
-    loss = step.__self__.loss_module
-    loss._fused_calls.workspaces = dict.fromkeys(loss._fused_calls.workspaces)  # None: the fresh-tensor path everywhere
 
     def relu_fresh(g, out, threshold, grad_input):
         return mg._threshold_backward(g, out, threshold)
@@ -164,9 +157,7 @@ def td3_rl_fresh_buffers_update(hidden: tuple[int, ...], lr: float) -> Callable[
     def tanh_fresh(g, out, grad_input):
         return mg._tanh_backward(g, out)
 
-    probe = _patched_during(step, (mg, "_threshold_backward_into", relu_fresh), (mg, "_tanh_backward_into", tanh_fresh))
-    probe.loss = loss  # type: ignore[attr-defined]  # for tests
-    return probe
+    return _patched_during(step, (mg, "_threshold_backward_into", relu_fresh), (mg, "_tanh_backward_into", tanh_fresh))
 
 
 def _patched_during(
@@ -344,7 +335,9 @@ def implementations(args: argparse.Namespace, hidden: tuple[int, ...]) -> dict[s
         rows["td3_rl, foreach Adam (probe)"] = lambda: td3_rl_update(hidden, 1e-3, adam="foreach")
         rows["td3_rl, compiled losses (probe)"] = lambda: td3_rl_update(hidden, 1e-3, compile_losses=True)
         rows["td3_rl, get() and stock zero_grad (probe)"] = lambda: td3_rl_stock_plumbing_update(hidden, 1e-3)
-        rows["td3_rl, fresh buffers (probe)"] = lambda: td3_rl_fresh_buffers_update(hidden, 1e-3)
+        rows["td3_rl, out-of-place activation backward (probe)"] = lambda: td3_rl_out_of_place_backward_update(
+            hidden, 1e-3
+        )
     return rows
 
 
@@ -378,7 +371,7 @@ def _isolated(args: argparse.Namespace, name: str) -> tuple[float, float]:
         "--warmup",
         str(args.warmup),
     ]
-    cmd += ["--tune-malloc"] * args.tune_malloc + ["--bf16"] * args.bf16 + ["--probes"] * args.probes
+    cmd += ["--bf16"] * args.bf16 + ["--probes"] * args.probes
     out = child_result(cmd, name)
     return out["ms"], out["faults"]
 
@@ -404,22 +397,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "and with torch.compile'd losses (which run on autograd): the alternatives",
     )
     p.add_argument(
-        "--tune-malloc",
-        action="store_true",
-        help="call td3_rl.tune_malloc() first: glibc keeps freed memory, for every row alike (no page-fault cycles)",
-    )
-    p.add_argument(
         "--isolate",
         action="store_true",
         help="run every measurement in its own process (each row with its own heap), still alternating",
     )
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    if args.tune_malloc:
-        from td3_rl import tune_malloc
-
-        if not tune_malloc():
-            raise SystemExit("--tune-malloc needs glibc")
     hidden = tuple(args.hidden)
     factories = implementations(args, hidden)
     if args.child:
@@ -446,7 +429,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     med = {k: statistics.median(v) for k, v in times.items()}
     print(
         f"TD3 update, CPU, {args.threads} threads, hidden {hidden}, batch {args.batch}, obs {OBS}, act {ACT}, "
-        f"malloc {'tuned (td3_rl.tune_malloc)' if args.tune_malloc else 'glibc defaults'}"
+        "malloc glibc defaults"
         f"{', each measurement in its own process' if args.isolate else ''}"
     )
     print(f"{args.repeats} alternating repeats x {args.updates} updates; median ms/update (min-max)")

@@ -4,7 +4,6 @@ Prints the operators sorted by self CPU time and their shares grouped as in
 docs/benchmarks.md ("Where the time goes"). Run::
 
     .venv/bin/python benchmarks/profile_update.py            # 2 threads, 30 warm-up + 20 profiled updates
-    .venv/bin/python benchmarks/profile_update.py --tune-malloc   # glibc keeps freed memory
 """
 
 from __future__ import annotations
@@ -33,13 +32,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--warmup", type=int, default=30)
     p.add_argument("--updates", type=int, default=20)
-    p.add_argument("--tune-malloc", action="store_true", help="call td3_rl.tune_malloc() first (no page-fault cycles)")
     args = p.parse_args(argv)
-    if args.tune_malloc:
-        from td3_rl import tune_malloc
-
-        if not tune_malloc():
-            raise SystemExit("--tune-malloc needs glibc")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     step = td3_rl_update((400, 300), 1e-3)

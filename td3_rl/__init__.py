@@ -52,7 +52,6 @@ _INTERNALS = {
     "LeanAdam": "td3_rl._fast.optim",
     "make_optimizers": "td3_rl._fast.optim",
     "UniformBatchReader": "td3_rl._fast.replay_reader",
-    "tune_malloc": "td3_rl._fast.allocator",
     "set_flush_denormal": "td3_rl._fast.denormal",
 }
 

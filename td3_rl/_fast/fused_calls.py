@@ -36,7 +36,6 @@ from torch import nn
 from torch.nn.modules import module as _module_globals
 
 from td3_rl._fast.fused_mlp import MLPProgram
-from td3_rl._fast.workspace import Workspace
 
 __all__ = ["FusedCalls", "carries_hooks"]
 
@@ -49,8 +48,6 @@ GLOBAL_HOOK_ATTRS = (
     "_global_backward_hooks",
     "_global_backward_pre_hooks",
 )
-# The network passes that keep buffers from one update to the next.
-PASSES = ("target_actor", "target_q", "q", "actor", "q1")
 
 
 def carries_hooks(module: nn.Module) -> bool:
@@ -89,10 +86,7 @@ class FusedCalls:
     """The loss's actor and critics as fused MLP programs over its parameter tensors.
 
     Build it with :meth:`build`, which returns None when the networks are not plain
-    MLPs. ``workspaces`` holds one :class:`~td3_rl._fast.workspace.Workspace` per
-    network pass (:data:`PASSES`): the hidden layers of passes that need no autograd
-    graph write into them, so an update allocates less. That makes one loss's calls
-    not thread-safe, as gradients in ``.grad`` already are.
+    MLPs. Every layer's output is a fresh tensor.
     """
 
     def __init__(self, loss: Any, actor: MLPProgram, critic: MLPProgram, matmul_dtype: torch.dtype | None) -> None:
@@ -102,7 +96,6 @@ class FusedCalls:
         self.matmul_dtype = matmul_dtype
         # The modules whose hooks would be skipped: their tree is fixed once read into programs.
         self._hooks = _HookWatch([*loss.actor_network.modules(), *loss.qvalue_network.modules()])
-        self.workspaces = {name: Workspace() for name in PASSES}
 
     @classmethod
     def build(cls, loss: Any, matmul_dtype: torch.dtype | None) -> FusedCalls | None:
@@ -170,23 +163,13 @@ class FusedCalls:
         return start
 
     # ------------------------------------------------------------------- calls
-    def actor(self, params: TensorDictBase, td: TensorDictBase, pass_name: str) -> torch.Tensor:
+    def actor(self, params: TensorDictBase, td: TensorDictBase) -> torch.Tensor:
         program = self.actor_program
-        return program.run(
-            self.actor_input(td),
-            program.tensors(params),
-            dtype=self.matmul_dtype,
-            workspace=self.workspaces.get(pass_name),
-        )
+        return program.run(self.actor_input(td), program.tensors(params), dtype=self.matmul_dtype)
 
-    def critics(self, params: TensorDictBase, td: TensorDictBase, action: torch.Tensor, pass_name: str) -> torch.Tensor:
+    def critics(self, params: TensorDictBase, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
         program = self.critic_program
-        return program.run_ensemble(
-            self.critic_input(td, action),
-            program.tensors(params),
-            dtype=self.matmul_dtype,
-            workspace=self.workspaces.get(pass_name),
-        )
+        return program.run_ensemble(self.critic_input(td, action), program.tensors(params), dtype=self.matmul_dtype)
 
     def first_critic(self, params: TensorDictBase, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
         q1 = [None if t is None else t[:1].clone() for t in self.critic_program.tensors(params, detach=True)]

@@ -34,7 +34,6 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictParams
 from torch import nn
 
-from td3_rl._fast.workspace import Workspace, eager_only
 from td3_rl.modules.networks import MLP, ActorNet, ScaleToBounds, ensemble_linear
 
 __all__ = ["MLPProgram"]
@@ -191,27 +190,21 @@ class MLPProgram:
         """Index of the output layer in :attr:`ops`."""
         return max(i for i, op in enumerate(self.ops) if op.kind == "linear")
 
-    def _evaluate(self, x, tensors, linear, dtype, squash, workspace=None, ensemble=False) -> torch.Tensor:
+    def _evaluate(self, x, tensors, linear, dtype, squash) -> torch.Tensor:
         """Shared body of :meth:`run` / :meth:`run_ensemble`.
 
         With ``dtype`` (e.g. ``torch.bfloat16``) every linear layer but the last runs
         in that dtype on casts of the fp32 parameters (autograd takes the gradients
-        back to fp32); the output layer and what follows stay fp32. With a
-        ``workspace``, the hidden layers that autograd does not track write into its
-        buffers (the output is always a fresh tensor).
+        back to fp32); the output layer and what follows stay fp32.
         """
         it = iter(tensors)
         last = self._last_linear
-        workspace = eager_only(workspace)
         h = x
         fresh = False  # h is a linear layer's new output that autograd does not track
         for i, op in enumerate(self.ops):
             if op.kind == "linear":
                 h, w, b = cast_operands(h, next(it), next(it), dtype, dtype is not None and i == last)
-                if workspace is not None and i != last and not _tracked(h, w, b):
-                    h = workspace.linear(("run", i), h, w, b, ensemble)
-                else:
-                    h = linear(h, w, b)
+                h = linear(h, w, b)
                 fresh = not h.requires_grad
             elif op.kind == "act":
                 # In place when nothing will read h again (e.g. the target networks under no_grad):
@@ -230,27 +223,23 @@ class MLPProgram:
         x: torch.Tensor,
         tensors: Sequence[torch.Tensor | None],
         dtype: torch.dtype | None = None,
-        workspace: Workspace | None = None,
     ) -> torch.Tensor:
         """One network: ``x`` is ``[B, in]``, tensors unstacked. Returns ``[B, out]``.
 
         ``dtype``: run the hidden layers' matrix products in this dtype (see :meth:`_evaluate`).
-        ``workspace``: reuse its buffers for hidden layers that need no graph (see
-        :mod:`td3_rl._fast.workspace`).
         """
-        return self._evaluate(x, tensors, F.linear, dtype, torch.addcmul, workspace)
+        return self._evaluate(x, tensors, F.linear, dtype, torch.addcmul)
 
     def run_ensemble(
         self,
         x: torch.Tensor,
         tensors: Sequence[torch.Tensor | None],
         dtype: torch.dtype | None = None,
-        workspace: Workspace | None = None,
     ) -> torch.Tensor:
         """``N`` networks with stacked tensors (leading dim N) on a shared ``[B, in]`` input.
 
         Returns ``[N, B, out]``. The first linear layer is one ``[B, in] x [in, N*out]``
-        GEMM; later layers are batched GEMMs. ``workspace`` as in :meth:`run`.
+        GEMM; later layers are batched GEMMs.
         """
         return self._evaluate(
             x,
@@ -258,11 +247,4 @@ class MLPProgram:
             ensemble_linear,
             dtype,
             lambda loc, t, scale: torch.addcmul(loc.unsqueeze(-2), t, scale.unsqueeze(-2)),
-            workspace,
-            True,
         )
-
-
-def _tracked(*tensors: torch.Tensor | None) -> bool:
-    """Whether autograd would record an op on these tensors."""
-    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)

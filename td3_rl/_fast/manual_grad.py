@@ -43,7 +43,6 @@ import torch
 import torch.nn.functional as F
 
 from td3_rl._fast.fused_mlp import _INPLACE, MLPProgram, cast_operands
-from td3_rl._fast.workspace import Workspace, eager_only
 from td3_rl.modules.networks import ensemble_linear
 
 __all__ = ["Tape", "supports", "forward_with_tape", "backward_from_tape", "small_loss_and_grad", "accumulate_grads"]
@@ -83,7 +82,6 @@ def forward_with_tape(
     tensors: Sequence[torch.Tensor | None],
     ensemble: bool = False,
     dtype: torch.dtype | None = None,
-    workspace: Workspace | None = None,
 ) -> tuple[torch.Tensor, Tape]:
     """Run ``program`` without autograd and record its tape.
 
@@ -98,18 +96,13 @@ def forward_with_tape(
             ``torch.bfloat16``) on casts of the parameters, as
             :meth:`MLPProgram.run` does; the backward then makes those layers'
             gradients in that dtype and returns them in the parameters' dtype.
-        workspace: write the hidden layers into its buffers instead of fresh
-            tensors. The tape then holds those buffers: it is valid until the next
-            pass that uses the same workspace. The output is always fresh.
 
     Returns:
         ``(output, tape)``; the output is detached from any graph.
     """
-    workspace = eager_only(workspace)
     tape = Tape(ensemble, [None if t is None else t.detach() for t in tensors], x.dtype)
     it = iter(tape.tensors)
-    output_layer = program._last_linear
-    last = output_layer if dtype is not None else -1
+    last = program._last_linear if dtype is not None else -1
     # owned: h is a fresh buffer that nothing saved, so an activation may overwrite it in place.
     h, owned = x.detach(), False
     with torch.no_grad():
@@ -118,10 +111,7 @@ def forward_with_tape(
                 h, w, b = cast_operands(h, next(it), next(it), dtype, i == last)
                 cast = w if dtype is not None and i != last else None  # the weight's cast, for the backward
                 tape.saved.append((h, cast))
-                if workspace is not None and i != output_layer:
-                    h = workspace.linear(("forward", i), h, w, b, ensemble)
-                else:
-                    h = ensemble_linear(h, w, b) if ensemble else F.linear(h, w, b)
+                h = ensemble_linear(h, w, b) if ensemble else F.linear(h, w, b)
                 owned = True
             elif op.kind == "act":
                 h = _INPLACE[op.fn](h) if owned else op.fn(h)
@@ -144,7 +134,6 @@ def backward_from_tape(
     grad_output: torch.Tensor,
     need_input_grad: bool = False,
     need_param_grads: bool = True,
-    workspace: Workspace | None = None,
 ) -> tuple[torch.Tensor | None, list[torch.Tensor | None]]:
     """The gradients of ``Σ grad_output · output`` w.r.t. the input and the tensors.
 
@@ -156,15 +145,12 @@ def backward_from_tape(
             ensemble input).
         need_param_grads: return the linear layers' weight and bias gradients
             (False: only the input gradient is made, e.g. through a frozen critic).
-        workspace: make the gradients between hidden layers in its buffers. The
-            returned gradients are always fresh tensors.
 
     Returns:
         ``(grad_x or None, grads)`` with ``grads`` in the tensors' order; None for the
         squash's ``loc``/``scale``, a missing bias, or everything when
         ``need_param_grads`` is False.
     """
-    workspace = eager_only(workspace)
     tensors = tape.tensors
     grads: list[torch.Tensor | None] = [None] * len(tensors)
     slot = len(tensors)
@@ -201,11 +187,7 @@ def backward_from_tape(
                     grads[slot], grads[slot + 1] = gw.to(w.dtype), (None if gb is None else gb.to(b.dtype))
                 if i == first_linear and not need_input_grad:
                     return None, grads
-                w_used = w if cast is None else cast
-                if workspace is not None and i != first_linear:  # feeds the next activation's backward
-                    g = workspace.matmul(("backward", i), g, w_used)
-                else:
-                    g = _linear_input_grad(g, w_used, h, tape.ensemble)
+                g = _linear_input_grad(g, w if cast is None else cast, h, tape.ensemble)
                 owned = True
     return g.to(tape.input_dtype), grads
 

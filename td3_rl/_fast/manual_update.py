@@ -85,7 +85,7 @@ def value_loss_with_grads(loss: Any, tensordict: TensorDictBase) -> tuple[torch.
     target, next_value = loss.td_target(tensordict)
     target = target.reshape(-1)  # [B]
     act = tensordict.get(loss.tensor_keys.action)
-    program, ws = fused.critic_program, fused.workspaces["q"]
+    program = fused.critic_program
     params = program.tensors(loss.qvalue_network_params)
     q, tape = manual_grad.forward_with_tape(
         program,
@@ -93,7 +93,6 @@ def value_loss_with_grads(loss: Any, tensordict: TensorDictBase) -> tuple[torch.
         params,
         ensemble=True,
         dtype=fused.matmul_dtype,
-        workspace=ws,
     )
     q = q.squeeze(-1)  # [N, B]
     diff = q - target
@@ -105,7 +104,7 @@ def value_loss_with_grads(loss: Any, tensordict: TensorDictBase) -> tuple[torch.
         dq = diff.mul_(2.0 * scale)
     else:
         value, dq = manual_grad.small_loss_and_grad(q, lambda p: loss.critic_loss(p, target, tensordict))
-    _, grads = manual_grad.backward_from_tape(program, tape, dq.unsqueeze(-1), workspace=ws)
+    _, grads = manual_grad.backward_from_tape(program, tape, dq.unsqueeze(-1))
     manual_grad.accumulate_grads(params, grads)
     return value, loss.value_metadata(q, td_error, target, next_value, batch_shape)
 
@@ -121,13 +120,11 @@ def actor_loss_with_grads(loss: Any, tensordict: TensorDictBase) -> tuple[torch.
     batch_shape = tensordict.batch_size
     actor, critic = fused.actor_program, fused.critic_program
     actor_params = actor.tensors(loss.actor_network_params)
-    actor_ws, q1_ws = fused.workspaces["actor"], fused.workspaces["q1"]
     action, actor_tape = manual_grad.forward_with_tape(
         actor,
         fused.actor_input(tensordict),
         actor_params,
         dtype=fused.matmul_dtype,
-        workspace=actor_ws,
     )
     q1_tensors = [None if t is None else t[0] for t in critic.tensors(loss.qvalue_network_params, detach=True)]
     q1, critic_tape = manual_grad.forward_with_tape(
@@ -135,7 +132,6 @@ def actor_loss_with_grads(loss: Any, tensordict: TensorDictBase) -> tuple[torch.
         fused.critic_input(tensordict, action),
         q1_tensors,
         dtype=fused.matmul_dtype,
-        workspace=q1_ws,
     )
     q1 = q1.reshape(-1)  # [B]
     scale = loss.plain_reduction_scale(tensordict)
@@ -145,10 +141,10 @@ def actor_loss_with_grads(loss: Any, tensordict: TensorDictBase) -> tuple[torch.
     else:
         value, dq1 = manual_grad.small_loss_and_grad(q1, lambda p: loss.reduce(-p.reshape(batch_shape), tensordict))
     dx, _ = manual_grad.backward_from_tape(
-        critic, critic_tape, dq1.unsqueeze(-1), need_input_grad=True, need_param_grads=False, workspace=q1_ws
+        critic, critic_tape, dq1.unsqueeze(-1), need_input_grad=True, need_param_grads=False
     )
     start = fused.action_column(tensordict)
     d_action = dx[:, start : start + action.shape[-1]]
-    _, grads = manual_grad.backward_from_tape(actor, actor_tape, d_action, workspace=actor_ws)
+    _, grads = manual_grad.backward_from_tape(actor, actor_tape, d_action)
     manual_grad.accumulate_grads(actor_params, grads)
     return value, {"state_action_value_actor": q1.reshape(batch_shape)}

@@ -186,17 +186,13 @@ def make_critic(
     )
 
 
-def ensemble_linear(
-    h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, out: torch.Tensor | None = None
-) -> torch.Tensor:
+def ensemble_linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
     """One linear layer of ``N`` stacked networks: ``[B, in]`` (shared) or ``[N, B, in]`` -> ``[N, B, out]``.
 
     Args:
         h: the layer input, shared by all members (2-D) or one per member (3-D).
         w: ``[N, out, in]`` (``nn.Linear`` layout, stacked).
         b: ``[N, out]`` or None.
-        out: write the result here (no autograd): ``[B, N * out]`` for a shared
-            input, ``[N, B, out]`` otherwise (see :class:`~td3_rl._fast.workspace.Workspace`).
 
     On a shared input this is one wide GEMM over the members' concatenated weights;
     otherwise a batched GEMM.
@@ -204,25 +200,19 @@ def ensemble_linear(
     n, out_f, in_f = w.shape
     if h.dim() == 2:
         wide = w.reshape(n * out_f, in_f).t()
-        flat = torch.mm(h, wide, out=out) if b is None else torch.addmm(b.reshape(-1), h, wide, out=out)
+        flat = torch.mm(h, wide) if b is None else torch.addmm(b.reshape(-1), h, wide)
         return flat.view(h.shape[0], n, out_f).transpose(0, 1)
-    if (
-        out is None
-        and torch.is_grad_enabled()
-        and (h.requires_grad or w.requires_grad or (b is not None and b.requires_grad))
-    ):
+    if torch.is_grad_enabled() and (h.requires_grad or w.requires_grad or (b is not None and b.requires_grad)):
         if torch._C._are_functorch_transforms_active():
             return _BatchedLinearVmap.apply(h, w, b)
         return _BatchedLinear.apply(h, w, b)
-    return _batched_linear(h, w, b, out)
+    return _batched_linear(h, w, b)
 
 
-def _batched_linear(
-    h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, out: torch.Tensor | None = None
-) -> torch.Tensor:
+def _batched_linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
     if b is None:
-        return torch.bmm(h, w.transpose(1, 2), out=out)
-    return torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2), out=out)
+        return torch.bmm(h, w.transpose(1, 2))
+    return torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))
 
 
 def _batched_linear_grads(ctx, g: torch.Tensor):

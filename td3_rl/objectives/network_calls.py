@@ -9,14 +9,11 @@ offers the same three calls on plain MLPs and computes the same numbers.
 
 The three calls (``td`` is the batch, or its ``"next"`` sub-TensorDict):
 
-* ``actor(params, td, pass_name) -> [B, act]``;
-* ``critics(params, td, action, pass_name) -> [N, B, 1]``, all N critics;
+* ``actor(params, td) -> [B, act]``;
+* ``critics(params, td, action) -> [N, B, 1]``, all N critics;
 * ``first_critic(params, td, action) -> [B, 1]``, Q_1 on a detached *copy* of its
   parameters (the critic optimizer may step before the actor loss is
   backpropagated, and the critics must get no gradient from it).
-
-``pass_name`` names the network pass (``"target_actor"``, ``"target_q"``, ``"q"``,
-``"actor"``) for backends that keep per-pass buffers; this one ignores it.
 
 Example:
     >>> import torch
@@ -28,8 +25,8 @@ Example:
     ...                action_spec=spec, fast_path=False)
     >>> calls = TensorDictCalls(loss)
     >>> td = TensorDict({"observation": torch.randn(4, 3)}, [4])
-    >>> a = calls.actor(loss.actor_network_params, td, "actor")
-    >>> calls.critics(loss.qvalue_network_params, td, a, "q").shape
+    >>> a = calls.actor(loss.actor_network_params, td)
+    >>> calls.critics(loss.qvalue_network_params, td, a).shape
     torch.Size([2, 4, 1])
 """
 
@@ -88,7 +85,7 @@ class TensorDictCalls:
             if unravel_key(key) not in [unravel_key(k) for k in found]:
                 raise KeyError(message.format(found=list(found), key=key))
 
-    def actor(self, params: TensorDictBase, td: TensorDictBase, pass_name: str) -> torch.Tensor:
+    def actor(self, params: TensorDictBase, td: TensorDictBase) -> torch.Tensor:
         module = self.loss.actor_network
         td = td.select(*module.in_keys, strict=False)
         with params.to_module(module):
@@ -96,7 +93,7 @@ class TensorDictCalls:
         a = td.get(self.loss.tensor_keys.action)
         return a.reshape(-1, a.shape[-1])
 
-    def critics(self, params: TensorDictBase, td: TensorDictBase, action: torch.Tensor, pass_name: str) -> torch.Tensor:
+    def critics(self, params: TensorDictBase, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
         module, keys = self.loss.qvalue_network, self.loss.tensor_keys
         td = td.select(*module.in_keys, strict=False)
         td = td.reshape(-1) if td.batch_dims != 1 else td
@@ -111,4 +108,4 @@ class TensorDictCalls:
         return torch.vmap(call, (0, None), randomness="different")(params, td)
 
     def first_critic(self, params: TensorDictBase, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
-        return self.critics(params[:1].detach().clone(), td, action, "q1")[0]
+        return self.critics(params[:1].detach().clone(), td, action)[0]

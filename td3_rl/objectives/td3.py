@@ -290,10 +290,10 @@ class TD3Loss(LossModule):
         with torch.no_grad():
             # Target policy smoothing: clipped noise, scaled to the action range.
             noise = (eps * self.policy_noise).clamp_(-self.noise_clip, self.noise_clip).mul_(self.action_scale)
-            next_action = calls.actor(self.target_actor_network_params, next_td, "target_actor")
+            next_action = calls.actor(self.target_actor_network_params, next_td)
             next_action = torch.clamp(next_action + noise, self.min_action, self.max_action)
             # Clipped double-Q: the min over every target critic.
-            q_next = calls.critics(self.target_qvalue_network_params, next_td, next_action, "target_q")
+            q_next = calls.critics(self.target_qvalue_network_params, next_td, next_action)
             next_value = q_next.min(0).values if q_next.shape[0] > 1 else q_next[0]  # [B, 1]
             return self._bootstrap(tensordict, next_value), next_value.reshape(tensordict.batch_size)
 
@@ -325,7 +325,7 @@ class TD3Loss(LossModule):
         target, next_value = self.td_target(tensordict)
         target = target.reshape(-1)
         act = tensordict.get(self.tensor_keys.action)
-        q = self.calls.critics(self.qvalue_network_params, tensordict, act.reshape(-1, act.shape[-1]), "q")
+        q = self.calls.critics(self.qvalue_network_params, tensordict, act.reshape(-1, act.shape[-1]))
         q = q.squeeze(-1)  # [N, B]
         loss = self.critic_loss(q, target, tensordict)
         with torch.no_grad():
@@ -338,7 +338,7 @@ class TD3Loss(LossModule):
         Returns:
             ``(loss, metadata)`` with ``state_action_value_actor`` ``[*batch]`` (Q_1).
         """
-        action = self.calls.actor(self.actor_network_params, tensordict, "actor")
+        action = self.calls.actor(self.actor_network_params, tensordict)
         q1 = self.calls.first_critic(self.qvalue_network_params, tensordict, action)
         q1 = q1.squeeze(-1).reshape(tensordict.batch_size)
         return self.reduce(-q1, tensordict), {"state_action_value_actor": q1.detach()}

@@ -93,7 +93,9 @@ __all__ = [
     "load_buffer_state",
 ]
 
-FORMAT = "td3_rl.trainers.checkpoint"
+# The payload tag of every checkpoint: a file-format constant, kept as the first release wrote
+# it so that runs saved before the package was laid out by tier still load.
+FORMAT = "td3_rl.checkpoint"
 VERSION = 1
 KINDS = ("periodic", "interrupt")
 _PREFIX = {"periodic": "step_", "interrupt": "interrupt_step_"}

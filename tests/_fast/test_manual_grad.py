@@ -302,3 +302,47 @@ def _replay_with_autograd(prog, x, leaves, ensemble):
         else:
             h = op.fn(h)
     return h
+
+
+@pytest.mark.parametrize("matmul_dtype", [None, torch.bfloat16])
+def test_what_an_update_returns_survives_the_next_update(matmul_dtype):
+    """Losses, metadata and .grad of one update are untouched by the next (the in-place
+    activations work only on buffers a pass made)."""
+    low, high = BOUNDS["asymmetric"]
+    loss = build(low, high, matmul_dtype=matmul_dtype)
+    assert manual_update.supports(loss)
+    batch = make_batch(low, high)
+    torch.manual_seed(3)
+    q_loss, q_meta = manual_update.value_loss_with_grads(loss, batch.clone())
+    a_loss, a_meta = manual_update.actor_loss_with_grads(loss, batch.clone())
+    kept = [q_loss, a_loss, *q_meta.values(), *a_meta.values()] + [
+        p.grad for p in loss.parameters() if p.grad is not None
+    ]
+    copies = [t.clone() for t in kept]
+    for p in loss.parameters():
+        p.grad = None
+    other = make_batch(low, high, seed=2)
+    manual_update.value_loss_with_grads(loss, other)
+    manual_update.actor_loss_with_grads(loss, other)
+    assert all(torch.equal(t, c) for t, c in zip(kept, copies))
+
+
+def test_a_compiled_hand_written_update_matches_the_eager_one():
+    """A user's torch.compile around the *_with_grads calls traces them and gives the same numbers."""
+    low, high = BOUNDS["unit"]
+    eager, compiled = build(low, high), build(low, high)
+    batch = make_batch(low, high)
+
+    def update(loss):
+        torch.manual_seed(0)
+        q_loss, _ = manual_update.value_loss_with_grads(loss, batch.clone())
+        a_loss, _ = manual_update.actor_loss_with_grads(loss, batch.clone())
+        return q_loss, a_loss
+
+    ref = update(eager)
+    got = torch.compile(update, backend="eager")(compiled)
+    assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-6) for a, b in zip(ref, got))
+    for p, q in zip(eager.parameters(), compiled.parameters()):
+        assert (p.grad is None) == (q.grad is None)
+        if p.grad is not None:
+            assert torch.allclose(p.grad, q.grad, rtol=1e-4, atol=1e-6)

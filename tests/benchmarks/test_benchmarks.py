@@ -30,7 +30,7 @@ def test_bench_update_prints_every_row_and_the_ratios():
     try:
         with contextlib.redirect_stdout(out):
             med = bench_update.main(
-                "--hidden 16 16 --batch 8 --updates 2 --repeats 1 --warmup 1 --threads 1 --bf16 --tune-malloc".split()
+                "--hidden 16 16 --batch 8 --updates 2 --repeats 1 --warmup 1 --threads 1 --bf16".split()
             )
     finally:
         torch.set_num_threads(threads)
@@ -45,7 +45,7 @@ def test_bench_update_prints_every_row_and_the_ratios():
     }
     assert all(v > 0 for v in med.values())
     assert "td3_rl / this" in out.getvalue() and "faults/update" in out.getvalue()
-    assert "malloc tuned" in out.getvalue()
+    assert "malloc glibc defaults" in out.getvalue()
 
 
 def _run_beside_td3_rl(make_probe, exact: bool):
@@ -74,15 +74,12 @@ def test_stock_plumbing_probe_runs_the_same_update_and_restores_the_shortcuts():
     assert (fused._direct_leaves, LeanAdam.zero_grad) == kept
 
 
-def test_fresh_buffers_probe_runs_the_same_update_without_workspaces_and_restores_the_kernels():
+def test_out_of_place_backward_probe_runs_the_same_update_and_restores_the_kernels():
     import td3_rl._fast.manual_grad as mg
 
     kept = (mg._threshold_backward_into, mg._tanh_backward_into)
-    # equal up to the order of one bias-gradient sum (the gradient's memory layout differs)
-    shipped, probe = _run_beside_td3_rl(bench_update.td3_rl_fresh_buffers_update, exact=False)
+    _run_beside_td3_rl(bench_update.td3_rl_out_of_place_backward_update, exact=True)  # the same math, bit for bit
     assert (mg._threshold_backward_into, mg._tanh_backward_into) == kept
-    assert all(ws is None for ws in probe.loss._fused_calls.workspaces.values())
-    assert sum(ws.nbytes() for ws in shipped.__self__.loss_module._fused_calls.workspaces.values()) > 0
 
 
 def test_batched_linear_matches_autograd_bmm_with_contiguous_weight_grads():
@@ -262,7 +259,6 @@ def _internals_on(trainer) -> set[str]:
     on = {
         "fused program": fused is not None and loss.calls is fused,
         "hand-written backward": hook.manual_grads is not False and manual_update.supports(loss),
-        "workspaces": fused is not None and all(ws is not None for ws in fused.workspaces.values()),
         "LeanAdam": all(type(o) is LeanAdam for o in (hook.critic_optimizer, hook.actor_optimizer)),
         "replay reader": getattr(reader.sample, "__func__", None) is type(reader).sample,
         "subnormal flushing": run.config.flush_denormal,
@@ -274,7 +270,6 @@ def _internals_on(trainer) -> set[str]:
 ALL_INTERNALS = {
     "fused program",
     "hand-written backward",
-    "workspaces",
     "LeanAdam",
     "replay reader",
     "subnormal flushing",
@@ -284,10 +279,9 @@ ALL_INTERNALS = {
 # row computes the same numbers, "close" where float rounding differs, None where the
 # runs differ by design.
 _ROWS = {
-    # The reference calls have no hand-written backward and no workspaces.
-    "td3_rl_without_fused_program": ({"fused program", "hand-written backward", "workspaces"}, "close"),
+    # The reference calls have no hand-written backward.
+    "td3_rl_without_fused_program": ({"fused program", "hand-written backward"}, "close"),
     "td3_rl_without_manual_grads": ({"hand-written backward"}, "close"),
-    "td3_rl_without_workspaces": ({"workspaces"}, "close"),  # one bias-gradient sum in another order
     "td3_rl_without_lean_adam": ({"LeanAdam"}, "exact"),  # the same fused kernel
     "td3_rl_without_replay_reader": ({"replay reader"}, "exact"),  # the same batches
     "td3_rl_without_flush": ({"subnormal flushing"}, "exact"),  # no weight moves (tests/_fast/test_optim.py)
@@ -300,12 +294,11 @@ def shipped_actor(tmp_path_factory):
     """td3_rl's row as it ships (every internal on): its actor's parameters after the tiny run."""
     trainer, on = _train_row("td3_rl", tmp_path_factory.mktemp("td3_rl") / "run")
     assert on == ALL_INTERNALS and trainer.td3.batch_reader.is_direct()  # a uniform in-memory buffer
-    assert sum(ws.nbytes() for ws in trainer.td3.loss._fused_calls.workspaces.values()) > 0
     return [p.detach().clone() for p in trainer.td3.loss.actor_network_params.values(True, True)]
 
 
 def test_bench_train_internal_rows_cover_every_internal():
-    assert set(_ROWS) | {"td3_rl_with_malloc_tuning"} == set(bench_train.INTERNAL_ROWS)
+    assert set(_ROWS) == set(bench_train.INTERNAL_ROWS)
 
 
 @pytest.mark.parametrize("variant", list(_ROWS))
@@ -322,43 +315,12 @@ def test_bench_train_internal_row_undoes_exactly_its_internal(variant, tmp_path,
         assert all(p is q for p, q in zip(hook.critic_optimizer.param_groups[0]["params"], params))
     if variant == "td3_rl_without_replay_reader":
         assert trainer.td3.batch_reader.sample == trainer.td3.replay_buffer.sample
-    if variant == "td3_rl_without_workspaces":  # nothing made them again while training
-        assert all(ws is None for ws in trainer.td3.loss._fused_calls.workspaces.values())
     actor = [p.detach() for p in trainer.td3.loss.actor_network_params.values(True, True)]
     if same_run == "exact":
         assert all(torch.equal(a, b) for a, b in zip(actor, shipped_actor))
     elif same_run == "close":
         for a, b in zip(actor, shipped_actor):
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
-
-
-def test_bench_train_malloc_row_tunes_malloc_before_building(tmp_path, monkeypatch):
-    from td3_rl._fast import allocator
-
-    calls = []
-    monkeypatch.setattr(allocator, "tune_malloc", lambda: calls.append("tuned") or True)
-    threads = torch.get_num_threads()
-    try:
-        trainer = bench_train.build_td3_rl(
-            "td3_rl_with_malloc_tuning",
-            random_steps=100,
-            steps=100,
-            buffer=1000,
-            frames_per_batch=50,
-            run_dir=tmp_path / "run",
-            task="Pendulum-v1",
-            hidden=(32, 32),
-            batch=32,
-            threads=1,
-        )
-        trainer.td3.eval_env.close()
-    finally:
-        torch.set_num_threads(threads)
-    assert calls == ["tuned"]
-    assert _internals_on(trainer) == ALL_INTERNALS
-    monkeypatch.setattr(allocator, "tune_malloc", lambda: False)
-    with pytest.raises(RuntimeError, match="changed nothing"):
-        bench_train.TD3_RL_ROWS["td3_rl_with_malloc_tuning"].before()
 
 
 def test_bench_train_rows_keep_their_names_and_aliases():
@@ -369,11 +331,9 @@ def test_bench_train_rows_keep_their_names_and_aliases():
     assert {rows[r].internal for r in bench_train.INTERNAL_ROWS} == {
         "fused program",
         "hand-written backward",
-        "workspaces",
         "LeanAdam",
         "replay reader",
         "subnormal flushing",
-        "malloc tuning",
         "lean collector",
     }
     assert all(r.startswith(("td3_rl_without_", "td3_rl_with_")) for r in bench_train.INTERNAL_ROWS)
@@ -397,7 +357,7 @@ def test_bench_train_stock_fused_adam_copies_groups_and_refuses_a_stepped_optimi
 
 def test_bench_train_internals_alternates_the_rows_and_prints_what_each_buys(monkeypatch):
     rates = {row: 100.0 for row in bench_train.INTERNAL_ROWS}
-    rates.update(td3_rl=100.0, td3_rl_without_fused_program=80.0, td3_rl_with_malloc_tuning=101.0)
+    rates.update(td3_rl=100.0, td3_rl_without_fused_program=80.0)
     calls = []
 
     def fake_measure(impl, args, buffer=None):
@@ -413,7 +373,6 @@ def test_bench_train_internals_alternates_the_rows_and_prints_what_each_buys(mon
     assert {impl for impl, _ in med} == set(rows)
     text = out.getvalue()
     assert "| fused program | td3_rl_without_fused_program |" in text and "| 1.250 | 1.250 | yes |" in text
-    assert "| malloc tuning | td3_rl_with_malloc_tuning | td3_rl as it ships | 1.010 | 1.010 | no |" in text
     assert "fused program alone (both on autograd): without_manual_grads / without_fused_program = 1.250" in text
     figures = bench_train.what_internals_buy({impl: [rates[impl]] * 2 for impl in rows})
     assert [f["internal"] for f in figures if f["keep"]] == ["fused program"]

@@ -223,3 +223,10 @@ def test_replay_buffer_round_trip_stores_only_written_rows(tmp_path, storage, fi
     loaded.extend(rows(150, 5000))
     assert len(loaded) == len(saved) and loaded.storage._storage.batch_size == torch.Size([1000])
     torch.testing.assert_close(loaded.storage[: len(saved)]["observation"], saved.storage[: len(saved)]["observation"])
+
+
+def test_the_format_tag_is_the_one_older_runs_carry():
+    """Runs saved before the package moved to tiers carry this tag; changing it strands them."""
+    from td3_rl.trainers import checkpoint
+
+    assert checkpoint.FORMAT == "td3_rl.checkpoint"
