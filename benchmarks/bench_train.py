@@ -90,18 +90,13 @@ class Variant:
         what: the change, for the tables.
         config: ``TD3Config`` fields set differently.
         patch: applied to the built trainer, before it trains.
-        before: run first, before anything is built (process-wide settings).
         internal: the speed internal this row measures, if it is one.
-        on_in_row: the row switches ``internal`` on (the trainer leaves it off), so
-            what it buys is this row over ``td3_rl``, not ``td3_rl`` over this row.
     """
 
     what: str
     config: dict[str, Any] = field(default_factory=dict)
     patch: Callable[[Any], None] | None = None
-    before: Callable[[], None] | None = None
     internal: str | None = None
-    on_in_row: bool = False
 
 
 def _compile_losses(trainer) -> None:
@@ -169,9 +164,7 @@ TD3_RL_ROWS: dict[str, Variant] = {
     ),
 }
 # --internals: td3_rl and one row per internal (the aliases td3_rl_autograd / td3_rl_no_flush left out).
-INTERNAL_ROWS = tuple(
-    name for name, v in TD3_RL_ROWS.items() if v.internal and name.startswith(("td3_rl_without_", "td3_rl_with_"))
-)
+INTERNAL_ROWS = tuple(name for name, v in TD3_RL_ROWS.items() if v.internal and name.startswith("td3_rl_without_"))
 
 
 def build_td3_rl(
@@ -192,8 +185,6 @@ def build_td3_rl(
     from td3_rl.trainers.training import build_trainer
 
     row = TD3_RL_ROWS[variant]
-    if row.before is not None:
-        row.before()
     settings = {
         "task": task,
         "total_steps": random_steps + steps,
@@ -489,13 +480,13 @@ def what_internals_buy(rates: dict[str, list[float]]) -> list[dict[str, Any]]:
         variant = TD3_RL_ROWS.get(name)
         if name == "td3_rl" or variant is None or variant.internal is None:
             continue
-        with_, without = (row_rates, ref) if variant.on_in_row else (ref, row_rates)
+        with_, without = ref, row_rates  # every row switches its internal off
         buys = statistics.median(a / b for a, b in zip(with_, without))
         out.append(
             {
                 "internal": variant.internal,
                 "row": name,
-                "without": "td3_rl as it ships" if variant.on_in_row else variant.what,
+                "without": variant.what,
                 "buys": buys,
                 "buys_of_medians": statistics.median(with_) / statistics.median(without),
                 "keep": buys >= KEEP_AT,
@@ -540,7 +531,7 @@ def main(argv: list[str] | None = None) -> dict[tuple[str, int], float] | None:
         default=list(DEFAULT_IMPLS),
         help="implementations to run (default: the four fp32 ones; add td3_rl_bf16 for config matmul_dtype='bfloat16', "
         "td3_rl_compile for TD3Loss.compile_losses(), td3_rl_no_flush for flush_denormal=False, "
-        "td3_rl_autograd for manual_grads=False, or any td3_rl_without_* / td3_rl_with_* internals row)",
+        "td3_rl_autograd for manual_grads=False, or any td3_rl_without_* internals row)",
     )
     rows.add_argument(
         "--internals",
