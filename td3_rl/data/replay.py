@@ -22,16 +22,13 @@ Example:
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any
 
 import torch
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import PrioritizedSampler, RandomSampler
 
-if TYPE_CHECKING:
-    from td3_rl.trainers.config import TD3Config
-
-__all__ = ["make_replay_buffer", "prioritized_available", "TorchSeededPrioritizedSampler", "PRIORITY_KEY"]
+__all__ = ["make_replay_buffer", "prioritized_available", "TorchSeededPrioritizedSampler", "PRIORITY_KEY", "DEFAULTS"]
 
 PRIORITY_KEY = "td_error"
 
@@ -69,8 +66,30 @@ class TorchSeededPrioritizedSampler(PrioritizedSampler):
         self._explicit_rng = value
 
 
+# The config fields a config-like first argument of make_replay_buffer is read from.
+_CONFIG_FIELDS = {
+    "capacity": "buffer_size",
+    "batch_size": "batch_size",
+    "storage": "buffer_storage",
+    "prioritized": "prioritized",
+    "alpha": "priority_alpha",
+    "beta": "priority_beta",
+    "device": "device",
+}
+# Without a config: TD3Config's defaults (tests/data/test_replay.py keeps the two equal).
+DEFAULTS = {
+    "capacity": 1_000_000,
+    "batch_size": 100,
+    "storage": "memory",
+    "prioritized": False,
+    "alpha": 0.6,
+    "beta": 0.4,
+    "device": "cpu",
+}
+
+
 def make_replay_buffer(
-    config: TD3Config | None = None,
+    config: Any = None,
     *,
     capacity: int | None = None,
     batch_size: int | None = None,
@@ -83,20 +102,22 @@ def make_replay_buffer(
 ) -> TensorDictReplayBuffer:
     """A replay buffer for flat ``[N]`` transitions.
 
-    Every keyword overrides the matching config field; without a config the
-    defaults of :class:`~td3_rl.trainers.config.TD3Config` apply.
+    Every keyword overrides the matching config field; without a config,
+    :data:`DEFAULTS` (those of :class:`~td3_rl.trainers.config.TD3Config`) apply.
 
     Args:
-        config: a TD3 config (fields ``buffer_size``, ``batch_size``,
-            ``buffer_storage``, ``prioritized``, ``priority_alpha``,
-            ``priority_beta``, ``device``, ``resolved_run_dir``).
+        config: a ``TD3Config``, or any object with its attributes ``buffer_size``,
+            ``batch_size``, ``buffer_storage``, ``prioritized``, ``priority_alpha``,
+            ``priority_beta``, ``device`` and ``resolved_run_dir``.
         capacity: maximum number of transitions (``buffer_size``).
         batch_size: transitions per ``sample()`` (``batch_size``).
-        storage: ``"memory"`` or ``"memmap"`` (``buffer_storage``).
+        storage: ``"memory"`` (``LazyTensorStorage``) or ``"memmap"``
+            (``LazyMemmapStorage``) (``buffer_storage``).
         prioritized: prioritized replay with priorities from ``"td_error"``.
         alpha: priority exponent (``priority_alpha``).
         beta: importance-sampling exponent (``priority_beta``).
-        scratch_dir: folder of the memmap files; default ``<run_dir>/replay``.
+        scratch_dir: folder of the memmap files; default ``<resolved_run_dir>/replay``
+            of the config (needed without one).
         device: device of in-memory storage (``device``); memmap stays on CPU.
 
     Returns:
@@ -104,21 +125,22 @@ def make_replay_buffer(
         prioritized, ``"priority_weight"``) to each batch.
 
     Raises:
-        ValueError: an out-of-range capacity, batch size or storage name.
+        ValueError: an out-of-range capacity or batch size, an unknown storage
+            name, or memmap storage with neither a config nor a scratch folder.
         RuntimeError: prioritized replay asked for but torchrl's compiled extension
             does not load against the installed torch.
     """
-    from td3_rl.trainers.config import TD3Config
+    given = {"capacity": capacity, "batch_size": batch_size, "storage": storage, "device": device}
+    given.update(prioritized=prioritized, alpha=alpha, beta=beta)
+    base = DEFAULTS if config is None else {name: getattr(config, f) for name, f in _CONFIG_FIELDS.items()}
+    values = {name: base[name] if value is None else value for name, value in given.items()}
+    capacity, batch_size, storage = values["capacity"], values["batch_size"], values["storage"]
+    prioritized, alpha, beta = bool(values["prioritized"]), float(values["alpha"]), float(values["beta"])
+    device = values["device"]
+    if scratch_dir is None and storage == "memmap" and config is not None:
+        scratch_dir = Path(config.resolved_run_dir) / "replay"
 
-    cfg = config if config is not None else TD3Config()
-    capacity = int(cfg.buffer_size if capacity is None else capacity)
-    batch_size = int(cfg.batch_size if batch_size is None else batch_size)
-    storage = cfg.buffer_storage if storage is None else storage
-    prioritized = cfg.prioritized if prioritized is None else bool(prioritized)
-    alpha = cfg.priority_alpha if alpha is None else float(alpha)
-    beta = cfg.priority_beta if beta is None else float(beta)
-    device = cfg.device if device is None else device
-
+    capacity, batch_size = int(capacity), int(batch_size)
     if capacity < 1:
         raise ValueError(f"replay capacity must be >= 1, got {capacity}")
     if not 1 <= batch_size <= capacity:
@@ -126,7 +148,9 @@ def make_replay_buffer(
     if storage == "memory":
         store = LazyTensorStorage(capacity, device=device)
     elif storage == "memmap":
-        folder = Path(scratch_dir) if scratch_dir is not None else cfg.resolved_run_dir / "replay"
+        if scratch_dir is None:
+            raise ValueError("memmap storage needs a scratch_dir (the folder of its files)")
+        folder = Path(scratch_dir)
         folder.mkdir(parents=True, exist_ok=True)
         # existsok: a resumed run reopens the same scratch folder.
         store = LazyMemmapStorage(capacity, scratch_dir=str(folder), existsok=True)

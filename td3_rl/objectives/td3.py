@@ -168,18 +168,12 @@ class TD3Loss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Tensordict keys the loss reads and writes; change them with ``set_keys``.
+        """Tensordict keys the loss reads and writes (defaults below); change them with ``set_keys``.
 
-        Attributes:
-            action: the action in the batch (and written by the actor). ``"action"``.
-            state_action_value: written by the critic. ``"state_action_value"``.
-            priority: where ``forward`` writes the TD error for prioritized replay.
-                ``"td_error"``.
-            reward: under ``"next"``. ``"reward"``.
-            done: under ``"next"``. ``"done"``.
-            terminated: under ``"next"``; stops the bootstrap. ``"terminated"``.
-            priority_weight: importance weights from a prioritized sampler.
-                ``"priority_weight"``.
+        ``action`` is in the batch and written by the actor, ``state_action_value`` by
+        the critic; ``reward``, ``done`` and ``terminated`` are read under ``"next"``
+        (only ``terminated`` stops the bootstrap); ``forward`` writes the TD error to
+        ``priority``; ``priority_weight`` holds a prioritized sampler's importance weights.
         """
 
         action: NestedKey = "action"
@@ -234,13 +228,7 @@ class TD3Loss(LossModule):
     ) -> None:
         reduction = "mean" if reduction is None else reduction
         _check_arguments(num_qvalue_nets, policy_noise, noise_clip, loss_function, reduction, matmul_dtype)
-        if (action_spec is None) == (bounds is None):
-            raise ValueError(
-                "TD3Loss needs the action bounds: pass exactly one of action_spec= or bounds= "
-                f"(got action_spec={action_spec!r}, bounds={bounds!r})"
-            )
-        if not isinstance(actor_network, TensorDictModule) and not hasattr(actor_network, "out_keys"):
-            raise TypeError("actor_network must be a TensorDictModule (with in_keys/out_keys)")
+        _check_actor_and_bounds(actor_network, action_spec, bounds)
         super().__init__()
         self.use_prioritized_weights = use_prioritized_weights
         self._losses_compiled = False  # set by compile_losses
@@ -408,12 +396,7 @@ class TD3Loss(LossModule):
         if kwargs.get("action") is not None and spec is not None and key in spec.keys(True, True):
             self._set_bounds(*action_bounds(spec, key), self.max_action.device)
         if self._value_estimator is not None:
-            self._value_estimator.set_keys(
-                value=self.tensor_keys.state_action_value,
-                reward=self.tensor_keys.reward,
-                done=self.tensor_keys.done,
-                terminated=self.tensor_keys.terminated,
-            )
+            self._value_estimator.set_keys(**_estimator_keys(self.tensor_keys))
         self._in_keys = None
 
     @property
@@ -440,20 +423,8 @@ class TD3Loss(LossModule):
         value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
         if value_type is None:
             return self
-        keys = self.tensor_keys
-        dispatch_value_estimator(
-            self,
-            value_type,
-            supported=self.SUPPORTED_VALUE_ESTIMATORS,
-            value_network=None,
-            tensor_keys={
-                "value": keys.state_action_value,
-                "reward": keys.reward,
-                "done": keys.done,
-                "terminated": keys.terminated,
-            },
-            **hp,
-        )
+        supported, keys = self.SUPPORTED_VALUE_ESTIMATORS, _estimator_keys(self.tensor_keys)
+        dispatch_value_estimator(self, value_type, supported=supported, value_network=None, tensor_keys=keys, **hp)
         return self
 
     def _plain_td0_gamma(self, tensordict: TensorDictBase) -> torch.Tensor | None:
@@ -499,7 +470,13 @@ def _as_leaves(params: TensorDictParams) -> TensorDictParams:
     return TensorDictParams(leaves, no_convert=True)
 
 
+def _estimator_keys(keys: Any) -> dict[str, NestedKey]:
+    """The value estimator's keys (``value``, ``reward``, ``done``, ``terminated``) from the loss's."""
+    return {"value": keys.state_action_value, "reward": keys.reward, "done": keys.done, "terminated": keys.terminated}
+
+
 def _check_arguments(num_qvalue_nets, policy_noise, noise_clip, loss_function, reduction, matmul_dtype) -> None:
+    """``ValueError`` for a ``TD3Loss`` setting out of range."""
     if isinstance(num_qvalue_nets, bool) or not isinstance(num_qvalue_nets, int) or num_qvalue_nets < 1:
         raise ValueError(f"num_qvalue_nets must be an int >= 1, got {num_qvalue_nets!r}")
     for name, value in (("noise_clip", noise_clip), ("policy_noise", policy_noise)):
@@ -513,6 +490,17 @@ def _check_arguments(num_qvalue_nets, policy_noise, noise_clip, loss_function, r
         raise ValueError(
             f"matmul_dtype must be None, torch.float32, torch.bfloat16 or torch.float16, got {matmul_dtype!r}"
         )
+
+
+def _check_actor_and_bounds(actor_network, action_spec, bounds) -> None:
+    """``TypeError`` for an actor without keys, ``ValueError`` unless exactly one of the bounds' sources is given."""
+    if (action_spec is None) == (bounds is None):
+        raise ValueError(
+            "TD3Loss needs the action bounds: pass exactly one of action_spec= or bounds= "
+            f"(got action_spec={action_spec!r}, bounds={bounds!r})"
+        )
+    if not isinstance(actor_network, TensorDictModule) and not hasattr(actor_network, "out_keys"):
+        raise TypeError("actor_network must be a TensorDictModule (with in_keys/out_keys)")
 
 
 def _bounds(action_spec: TensorSpec | None, bounds: tuple[Any, Any] | None, action_key: NestedKey, actor_keys):

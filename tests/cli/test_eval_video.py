@@ -5,27 +5,16 @@ from __future__ import annotations
 import sys
 
 import pytest
+from tiny_runs import config_factory, tiny_pendulum
 
 from td3_rl.cli import main
-from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.training import train
 
 
 @pytest.fixture(scope="module")
 def pendulum_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("pendulum") / "run"
-    cfg = TD3Config(
-        task="Pendulum-v1",
-        total_steps=100,
-        init_random_steps=100,
-        hidden_sizes=(8,),
-        eval_every=0,
-        eval_episodes=1,
-        progress=False,
-        threads=1,
-        run_dir=str(run_dir),
-    )
-    train(cfg)
+    train(config_factory(tiny_pendulum(total_steps=150, hidden_sizes=(8,), eval_every=0))(run_dir))
     return run_dir
 
 

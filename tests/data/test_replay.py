@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from types import SimpleNamespace
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -32,11 +36,40 @@ def test_defaults_follow_the_config():
     assert out.shape == (7,) and "index" in out.keys()
 
 
+def test_keyword_defaults_need_no_config():
+    rb = make_replay_buffer()
+    assert isinstance(rb.storage, LazyTensorStorage) and not isinstance(rb.storage, LazyMemmapStorage)
+    assert isinstance(rb.sampler, RandomSampler)
+    assert rb.storage.max_size == 1_000_000 and rb.batch_size == 100
+    rb = make_replay_buffer(capacity=20, batch_size=5)
+    rb.extend(_data(30))  # circular: keeps the last 20
+    assert len(rb) == 20 and rb.sample().shape == (5,)
+
+
+def test_defaults_are_the_configs():
+    cfg = TD3Config()
+    fields = {name: getattr(cfg, field) for name, field in replay._CONFIG_FIELDS.items()}
+    assert replay.DEFAULTS == fields
+
+
 def test_keywords_override_the_config():
     rb = make_replay_buffer(TD3Config(buffer_size=500), capacity=20, batch_size=5)
     assert rb.storage.max_size == 20
     rb.extend(_data(30))  # circular: keeps the last 20
     assert len(rb) == 20 and rb.sample().shape == (5,)
+
+
+def test_a_config_like_object_is_duck_typed():
+    fields = {"buffer_size": 30, "batch_size": 3, "buffer_storage": "memory", "device": "cpu"}
+    fields.update(prioritized=False, priority_alpha=0.6, priority_beta=0.4, resolved_run_dir=None)
+    rb = make_replay_buffer(SimpleNamespace(**fields))
+    assert rb.storage.max_size == 30 and rb.batch_size == 3
+
+
+def test_the_data_tier_does_not_import_the_trainers():
+    code = "import sys, td3_rl.data.replay; print(any(m.startswith('td3_rl.trainers') for m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
 
 
 def test_memmap_lives_in_the_run_folder(tmp_path):
@@ -53,6 +86,9 @@ def test_memmap_scratch_dir_override(tmp_path):
     rb = make_replay_buffer(capacity=10, batch_size=2, storage="memmap", scratch_dir=tmp_path / "scratch")
     rb.extend(_data(5))
     assert list((tmp_path / "scratch").rglob("*.memmap"))
+    cfg = TD3Config(run_dir=str(tmp_path / "run"), buffer_storage="memmap", buffer_size=100, batch_size=4)
+    make_replay_buffer(cfg, scratch_dir=tmp_path / "other").extend(_data(5))
+    assert list((tmp_path / "other").rglob("*.memmap")) and not (tmp_path / "run").exists()
 
 
 @pytest.mark.parametrize("prioritized", [False, pytest.param(True, marks=pytest.mark.needs_per)])
@@ -108,6 +144,7 @@ def test_extension_is_available_with_the_pinned_torch():
         ({"capacity": 10, "batch_size": 11}, "batch_size"),
         ({"capacity": 10, "batch_size": 0}, "batch_size"),
         ({"capacity": 10, "batch_size": 2, "storage": "disk"}, "storage"),
+        ({"capacity": 10, "batch_size": 2, "storage": "memmap"}, "scratch_dir"),
     ],
 )
 def test_bad_arguments(kwargs, match):

@@ -8,39 +8,24 @@ from pathlib import Path
 
 import pytest
 import torch
+from tiny_runs import config_factory, restore_threads_fixture, tiny_pendulum
 
 import td3_rl.trainers.checkpoint as ck
-from td3_rl import TD3Config
 from td3_rl.trainers.hook import DelayedUpdateHook
 from td3_rl.trainers.training import TrainingInterrupted, train
 
 # 600 steps: 100 random, then 10 batches of 50 updates; checkpoints and evaluations every 200.
-BASE = dict(
-    task="Pendulum-v1",
+BASE = tiny_pendulum(
     total_steps=600,
-    init_random_steps=100,
-    frames_per_batch=50,
     hidden_sizes=(32, 32),
     batch_size=32,
     buffer_size=1000,
     eval_every=200,
-    eval_episodes=1,
     checkpoint_every=200,
     save_buffer=True,
-    progress=False,
-    threads=1,
 )
-
-
-def _cfg(run_dir: Path, **kw) -> TD3Config:
-    return TD3Config(run_dir=str(run_dir), **{**BASE, **kw})
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _restore_threads():
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
+_cfg = config_factory(BASE)
+_restore_threads = restore_threads_fixture(scope="module")
 
 
 @pytest.fixture(scope="module")

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from tiny_runs import config_factory, restore_threads_fixture, tiny_pendulum
 
 import td3_rl.trainers.checkpoint as ck
-from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.training import (
     OVERRIDABLE_FIELDS,
     ConfigMismatchError,
@@ -18,32 +18,17 @@ from td3_rl.trainers.training import (
     train,
 )
 
-BASE = dict(
-    task="Pendulum-v1",
+BASE = tiny_pendulum(
     total_steps=400,
-    init_random_steps=100,
-    frames_per_batch=50,
     hidden_sizes=(16, 16),
     batch_size=16,
     buffer_size=1000,
     eval_every=100,
-    eval_episodes=1,
     checkpoint_every=100,
     save_buffer=True,
-    progress=False,
-    threads=1,
 )
-
-
-def _cfg(run_dir: Path, **kw) -> TD3Config:
-    return TD3Config(run_dir=str(run_dir), **{**BASE, **kw})
-
-
-@pytest.fixture(autouse=True)
-def _restore_threads():
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
+_cfg = config_factory(BASE)
+_restore_threads = restore_threads_fixture()
 
 
 @pytest.fixture(scope="module")

@@ -10,33 +10,16 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
+from tiny_runs import config_factory, restore_threads_fixture, tiny_pendulum
 
 from td3_rl.cli import main
-from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.run_lock import LOCK_FILE, RunLock, RunLockedError, lock_holder
 from td3_rl.trainers.training import build_trainer
 
-TINY = dict(
-    task="Pendulum-v1",
-    total_steps=150,
-    init_random_steps=100,
-    frames_per_batch=50,
-    hidden_sizes=(16, 16),
-    batch_size=16,
-    buffer_size=500,
-    eval_every=0,
-    eval_episodes=1,
-    progress=False,
-    threads=1,
+_cfg = config_factory(
+    tiny_pendulum(total_steps=150, hidden_sizes=(16, 16), batch_size=16, buffer_size=500, eval_every=0)
 )
-
-
-@pytest.fixture(autouse=True)
-def _restore_threads():
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
+_restore_threads = restore_threads_fixture()
 
 
 def _holder(folder: Path) -> subprocess.Popen:
@@ -95,7 +78,7 @@ def test_another_process_is_named_and_its_lock_taken_over_after_kill_9(tmp_path,
 
 
 def test_a_built_trainer_holds_the_folder_until_it_trains_or_closes(tmp_path):
-    cfg = TD3Config(run_dir=str(tmp_path / "run"), **TINY)
+    cfg = _cfg(tmp_path / "run")
     first = build_trainer(cfg)
     with pytest.raises(RunLockedError, match="in use by this process"):
         build_trainer(cfg.replace(seed=1))  # two fresh runs into one folder

@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from tiny_runs import config_factory, restore_threads_fixture, tiny_pendulum
 from torchrl.trainers import Trainer
 
 import td3_rl.trainers.checkpoint as ck
@@ -18,33 +19,18 @@ from td3_rl.trainers.hook import DelayedUpdateHook, NonFiniteLossError
 from td3_rl.trainers.training import ConfigMismatchError, build_trainer, train
 
 # 400 steps: 100 random, then 6 batches of 50 updates; Pendulum episodes are 200 steps.
-BASE = dict(
-    task="Pendulum-v1",
+BASE = tiny_pendulum(
     seed=3,
     total_steps=400,
-    init_random_steps=100,
-    frames_per_batch=50,
     hidden_sizes=(32, 32),
     batch_size=32,
     buffer_size=10_000,
     eval_every=150,
-    eval_episodes=1,
     checkpoint_every=150,
     save_buffer=True,
-    progress=False,
-    threads=1,  # tiny networks: one thread is fastest, and spins least on a busy machine
 )
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _restore_threads():
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)  # config.threads sets it process-wide
-
-
-def _cfg(run_dir: Path, **changes) -> TD3Config:
-    return TD3Config(run_dir=str(run_dir), **{**BASE, **changes})
+_cfg = config_factory(BASE)
+_restore_threads = restore_threads_fixture(scope="module")
 
 
 def _evals(run_dir: Path) -> list[dict[str, str]]:
