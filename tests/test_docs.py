@@ -59,3 +59,25 @@ def test_composition_examples_run(page, marker, expected, capsys):
     finally:
         torch.set_num_threads(threads)
     assert expected in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("page", ["trainer.md"])
+def test_interactive_examples_run(page):
+    """The pages' ``>>>`` examples give the output they show (torchrl's INFO lines aside)."""
+    import doctest
+    import logging
+
+    import torch
+
+    torchrl_log = logging.getLogger("torchrl")
+    level, threads = torchrl_log.level, torch.get_num_threads()
+    torchrl_log.setLevel(logging.WARNING)
+    torch.set_num_threads(1)
+    try:
+        result = doctest.testfile(
+            str(DOCS / page), module_relative=False, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
+        )
+    finally:
+        torchrl_log.setLevel(level)
+        torch.set_num_threads(threads)
+    assert result.attempted > 0 and result.failed == 0, f"{result.failed} of {result.attempted} examples failed"

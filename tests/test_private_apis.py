@@ -674,7 +674,9 @@ def pendulum_run(tmp_path_factory):
         run_dir=str(tmp_path_factory.mktemp("run") / "run"),
     )
     try:
-        trainer = build_trainer(cfg)
+        with pytest.MonkeyPatch.context() as patch:  # a bar is drawn only on a terminal: pretend stderr is one
+            patch.setattr("td3_rl.trainers.training.is_terminal", lambda stream: True)
+            trainer = build_trainer(cfg)
         built = {"stop": trainer._stop_training, "carriers": []}
         # Read where training.py reads it: in a post_steps hook, while the collector runs.
         trainer.register_op(

@@ -37,12 +37,49 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, InitTracker, RewardSum, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from td3_rl.modules.networks import action_bounds
 
-__all__ = ["TransitionCollector", "gym_env_of"]
+__all__ = ["TransitionCollector", "gym_env_of", "lean_collector_fits"]
+
+# The transforms whose outputs the collector computes itself (make_env's standard set).
+_REPRODUCED = (StepCounter, RewardSum, InitTracker, DoubleToFloat)
+
+
+def lean_collector_fits(env: EnvBase) -> bool:
+    """Whether :class:`TransitionCollector` collects from ``env`` what TorchRL's ``Collector`` would.
+
+    True for one gymnasium-backed env (``GymEnv``/``GymWrapper``, no pixels) with a
+    single ``"observation"`` entry, bare or under :func:`td3_rl.make_env`'s transforms
+    only (a ``StepCounter`` without ``max_steps``, ``RewardSum`` of ``"reward"``,
+    ``InitTracker``, ``DoubleToFloat``). Any other transform, or a batched env, needs
+    TorchRL's ``Collector``, which runs it.
+
+    Example:
+        >>> from torchrl.envs import ObservationNorm, TransformedEnv
+        >>> from td3_rl import make_env
+        >>> env = make_env("Pendulum-v1")
+        >>> lean_collector_fits(env), lean_collector_fits(TransformedEnv(env, ObservationNorm(0.0, 2.0, in_keys=["observation"])))
+        (True, False)
+    """
+    transforms, base = [], env
+    while isinstance(base, TransformedEnv):
+        transforms += list(base.transform)
+        base = base.base_env
+    if not isinstance(base, GymWrapper) or base.from_pixels or tuple(env.batch_size):
+        return False
+    if list(base.observation_spec.keys()) != ["observation"]:
+        return False
+    for t in transforms:
+        if not isinstance(t, _REPRODUCED):
+            return False
+        if isinstance(t, StepCounter) and t.max_steps is not None:
+            return False
+        if isinstance(t, RewardSum) and (list(t.in_keys) != ["reward"] or list(t.out_keys) != ["episode_reward"]):
+            return False
+    return True
 
 
 def gym_env_of(env: EnvBase) -> Any:

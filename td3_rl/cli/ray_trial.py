@@ -14,15 +14,15 @@ Example:
     A trial's work without Ray, on a run that an earlier attempt finished:
 
     >>> import tempfile
-    >>> sweep = Sweep("Pendulum-v1", [0], sweep_dir=Path(tempfile.mkdtemp()), overrides={"total_steps": 600})
+    >>> sweep = Sweep("Pendulum-v1", [0], sweep_dir=Path(tempfile.mkdtemp()), overrides={"total_steps": 1200})
     >>> (sweep.run_dir(0) / "checkpoints").mkdir(parents=True)
-    >>> _ = (sweep.run_dir(0) / "checkpoints" / "step_000000600.pt").write_bytes(b"")
-    >>> _ = (sweep.run_dir(0) / "evaluations.csv").write_text("step,mean_return,std_return\\n600,-150.5,2.0\\n")
+    >>> _ = (sweep.run_dir(0) / "checkpoints" / "step_000001200.pt").write_bytes(b"")
+    >>> _ = (sweep.run_dir(0) / "evaluations.csv").write_text("step,mean_return,std_return\\n1200,-150.5,2.0\\n")
     >>> run = ChildRun(sweep, 0, threads=1)
     >>> run.status, run.proc is None
-    ('finished (600/600 steps), skipped', True)
+    ('finished (1200/1200 steps), skipped', True)
     >>> run.next_result()  # a trial's last Tune result
-    {'step': 600, 'eval_return': -150.5, 'eval_return_std': 2.0, 'done': True}
+    {'step': 1200, 'eval_return': -150.5, 'eval_return_std': 2.0, 'done': True}
 """
 
 from __future__ import annotations
@@ -294,7 +294,7 @@ class SearchTrials:
 
     Example:
         >>> import tempfile
-        >>> search = SearchTrials("Pendulum-v1", Path(tempfile.mkdtemp()), 0, 1, {"total_steps": 600})
+        >>> search = SearchTrials("Pendulum-v1", Path(tempfile.mkdtemp()), 0, 1, {"total_steps": 1200})
         >>> sweep, seed, threads = search.trial({"lr_actor": 3e-4, "hidden_sizes": [64, 64]}, "ab12_00000")
         >>> sweep.sweep_dir.name, seed, sweep.template.lr_actor, sweep.template.hidden_sizes
         ('trial_ab12_00000', 0, 0.0003, (64, 64))

@@ -59,7 +59,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase, GymWrapper, TransformedEnv
 
 from td3_rl.trainers.atomic import atomic_write
 
@@ -379,8 +379,10 @@ _PLAIN_STATE_MODULES = ("gymnasium.envs.classic_control.", "gymnasium.envs.toy_t
 
 
 def _gym_env(env: EnvBase) -> Any | None:
-    base = env.base_env if isinstance(env, TransformedEnv) else env
-    return getattr(base, "_env", None)
+    """The gymnasium env under a TorchRL GymWrapper, however many TransformedEnvs wrap it (else None)."""
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    return getattr(env, "_env", None) if isinstance(env, GymWrapper) else None
 
 
 def _layers(gym_env: Any) -> list[Any]:
@@ -614,23 +616,39 @@ def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> tupl
     return actor.to(device).eval(), config
 
 
-def actor_from_payload(payload: dict[str, Any]) -> tuple[TensorDictModule, Any]:
+DEFAULT_ACTOR_BUILDER = "td3_rl.make_actor"  # checkpoints' "actor_builder" when td3_rl built the actor
+
+
+def actor_from_payload(payload: dict[str, Any], actor: TensorDictModule | None = None) -> tuple[TensorDictModule, Any]:
     """The actor (on the CPU, in eval mode) and the config of a loaded checkpoint.
 
+    Args:
+        payload: a loaded checkpoint.
+        actor: a module to load the saved weights into; needed when the run built
+            its actor with its own ``actor_fn`` (otherwise it is rebuilt from the config).
+
     Raises:
-        CheckpointError: the payload's actor does not fit its config.
+        CheckpointError: the payload's actor does not fit its config (or ``actor``), or
+            the run's own actor builder is needed and no ``actor`` was given.
     """
     from torchrl.data import Bounded
 
     from td3_rl.modules.networks import make_actor
     from td3_rl.trainers.config import TD3Config
 
+    meta = payload.get("policy") or {}
+    builder = meta.get("actor_builder", DEFAULT_ACTOR_BUILDER)
+    if actor is None and builder != DEFAULT_ACTOR_BUILDER:
+        raise CheckpointError(
+            f"the actor of {payload.get('path')} was built by {builder} (actor_fn): build one the same way "
+            "and pass it, load_policy(run, actor=actor_fn(env, config))"
+        )
     try:
         config = TD3Config.from_dict(payload["config"])
-        meta = payload["policy"]
-        low, high = meta["action_low"], meta["action_high"]
-        spec = Bounded(low=low, high=high, shape=low.shape)
-        actor = make_actor(spec, int(meta["obs_dim"]), hidden_sizes=config.hidden_sizes)
+        if actor is None:
+            low, high = meta["action_low"], meta["action_high"]
+            spec = Bounded(low=low, high=high, shape=low.shape)
+            actor = make_actor(spec, int(meta["obs_dim"]), hidden_sizes=config.hidden_sizes)
         actor.load_state_dict(meta["state_dict"])
     except (KeyError, ValueError, RuntimeError, TypeError) as err:
         raise CheckpointError(f"cannot rebuild the actor from {payload.get('path')}: {err}") from err

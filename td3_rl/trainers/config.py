@@ -176,6 +176,15 @@ class TD3Config:
         "Env steps collected between two rounds of updates; updates_per_step * frames_per_batch updates follow each round.",
     )
     updates_per_step: float = _f(1.0, "Gradient (critic) updates per environment step (UTD ratio); the paper uses 1.")
+    num_envs: int = _f(
+        1,
+        "Training envs stepped together (TorchRL's batched envs, seeded seed, seed + 1, ...); frames_per_batch counts the steps of all of them and must be a multiple of num_envs.",
+    )
+    batched_env: str = _f(
+        "serial",
+        "How num_envs > 1 envs run: 'serial' (torchrl.envs.SerialEnv, in this process) or 'parallel' (torchrl.envs.ParallelEnv, one process each).",
+        choices=("serial", "parallel"),
+    )
 
     # --- networks and optimisation -----------------------------------------
     hidden_sizes: tuple[int, ...] = _f((400, 300), "Hidden layer widths of actor and critics (paper: 400 300).")
@@ -219,7 +228,10 @@ class TD3Config:
     )
     resume: bool = _f(False, "Continue the run found in run_dir from its latest checkpoint.")
     video: bool = _f(False, "Record one deterministic episode to <run_dir>/final.mp4 at the end.")
-    progress: bool = _f(True, "Show a progress bar with steps/s and the latest evaluation return.")
+    progress: bool = _f(
+        True,
+        "Show a progress bar with steps/s and the latest evaluation return (in a terminal; a line a minute when the output goes to a file).",
+    )
 
     # --- compute -----------------------------------------------------------
     device: str = _f("cpu", "Torch device for the networks and updates (cpu, cuda, cuda:1, ...).")
@@ -239,7 +251,7 @@ class TD3Config:
     )
     collector: str = _f(
         "lean",
-        "Collector: 'lean' (td3_rl._fast.collector.TransitionCollector, gymnasium envs, fastest) or 'torchrl' (torchrl.collectors.Collector).",
+        "Collector: 'lean' (td3_rl._fast.collector.TransitionCollector, the fastest: used where it reproduces what TorchRL's Collector would collect, i.e. one gymnasium-backed env whose only transforms are make_env's; otherwise TorchRL's) or 'torchrl' (torchrl.collectors.Collector, always).",
         choices=("lean", "torchrl"),
     )
 
@@ -271,6 +283,21 @@ class TD3Config:
         need(self.total_steps >= 1, f"total_steps must be >= 1, got {self.total_steps}")
         need(self.init_random_steps >= 0, f"init_random_steps must be >= 0, got {self.init_random_steps}")
         need(self.frames_per_batch >= 1, f"frames_per_batch must be >= 1, got {self.frames_per_batch}")
+        need(
+            self.init_random_steps < self.total_steps,
+            f"init_random_steps ({self.init_random_steps}) must be below total_steps ({self.total_steps}): "
+            "the policy would never act; lower init_random_steps or raise total_steps",
+        )
+        need(1 <= self.num_envs <= MAX_THREADS, f"num_envs must lie in [1, {MAX_THREADS}], got {self.num_envs}")
+        need(
+            self.frames_per_batch % self.num_envs == 0,
+            f"frames_per_batch ({self.frames_per_batch}) must be a multiple of num_envs ({self.num_envs}): "
+            "each batch holds the same number of steps of every env",
+        )
+        need(
+            self.batched_env in ("serial", "parallel"),
+            f"batched_env must be 'serial' or 'parallel', got {self.batched_env!r}",
+        )
         need(
             self.updates_per_step > 0 and math.isfinite(self.updates_per_step),
             f"updates_per_step must be > 0, got {self.updates_per_step}",

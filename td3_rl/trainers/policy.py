@@ -18,15 +18,15 @@ Example:
     >>> from td3_rl.trainers.config import TD3Config
     >>> from td3_rl.trainers.training import train
     >>> run = tempfile.mkdtemp()
-    >>> _ = train(TD3Config(task="Pendulum-v1", total_steps=100, init_random_steps=100, hidden_sizes=(8,),
+    >>> _ = train(TD3Config(task="Pendulum-v1", total_steps=150, init_random_steps=100, hidden_sizes=(8,),
     ...                     eval_every=0, eval_episodes=1, progress=False, run_dir=run))
     >>> policy = load_policy(run)
     >>> policy.step, policy.obs_dim, policy.act_dim
-    (100, 3, 1)
+    (150, 3, 1)
     >>> policy.predict(np.zeros(3)).shape, policy.predict(np.zeros((5, 3))).dtype
     ((1,), dtype('float32'))
     >>> load_policy(run, "best").step  # the final evaluation is the only one, so the best
-    100
+    150
     >>> actor, config = policy
     >>> config.task
     'Pendulum-v1'
@@ -173,7 +173,13 @@ def resolve_checkpoint(run: str | Path, which: str | int | Path = "latest") -> P
     return ckpt.find_checkpoint(run, text)
 
 
-def load_policy(run: str | Path, which: str | int | Path = "latest", *, device: str | torch.device = "cpu") -> Policy:
+def load_policy(
+    run: str | Path,
+    which: str | int | Path = "latest",
+    *,
+    device: str | torch.device = "cpu",
+    actor: TensorDictModule | None = None,
+) -> Policy:
     """The trained policy of a run folder (or of one checkpoint file).
 
     The actor is rebuilt from the config's ``hidden_sizes`` and the saved action
@@ -184,6 +190,8 @@ def load_policy(run: str | Path, which: str | int | Path = "latest", *, device: 
         which: ``"latest"`` (default), ``"best"``, a step or a checkpoint file
             (see :func:`resolve_checkpoint`).
         device: where the actor goes.
+        actor: the module to load the weights into, for a run trained with its own
+            ``actor_fn`` (build it the same way); ``None`` rebuilds td3_rl's actor.
 
     Raises:
         FileNotFoundError: no such run folder or checkpoint.
@@ -192,7 +200,7 @@ def load_policy(run: str | Path, which: str | int | Path = "latest", *, device: 
     """
     path = resolve_checkpoint(run, which)
     payload = ckpt.load_latest(run) if path is None else ckpt.load_checkpoint(path)
-    actor, config = ckpt.actor_from_payload(payload)
+    actor, config = ckpt.actor_from_payload(payload, actor)
     meta = payload["policy"]
     evaluation = (payload.get("evaluation") or {}).get("last_eval")
     return Policy(

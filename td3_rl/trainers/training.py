@@ -50,8 +50,9 @@ import importlib.util
 import io
 import math
 import random
+import sys
 import warnings
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,14 +60,14 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.objectives import ValueEstimators
 from torchrl.record.loggers import Logger
 from torchrl.trainers import Trainer
 
-from td3_rl._fast.collector import TransitionCollector
+from td3_rl._fast.collector import TransitionCollector, lean_collector_fits
 from td3_rl._fast.denormal import set_flush_denormal
 from td3_rl._fast.optim import make_optimizers
 from td3_rl._fast.replay_reader import UniformBatchReader
@@ -82,6 +83,7 @@ from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.evaluate import evaluate_policy
 from td3_rl.trainers.health import DivergenceError, find_divergence
 from td3_rl.trainers.hook import DelayedUpdateHook, NonFiniteLossError
+from td3_rl.trainers.progress import ProgressLog, is_terminal
 from td3_rl.trainers.run_folder import check_writable_folder, clear_outputs, folder_state
 from td3_rl.trainers.run_lock import RunLock
 from td3_rl.trainers.signals import GracefulStop, exit_code
@@ -97,7 +99,12 @@ __all__ = [
     "EVAL_SEED_OFFSET",
     "RUNTIME_FIELDS",
     "OVERRIDABLE_FIELDS",
+    "EnvFactory",
+    "NetworkBuilder",
 ]
+
+EnvFactory = Callable[[], EnvBase]  # builds one (unbatched) TorchRL env, as TorchRL's create_env_fn
+NetworkBuilder = Callable[[EnvBase, TD3Config], TensorDictModuleBase]  # (one env for its specs, config) -> module
 
 EVAL_SEED_OFFSET = 10_000
 # Fields a resumed run may change freely: they move no number of the training itself.
@@ -199,6 +206,7 @@ class TD3Run:
     stop: GracefulStop | None = None  # set by train(): signals stop at a batch boundary
     interrupt_checkpoint: str | None = None  # written when a signal stopped the run
     check_health: bool = True  # the divergence check before evaluations and checkpoints (td3_rl.trainers.health)
+    actor_builder: str = ckpt.DEFAULT_ACTOR_BUILDER  # what built the actor (checkpoints say it, for load_policy)
 
     def close(self) -> None:
         """Close the evaluation env and release the run folder's lock (idempotent)."""
@@ -357,6 +365,7 @@ class _Schedule:
             replay_buffer=run.replay_buffer if with_buffer else None,
             env=ckpt.env_state(run.env, getattr(run.collector, "_carrier", None)),
         )
+        payload["policy"]["actor_builder"] = run.actor_builder
         payload["evaluation"] = {
             "last_eval_step": run.last_eval_step,
             "last_eval": run.last_eval,
@@ -634,8 +643,10 @@ def _restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any], changed: Co
 def _make_collector(
     cfg: TD3Config, env: EnvBase, actor: TensorDictModule, policy: TensorDictModule, device: torch.device
 ):
-    """The lean collector by default (gymnasium envs); TorchRL's Collector on request."""
-    if cfg.collector == "lean":
+    """The lean collector where it collects what TorchRL's would (one gymnasium env with
+    make_env's transforms at most, :func:`~td3_rl._fast.collector.lean_collector_fits`);
+    TorchRL's Collector for every other env (its transforms run) or on request."""
+    if cfg.collector == "lean" and lean_collector_fits(env):
         # Same behaviour as the Collector below, a fraction of its per-step cost
         # (benchmarks/bench_train.py): exact random phase, live actor weights.
         return TransitionCollector(
@@ -665,6 +676,9 @@ def _make_collector(
 def build_trainer(
     config: TD3Config,
     *,
+    create_env_fn: EnvFactory | None = None,
+    actor_fn: NetworkBuilder | None = None,
+    critic_fn: NetworkBuilder | None = None,
     overwrite: bool = False,
     checkpoint: str | Path | int | None = None,
     allow_changes: Collection[str] = (),
@@ -677,6 +691,19 @@ def build_trainer(
 
     Args:
         config: the run's settings.
+        create_env_fn: builds one TorchRL env (any ``EnvBase``, transforms included),
+            called without arguments like TorchRL's ``create_env_fn``, for the training
+            env (``config.num_envs`` of them, batched) and the evaluation env; each is
+            seeded with ``set_seed``. Default: :func:`~td3_rl.envs.tasks.make_env` of
+            ``config.task``, which is then only the run's name.
+        actor_fn: ``actor_fn(env, config)`` builds the deterministic actor (a
+            TensorDictModule writing ``"action"``), ``env`` being one unbatched env of
+            the run for its specs. Default: :func:`~td3_rl.modules.networks.make_actor`
+            with ``config.hidden_sizes``. A run with its own actor loads back with
+            ``load_policy(run, actor=actor_fn(env, config))``.
+        critic_fn: ``critic_fn(env, config)`` builds one critic (observation and action
+            to ``"state_action_value"``); the loss makes ``config.num_critics`` of it.
+            Default: :func:`~td3_rl.modules.networks.make_critic`.
         overwrite: a fresh run may replace the saved run in ``run_dir`` (its outputs are deleted).
         checkpoint: with ``resume``, the checkpoint to continue from (a step, a name
             such as ``"step_300"``, or a path) instead of the newest. Newer
@@ -701,12 +728,27 @@ def build_trainer(
         raise TypeError(f"config must be a TD3Config, got {type(config).__name__}")
     cfg = config
     cfg.validate()
-    resolve_env_id(cfg.task)  # unknown task: fail before touching the disk
+    if create_env_fn is None:
+        resolve_env_id(cfg.task)  # unknown task: fail before touching the disk
+    else:
+        if isinstance(create_env_fn, EnvBase) or not callable(create_env_fn):
+            raise TypeError(
+                f"create_env_fn must be a callable that builds a TorchRL env, got {type(create_env_fn).__name__}: "
+                "a run builds several envs (training and evaluation), e.g. create_env_fn=lambda: make_env(...)"
+            )
+        if cfg.video:
+            raise RunSetupError(
+                "video=True records an episode of make_env(task, render=True); with create_env_fn, record "
+                "one yourself: td3_rl.evaluate_policy(policy, env, 1, video_path=...) on an env that renders"
+            )
+    for name, fn in (("actor_fn", actor_fn), ("critic_fn", critic_fn)):
+        if fn is not None and not callable(fn):
+            raise TypeError(f"{name} must be a callable (env, config) -> TensorDictModule, got {fn!r}")
     _check_logger_package(cfg)
     updates = round(cfg.frames_per_batch * cfg.updates_per_step)
     plan = _prepare_run_dir(cfg, overwrite=overwrite, checkpoint=checkpoint, allow_changes=allow_changes)
     try:
-        return _build(cfg, plan, updates)
+        return _build(cfg, plan, updates, _Builders(create_env_fn, actor_fn, critic_fn))
     except BaseException:
         plan.lock.release()
         raise
@@ -731,22 +773,108 @@ def _clean_run_dir(plan: _Plan) -> None:
             )
 
 
-def _build(cfg: TD3Config, plan: _Plan, updates: int) -> Trainer:
-    run_dir, payload = plan.run_dir, plan.payload
+@dataclass(frozen=True)
+class _Builders:
+    """What a caller may bring instead of td3_rl's own env and networks (``None``: ours)."""
+
+    create_env_fn: EnvFactory | None = None
+    actor_fn: NetworkBuilder | None = None
+    critic_fn: NetworkBuilder | None = None
+
+
+def _close_quietly(env: EnvBase) -> None:
+    try:
+        env.close()
+    except Exception:  # noqa: BLE001 - never started or already closed: nothing to release
+        pass
+
+
+def _one_env(env: Any, what: str) -> EnvBase:
+    if not isinstance(env, EnvBase):
+        raise TypeError(f"create_env_fn must return a TorchRL EnvBase, got {type(env).__name__} for {what}")
+    if tuple(env.batch_size):
+        _close_quietly(env)
+        raise RunSetupError(
+            f"create_env_fn returned a batched env (batch_size {list(env.batch_size)}) for {what}: "
+            "return one env and set num_envs to step several"
+        )
+    return env
+
+
+def _make_envs(cfg: TD3Config, create_env_fn: EnvFactory | None) -> tuple[EnvBase, EnvBase]:
+    """The training env (``num_envs`` of them batched, seeded seed, seed + 1, ...) and the evaluation env."""
+    if create_env_fn is None:
+        task = cfg.task
+
+        def create_env_fn() -> EnvBase:
+            return make_env(task)
+
+    if cfg.num_envs == 1:
+        env = _one_env(create_env_fn(), "the training env")
+    else:
+        batched = SerialEnv if cfg.batched_env == "serial" else ParallelEnv
+        env = batched(cfg.num_envs, create_env_fn)
+    env.set_seed(cfg.seed)
+    try:
+        eval_env = _one_env(create_env_fn(), "the evaluation env")
+    except BaseException:
+        _close_quietly(env)
+        raise
+    eval_env.set_seed(cfg.seed + EVAL_SEED_OFFSET)
+    return env, eval_env
+
+
+def _make_network(builder: NetworkBuilder, env: EnvBase, cfg: TD3Config, what: str) -> TensorDictModuleBase:
+    module = builder(env, cfg)
+    if not isinstance(module, TensorDictModuleBase):
+        raise TypeError(f"{what} must return a TensorDictModule, got {type(module).__name__}")
+    return module
+
+
+def _build(cfg: TD3Config, plan: _Plan, updates: int, builders: _Builders = _Builders()) -> Trainer:
     _clean_run_dir(plan)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     device = torch.device(cfg.device)
     _seed_everything(cfg.seed)
 
-    env = make_env(cfg.task, seed=cfg.seed)
-    eval_env = make_env(cfg.task, seed=cfg.seed + EVAL_SEED_OFFSET)
-    spec = env.action_spec
-    low, high = action_bounds(spec)
-    obs_dim = int(env.observation_spec["observation"].shape[-1])
+    env, eval_env = _make_envs(cfg, builders.create_env_fn)
+    try:
+        return _assemble(cfg, plan, updates, builders, env, eval_env, device)
+    except BaseException:
+        _close_quietly(env)
+        _close_quietly(eval_env)
+        raise
 
-    actor = make_actor(spec, obs_dim, hidden_sizes=cfg.hidden_sizes).to(device)
-    critic = make_critic(spec, obs_dim, hidden_sizes=cfg.hidden_sizes).to(device)
+
+def _assemble(
+    cfg: TD3Config,
+    plan: _Plan,
+    updates: int,
+    builders: _Builders,
+    env: EnvBase,
+    eval_env: EnvBase,
+    device: torch.device,
+) -> Trainer:
+    run_dir, payload = plan.run_dir, plan.payload
+    spec = eval_env.action_spec  # one env's: the training env may be batched
+    low, high = action_bounds(spec)
+    observations = eval_env.observation_spec
+    obs_dim = int(observations["observation"].shape[-1]) if "observation" in observations.keys() else 0
+    if not obs_dim and (builders.actor_fn is None or builders.critic_fn is None):
+        raise RunSetupError(
+            f"td3_rl's networks read the flat 'observation' entry, which this env does not have "
+            f"(observation keys: {list(observations.keys(True, True))}): pass actor_fn and critic_fn"
+        )
+    if builders.actor_fn is None:
+        actor = make_actor(spec, obs_dim, hidden_sizes=cfg.hidden_sizes)
+    else:
+        actor = _make_network(builders.actor_fn, eval_env, cfg, "actor_fn")
+    if builders.critic_fn is None:
+        critic = make_critic(spec, obs_dim, hidden_sizes=cfg.hidden_sizes)
+    else:
+        critic = _make_network(builders.critic_fn, eval_env, cfg, "critic_fn")
+    actor, critic = actor.to(device), critic.to(device)
     loss = TD3Loss(
         actor,
         critic,
@@ -774,6 +902,7 @@ def _build(cfg: TD3Config, plan: _Plan, updates: int) -> Trainer:
     collector = _make_collector(cfg, env, actor, policy, device)
     logger = _make_logger(cfg, run_dir)
 
+    bar = cfg.progress and is_terminal(sys.stderr)  # a bar only where it can redraw itself
     trainer = Trainer(
         collector=collector,
         total_frames=cfg.total_steps,
@@ -784,7 +913,7 @@ def _build(cfg: TD3Config, plan: _Plan, updates: int) -> Trainer:
         optimization_stepper=hook,  # the whole TD3 update; see DelayedUpdateHook
         replay_buffer=replay_buffer,  # the hook updates PER priorities through it
         logger=logger,
-        progress_bar=cfg.progress,
+        progress_bar=bar,
         seed=None,  # seeded above, before the networks were initialised
         log_interval=0,  # log every batch (the losses are per-batch averages)
         save_trainer_file=None,  # our own checkpoints: td3_rl.trainers.checkpoint
@@ -806,6 +935,7 @@ def _build(cfg: TD3Config, plan: _Plan, updates: int) -> Trainer:
         action_high=high,
         obs_dim=obs_dim,
         batch_reader=UniformBatchReader(replay_buffer),
+        actor_builder=_builder_name(builders.actor_fn),
     )
     run.lock = plan.lock
     trainer.td3 = run
@@ -814,6 +944,8 @@ def _build(cfg: TD3Config, plan: _Plan, updates: int) -> Trainer:
     trainer.register_op("process_optim_batch", _Sample(run.batch_reader, device))
     trainer.register_op("pre_steps_log", _TrainReturn())
     trainer.register_op("post_steps", schedule.after_batch)
+    if cfg.progress and not bar:
+        trainer.register_op("post_steps", ProgressLog(trainer, run))
     trainer.register_op("post_steps_log", schedule.log_std)
     trainer.register_op("post_steps_log", schedule.log)
     trainer.register_op("setup", schedule.setup)
@@ -825,6 +957,12 @@ def _build(cfg: TD3Config, plan: _Plan, updates: int) -> Trainer:
     return trainer
 
 
+def _builder_name(fn: NetworkBuilder | None) -> str:
+    if fn is None:
+        return ckpt.DEFAULT_ACTOR_BUILDER
+    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', type(fn).__name__)}"
+
+
 def _newest_checkpoint(run_dir: Path) -> str:
     files = ckpt.list_checkpoints(run_dir)
     return str(files[-1]) if files else "none (no checkpoint was written yet; a new start begins at step 0)"
@@ -833,6 +971,9 @@ def _newest_checkpoint(run_dir: Path) -> str:
 def train(
     config: TD3Config,
     *,
+    create_env_fn: EnvFactory | None = None,
+    actor_fn: NetworkBuilder | None = None,
+    critic_fn: NetworkBuilder | None = None,
     overwrite: bool = False,
     checkpoint: str | Path | int | None = None,
     allow_changes: Collection[str] = (),
@@ -858,7 +999,15 @@ def train(
     threads = torch.get_num_threads()  # config.threads is for this run only
     with GracefulStop() as stop:
         try:
-            trainer = build_trainer(config, overwrite=overwrite, checkpoint=checkpoint, allow_changes=allow_changes)
+            trainer = build_trainer(
+                config,
+                create_env_fn=create_env_fn,
+                actor_fn=actor_fn,
+                critic_fn=critic_fn,
+                overwrite=overwrite,
+                checkpoint=checkpoint,
+                allow_changes=allow_changes,
+            )
             run: TD3Run = trainer.td3
             run.stop = stop
             try:

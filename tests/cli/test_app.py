@@ -106,9 +106,9 @@ def test_malformed_options_exit_2(argv, capsys):
 
 
 def test_train_builds_the_config_and_calls_train(fake_train, capsys):
-    assert main(["train", "--task", "hopper", "--total-steps", "1000", "--seed", "2"]) == 0
+    assert main(["train", "--task", "hopper", "--total-steps", "2000", "--seed", "2"]) == 0
     (cfg,) = fake_train
-    assert (cfg.task, cfg.total_steps, cfg.seed, cfg.batch_size) == ("hopper", 1000, 2, 100)
+    assert (cfg.task, cfg.total_steps, cfg.seed, cfg.batch_size) == ("hopper", 2000, 2, 100)
     assert "final evaluation return 12.5" in capsys.readouterr().out
 
 
@@ -201,9 +201,9 @@ def test_recipes_hold_paper_settings_and_run_their_command_line(path, fake_train
         eval_episodes=10,
     )
     assert {k: getattr(cfg, k) for k in paper} == paper
-    monkeypatch.setattr(sys, "argv", [str(path), "--seed", "4", "--total-steps", "5e3"])
+    monkeypatch.setattr(sys, "argv", [str(path), "--seed", "4", "--total-steps", "2e4"])
     runpy.run_path(str(path), run_name="__main__")
-    assert fake_train[-1] == cfg.replace(seed=4, total_steps=5_000)
+    assert fake_train[-1] == cfg.replace(seed=4, total_steps=20_000)
 
 
 def test_recipe_help_lists_every_option(capsys):

@@ -109,7 +109,7 @@ def test_ray_options_need_the_ray_backend(tmp_path):
 
 
 def test_child_run_skips_a_finished_run_and_waits_for_a_held_lock(tmp_path):
-    sweep = Sweep("Pendulum-v1", [0], sweep_dir=tmp_path, overrides={"total_steps": 600})
+    sweep = Sweep("Pendulum-v1", [0], sweep_dir=tmp_path, overrides={"total_steps": 600, "init_random_steps": 100})
     run_dir = sweep.run_dir(0)
     (run_dir / "checkpoints").mkdir(parents=True)
     (run_dir / "checkpoints" / "step_000000600.pt").write_bytes(b"")

@@ -157,7 +157,7 @@ def test_rerun_resumes_only_unfinished_runs(sweep):
 def test_ablations_are_plain_config_values(ablation, tmp_path):
     expected = {"num_critics": 2, "policy_delay": 2, "policy_noise": 0.2}
     expected.update(ABLATIONS[ablation])
-    sweep = Sweep("hopper", [4], ablation=ablation, overrides={"total_steps": 1000})
+    sweep = Sweep("hopper", [4], ablation=ablation, overrides={"total_steps": 2000})
     assert sweep.sweep_dir == Path("runs/sweeps") / ("hopper" if ablation == "none" else f"hopper-{ablation}")
     cfg = sweep.config(4, threads=1)
     assert {k: getattr(cfg, k) for k in expected} == expected
