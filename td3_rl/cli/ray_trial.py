@@ -187,7 +187,7 @@ class ChildRun:
     def _new_rows(self) -> list[tuple[int, float, float]]:
         return [row for row in _read_evaluations(self._evaluations) if row[0] > self._reported]
 
-    def next_result(self, poll_s: float = 0.2, should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+    def next_result(self, poll_s: float = 1.0, should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
         """Block until the next evaluation (or the end) and return it as Tune metrics.
 
         The last one has ``done=True``: the training exited and its run is finished,
