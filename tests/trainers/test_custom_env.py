@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
+from tiny_runs import config_factory, restore_threads_fixture, tiny_pendulum
 from torchrl.collectors import Collector
 from torchrl.envs import ObservationNorm, RenameTransform, SerialEnv, StepCounter
 
@@ -16,21 +17,12 @@ from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.policy import load_policy
 from td3_rl.trainers.training import RunSetupError, build_trainer, train
 
-BASE = dict(
-    task="Pendulum-v1",
-    total_steps=400,
-    init_random_steps=100,
-    hidden_sizes=(16, 16),
-    batch_size=32,
-    eval_every=0,
-    eval_episodes=1,
-    progress=False,
-    threads=1,
-)
+_config = config_factory(tiny_pendulum(total_steps=400, hidden_sizes=(16, 16), batch_size=32, eval_every=0))
+_restore_threads = restore_threads_fixture()
 
 
 def _cfg(tmp_path, name="run", **changes) -> TD3Config:
-    return TD3Config(**{**BASE, "run_dir": str(tmp_path / name), **changes})
+    return _config(tmp_path / name, **changes)
 
 
 def _pendulum_times(scale: float, shift: float = 0.0):

@@ -6,9 +6,12 @@ import io
 import sys
 import types
 
-from td3_rl.trainers.config import TD3Config
+from tiny_runs import config_factory, restore_threads_fixture, tiny_pendulum
+
 from td3_rl.trainers.progress import ProgressLog, is_terminal
 from td3_rl.trainers.training import build_trainer, train
+
+_restore_threads = restore_threads_fixture()
 
 
 class _Clock:
@@ -43,18 +46,8 @@ def test_one_line_per_interval_plus_first_and_last():
 
 
 def test_a_run_into_a_file_logs_lines_not_a_bar(tmp_path, capsys):
-    cfg = TD3Config(
-        task="Pendulum-v1",
-        total_steps=300,
-        init_random_steps=100,
-        hidden_sizes=(16,),
-        batch_size=16,
-        eval_every=0,
-        eval_episodes=1,
-        threads=1,
-        progress=True,
-        run_dir=str(tmp_path / "run"),
-    )
+    fields = tiny_pendulum(total_steps=300, hidden_sizes=(16,), batch_size=16, eval_every=0, progress=True)
+    cfg = config_factory(fields)(tmp_path / "run")
     assert not is_terminal(sys.stderr)  # pytest captures it
     trainer = build_trainer(cfg)
     assert not trainer.progress_bar
