@@ -621,7 +621,7 @@ def _restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any], changed: Co
                 f"{payload.get('path')} holds no replay buffer (it was written with save_buffer=False): "
                 "training resumes from an empty buffer, so the first updates see only new transitions; "
                 "pass save_buffer=True (--save-buffer) for an exact resume",
-                stacklevel=3,
+                stacklevel=4,  # build_trainer
             )
     except (KeyError, RuntimeError, ValueError, TypeError) as err:
         raise ckpt.CheckpointError(f"checkpoint {payload.get('path')} does not fit this run: {err}") from err
