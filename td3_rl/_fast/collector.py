@@ -42,7 +42,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from td3_rl.modules.networks import action_bounds
 
-__all__ = ["TransitionCollector", "gym_env_of", "lean_collector_fits"]
+__all__ = ["TransitionCollector", "gym_env_of", "lean_collector_fits", "unwrap_transforms"]
 
 # The transforms whose outputs the collector computes itself (make_env's standard set).
 _REPRODUCED = (StepCounter, RewardSum, InitTracker, DoubleToFloat)
@@ -64,10 +64,7 @@ def lean_collector_fits(env: EnvBase) -> bool:
         >>> lean_collector_fits(env), lean_collector_fits(TransformedEnv(env, ObservationNorm(0.0, 2.0, in_keys=["observation"])))
         (True, False)
     """
-    transforms, base = [], env
-    while isinstance(base, TransformedEnv):
-        transforms += list(base.transform)
-        base = base.base_env
+    base, transforms = unwrap_transforms(env)
     if not isinstance(base, GymWrapper) or base.from_pixels or tuple(env.batch_size):
         return False
     if list(base.observation_spec.keys()) != ["observation"]:
@@ -82,9 +79,18 @@ def lean_collector_fits(env: EnvBase) -> bool:
     return True
 
 
+def unwrap_transforms(env: EnvBase) -> tuple[EnvBase, list[Any]]:
+    """The env under every ``TransformedEnv`` around ``env``, and their transforms, outermost first."""
+    transforms: list[Any] = []
+    while isinstance(env, TransformedEnv):
+        transforms += list(env.transform)
+        env = env.base_env
+    return env, transforms
+
+
 def gym_env_of(env: EnvBase) -> Any:
-    """The gymnasium env underneath a TorchRL GymEnv/GymWrapper (or a TransformedEnv of one)."""
-    base = env.base_env if isinstance(env, TransformedEnv) else env
+    """The gymnasium env underneath a TorchRL GymEnv/GymWrapper (or TransformedEnvs of one)."""
+    base, _ = unwrap_transforms(env)
     gym_env = getattr(base, "_env", None)
     if gym_env is None or not hasattr(gym_env, "step"):
         raise TypeError(f"TransitionCollector needs a gymnasium-backed TorchRL env, got {type(base).__name__}")

@@ -59,8 +59,9 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.envs import EnvBase, GymWrapper, TransformedEnv
+from torchrl.envs import EnvBase, GymWrapper
 
+from td3_rl._fast.collector import unwrap_transforms
 from td3_rl.trainers.atomic import atomic_write
 
 __all__ = [
@@ -380,9 +381,8 @@ _PLAIN_STATE_MODULES = ("gymnasium.envs.classic_control.", "gymnasium.envs.toy_t
 
 def _gym_env(env: EnvBase) -> Any | None:
     """The gymnasium env under a TorchRL GymWrapper, however many TransformedEnvs wrap it (else None)."""
-    while isinstance(env, TransformedEnv):
-        env = env.base_env
-    return getattr(env, "_env", None) if isinstance(env, GymWrapper) else None
+    base, _ = unwrap_transforms(env)
+    return getattr(base, "_env", None) if isinstance(base, GymWrapper) else None
 
 
 def _layers(gym_env: Any) -> list[Any]:

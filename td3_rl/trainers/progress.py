@@ -76,8 +76,9 @@ class ProgressLog:
         elif step < total and now - self._last_line < self.every:
             return
         self._last_line = now
-        (self.stream or sys.stderr).write(self.line(now, step, total) + "\n")
-        (self.stream or sys.stderr).flush()
+        stream = self.stream or sys.stderr  # looked up per line: pytest and callers may swap sys.stderr
+        stream.write(self.line(now, step, total) + "\n")
+        stream.flush()
 
     def line(self, now: float, step: int, total: int) -> str:
         """The progress line at time ``now`` and env step ``step``."""
