@@ -294,6 +294,12 @@ def _run_eval(args: argparse.Namespace) -> int:
         with user_errors(FileNotFoundError, ValueError, damaged):
             policy = policies.load_policy(args.run_dir, args.checkpoint, device=args.device)
             config = policy.config
+        if policy.env_builder != checkpoint.DEFAULT_ENV_BUILDER:
+            raise CommandError(
+                f"{args.run_dir} was trained on the env of create_env_fn={policy.env_builder}, which td3-rl eval "
+                "cannot rebuild: evaluate it in Python, td3_rl.evaluate_policy(td3_rl.load_policy(run).module, "
+                "env, 10) with env from that function"
+            )
         with user_errors(ValueError, ImportError):  # a task that needs a package not installed (MuJoCo)
             env = make_env(config.task, device=args.device, render=args.video is not None)
         seed = config.seed + 10_000 if args.seed is None else args.seed

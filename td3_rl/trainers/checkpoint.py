@@ -617,6 +617,7 @@ def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> tupl
 
 
 DEFAULT_ACTOR_BUILDER = "td3_rl.make_actor"  # checkpoints' "actor_builder" when td3_rl built the actor
+DEFAULT_ENV_BUILDER = "td3_rl.make_env"  # checkpoints' "env_builder" when the run trained on make_env(config.task)
 
 
 def actor_from_payload(payload: dict[str, Any], actor: TensorDictModule | None = None) -> tuple[TensorDictModule, Any]:

@@ -60,6 +60,8 @@ class Policy:
         path: the checkpoint file it was loaded from (``None`` if built by hand).
         step: env steps of training behind it.
         evaluation: the checkpoint's latest evaluation (``{"mean", "std", ...}``), if any.
+        env_builder: what built the run's envs: ``"td3_rl.make_env"`` (``make_env(config.task)``)
+            or the name of the run's ``create_env_fn``, whose env ``config.task`` does not describe.
         obs_dim, act_dim: observation and action sizes.
         action_low, action_high: the action bounds (float32 numpy arrays).
     """
@@ -75,6 +77,7 @@ class Policy:
         path: str | Path | None = None,
         step: int = 0,
         evaluation: dict[str, Any] | None = None,
+        env_builder: str = ckpt.DEFAULT_ENV_BUILDER,
     ) -> None:
         self.module = module
         self.config = config
@@ -85,6 +88,7 @@ class Policy:
         self.path = None if path is None else Path(path)
         self.step = int(step)
         self.evaluation = evaluation
+        self.env_builder = env_builder
 
     @property
     def device(self) -> torch.device:
@@ -212,4 +216,5 @@ def load_policy(
         path=payload["path"],
         step=int(payload["step"]),
         evaluation=evaluation,
+        env_builder=meta.get("env_builder", ckpt.DEFAULT_ENV_BUILDER),
     )

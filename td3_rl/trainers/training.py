@@ -207,6 +207,7 @@ class TD3Run:
     interrupt_checkpoint: str | None = None  # written when a signal stopped the run
     check_health: bool = True  # the divergence check before evaluations and checkpoints (td3_rl.trainers.health)
     actor_builder: str = ckpt.DEFAULT_ACTOR_BUILDER  # what built the actor (checkpoints say it, for load_policy)
+    env_builder: str = ckpt.DEFAULT_ENV_BUILDER  # what built the envs: a create_env_fn run cannot resume without it
 
     def close(self) -> None:
         """Close the evaluation env and release the run folder's lock (idempotent)."""
@@ -366,6 +367,7 @@ class _Schedule:
             env=ckpt.env_state(run.env, getattr(run.collector, "_carrier", None)),
         )
         payload["policy"]["actor_builder"] = run.actor_builder
+        payload["policy"]["env_builder"] = run.env_builder
         payload["evaluation"] = {
             "last_eval_step": run.last_eval_step,
             "last_eval": run.last_eval,
@@ -748,10 +750,23 @@ def build_trainer(
     updates = round(cfg.frames_per_batch * cfg.updates_per_step)
     plan = _prepare_run_dir(cfg, overwrite=overwrite, checkpoint=checkpoint, allow_changes=allow_changes)
     try:
+        _check_env_builder(plan, create_env_fn)
         return _build(cfg, plan, updates, _Builders(create_env_fn, actor_fn, critic_fn))
     except BaseException:
         plan.lock.release()
         raise
+
+
+def _check_env_builder(plan: _Plan, create_env_fn: EnvFactory | None) -> None:
+    """Refuse to resume a run trained on a ``create_env_fn`` env on ``make_env(task)`` instead."""
+    if plan.payload is None or create_env_fn is not None:
+        return
+    builder = (plan.payload.get("policy") or {}).get("env_builder", ckpt.DEFAULT_ENV_BUILDER)
+    if builder != ckpt.DEFAULT_ENV_BUILDER:
+        raise RunSetupError(
+            f"{plan.payload.get('path')} was trained on the envs of create_env_fn={builder}: resume it in Python "
+            "with the same create_env_fn, build_trainer(config, create_env_fn=...) (nothing was changed)"
+        )
 
 
 def _clean_run_dir(plan: _Plan) -> None:
@@ -935,7 +950,8 @@ def _assemble(
         action_high=high,
         obs_dim=obs_dim,
         batch_reader=UniformBatchReader(replay_buffer),
-        actor_builder=_builder_name(builders.actor_fn),
+        actor_builder=_builder_name(builders.actor_fn, ckpt.DEFAULT_ACTOR_BUILDER),
+        env_builder=_builder_name(builders.create_env_fn, ckpt.DEFAULT_ENV_BUILDER),
     )
     run.lock = plan.lock
     trainer.td3 = run
@@ -957,9 +973,9 @@ def _assemble(
     return trainer
 
 
-def _builder_name(fn: NetworkBuilder | None) -> str:
+def _builder_name(fn: Callable[..., Any] | None, default: str) -> str:
     if fn is None:
-        return ckpt.DEFAULT_ACTOR_BUILDER
+        return default
     return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', type(fn).__name__)}"
 
 

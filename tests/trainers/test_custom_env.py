@@ -10,6 +10,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import ObservationNorm, RenameTransform, SerialEnv, StepCounter
 
 from td3_rl._fast.collector import TransitionCollector, lean_collector_fits
+from td3_rl.cli import main
 from td3_rl.envs.tasks import make_env
 from td3_rl.modules.networks import make_actor
 from td3_rl.trainers.checkpoint import CheckpointError
@@ -138,6 +139,24 @@ def test_batched_runs_resume(tmp_path):
     train(cfg.replace(total_steps=200))
     summary = train(cfg.replace(resume=True))
     assert summary["steps"] == 400
+
+
+def _pendulum():
+    return make_env("Pendulum-v1")
+
+
+def test_a_user_env_run_is_not_taken_for_its_task(tmp_path, capsys):
+    # The config's task (halfcheetah by default) does not describe the env of create_env_fn.
+    cfg = _cfg(tmp_path, task="halfcheetah", checkpoint_every=200, save_buffer=True)
+    train(cfg.replace(total_steps=200), create_env_fn=_pendulum)
+    assert load_policy(cfg.run_dir).env_builder.endswith("._pendulum")
+    with pytest.raises(RunSetupError, match=r"create_env_fn=.*\._pendulum: resume it in Python"):
+        train(cfg.replace(resume=True))
+    assert main(["eval", cfg.run_dir, "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "trained on the env of create_env_fn=" in err and "td3-rl eval cannot rebuild" in err
+    assert train(cfg.replace(resume=True), create_env_fn=_pendulum)["steps"] == 400
+    assert load_policy(_trained(build_trainer(_cfg(tmp_path, "task"))).run_dir).env_builder == "td3_rl.make_env"
 
 
 def test_bad_factories_and_builders_are_refused(tmp_path):
