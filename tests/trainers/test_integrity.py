@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import shutil
+import struct
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -26,10 +28,15 @@ def saved(tmp_path_factory) -> Path:
 
 
 def _flip(path: Path, count: int = 64) -> None:
-    """Flip ``count`` bytes in the middle of the file, inside a tensor's data."""
+    """Flip ``count`` bytes in the middle of the checkpoint's largest tensor (an uncompressed zip entry)."""
     data = bytearray(path.read_bytes())
-    middle = len(data) // 2
-    for i in range(middle, middle + count):
+    with zipfile.ZipFile(path) as archive:
+        entry = max((i for i in archive.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
+    assert entry.compress_type == zipfile.ZIP_STORED and entry.file_size > 2 * count
+    # The local header: 30 fixed bytes, then the name and an extra field whose lengths it gives.
+    name_len, extra_len = struct.unpack_from("<HH", data, entry.header_offset + 26)
+    start = entry.header_offset + 30 + name_len + extra_len + (entry.file_size - count) // 2
+    for i in range(start, start + count):
         data[i] ^= 0xFF
     path.write_bytes(bytes(data))
 
