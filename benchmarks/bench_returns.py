@@ -59,7 +59,7 @@ import numpy as np
 
 from td3_rl.cli.options import parse_int
 from td3_rl.cli.pool import Job, run_jobs
-from td3_rl.cli.results import Curve, aggregate, load_curves, markdown_table, summarize
+from td3_rl.cli.results import Curve, draw_group, load_curves, markdown_table, summarize
 from td3_rl.cli.sweep import Sweep, SweepError, clear_run_dir, cpu_count, sweep_lock
 from td3_rl.trainers.config import TD3Config
 
@@ -434,17 +434,8 @@ def plot_comparison(out: Path, png: Path) -> Path | None:
     FigureCanvasAgg(fig)
     for ax, (task, groups) in zip(fig.subplots(1, len(curves), squeeze=False)[0], curves.items()):
         for color, (lib, group) in zip(("C0", "C1"), groups.items()):
-            for c in group:
-                ax.plot(c.steps, c.returns, lw=0.6, alpha=0.3, color=color)
-            steps, mean, std = aggregate(group)
-            ax.plot(
-                steps,
-                mean,
-                lw=1.8,
-                color=color,
-                label=f"{LABELS[lib]} ({len(group)} seed{'s' if len(group) != 1 else ''})",
-            )
-            ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2)
+            seeds = f"{len(group)} seed{'s' if len(group) != 1 else ''}"
+            draw_group(ax, group, color=color, label=f"{LABELS[lib]} ({seeds})")
         ax.set(title=task, xlabel="environment steps", ylabel="evaluation return (mean ± std across seeds)")
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right", fontsize="small")

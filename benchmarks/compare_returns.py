@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from td3_rl.cli.results import Curve, aggregate, load_curves, max_average_return
+from td3_rl.cli.results import Curve, draw_group, load_curves, max_average_return
 
 METRICS = ("last", "max", "final", "after_skip")
 
@@ -122,11 +122,7 @@ def plot(sets: dict[str, list[Curve]], png: Path, title: str) -> None:
     FigureCanvasAgg(fig)
     ax = fig.subplots()
     for color, (label, curves) in zip(("C0", "C1", "C2", "C3"), sets.items()):
-        for c in curves:
-            ax.plot(c.steps, c.returns, lw=0.6, alpha=0.35, color=color)
-        steps, mean, std = aggregate(curves)
-        ax.plot(steps, mean, lw=1.8, color=color, label=f"{label} (mean of {len(curves)} seeds)")
-        ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.18)
+        draw_group(ax, curves, color=color, label=f"{label} (mean of {len(curves)} seeds)")
     ax.set(title=title, xlabel="environment steps", ylabel="evaluation return")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", fontsize="small")

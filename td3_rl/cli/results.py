@@ -290,6 +290,17 @@ def plot_runs(
     return out
 
 
+def draw_group(
+    ax: Any, curves: Sequence[Curve], *, color: str = "C0", label: str | None = None, band_label: str | None = None
+) -> None:
+    """Draw runs on a matplotlib axes: each run thin, their mean thick, a ± std band (:func:`aggregate`)."""
+    for c in curves:
+        ax.plot(c.steps, c.returns, lw=0.7, alpha=0.35, color=color)
+    steps, mean, std = aggregate(curves)
+    ax.plot(steps, mean, lw=1.8, color=color, label=label)
+    ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, label=band_label)
+
+
 def make_figure(
     run_dirs: Iterable[str | Path],
     *,
@@ -318,11 +329,7 @@ def make_figure(
     FigureCanvasAgg(fig)
     axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
     for ax, (name, curves) in zip(axes, groups.items()):
-        for c in curves:
-            ax.plot(c.steps, c.returns, lw=0.7, alpha=0.35, color="C0")
-        steps, mean, std = aggregate(curves)
-        ax.plot(steps, mean, lw=1.8, color="C0", label=f"mean of {len(curves)} run(s)")
-        ax.fill_between(steps, mean - std, mean + std, color="C0", alpha=0.2, label="± std across runs")
+        draw_group(ax, curves, label=f"mean of {len(curves)} run(s)", band_label="± std across runs")
         ax.set_title(name)
         ax.set_xlabel("environment steps")
         ax.xaxis.set_major_formatter(steps_fmt)
