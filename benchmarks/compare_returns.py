@@ -16,7 +16,6 @@ least as large. With 5 seeds a side there are 252 splits, so p cannot go below 2
 from __future__ import annotations
 
 import argparse
-import csv
 import itertools
 import math
 import statistics
@@ -32,28 +31,12 @@ METRICS = ("last", "max", "final", "after_skip")
 
 
 def load_set(folder: Path) -> list[Curve]:
-    """The curves of one set: its ``seed*.csv`` files, else the runs below it.
+    """The curves of one set: the runs below it, else its ``seed*.csv`` files.
 
     Raises:
         FileNotFoundError: the folder holds neither.
     """
-    files = sorted(folder.glob("seed*.csv"))
-    if not files:
-        return [c for group in load_curves([folder], key=lambda c: "all").values() for c in group]
-    curves = []
-    for f in files:
-        with f.open(newline="") as fh:
-            rows = sorted((r for r in csv.DictReader(fh) if r.get("step")), key=lambda r: int(float(r["step"])))
-        curves.append(
-            Curve(
-                run_dir=f,
-                config={},
-                steps=np.array([int(float(r["step"])) for r in rows], dtype=np.int64),
-                returns=np.array([float(r["mean_return"]) for r in rows]),
-                stds=np.array([float(r.get("std_return") or "nan") for r in rows]),
-            )
-        )
-    return curves
+    return [c for group in load_curves([folder], key=lambda c: "all").values() for c in group]
 
 
 def seed_metrics(curve: Curve, last: int = 10, skip: int = 2) -> dict[str, float]:

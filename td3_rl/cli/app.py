@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -500,18 +501,38 @@ def _configure_table(p: argparse.ArgumentParser) -> None:
         "or per value of a config field (e.g. task, which pools ablations of a task).",
     )
     p.add_argument("--digits", type=parse_int, default=1, metavar="N", help="Decimals (default: 1).")
+    p.add_argument(
+        "--per-seed",
+        action="store_true",
+        help="One row per run instead of per group: its best evaluation and the step of it, "
+        "its last-N average and its final evaluation.",
+    )
+    p.add_argument(
+        "--reach",
+        type=float,
+        metavar="RETURN",
+        help="With --per-seed: add the first step whose evaluation reaches RETURN "
+        "(e.g. a published figure), or 'never'.",
+    )
 
 
 def _run_table(args: argparse.Namespace) -> int:
-    from td3_rl.cli.results import markdown_table, summarize
+    from td3_rl.cli.results import markdown_table, per_seed_columns, per_seed_rows, summarize
 
     with user_errors(FileNotFoundError, ValueError):
         if not 1 <= args.last <= MAX_COUNT:
             raise ValueError(f"--last must lie in [1, {MAX_COUNT:.0e}], got {args.last}")
         if not 0 <= args.digits <= 12:
             raise ValueError(f"--digits must lie in [0, 12], got {args.digits}")
-        rows = summarize(args.paths, key=sweep.group_key(args.group_by), last=args.last)
-    print(markdown_table(rows, sweep.table_columns(args.last, args.group_by), digits=args.digits))
+        if args.reach is not None and not (args.per_seed and math.isfinite(args.reach)):
+            raise ValueError("--reach needs --per-seed and a finite return")
+        if args.per_seed:
+            rows = per_seed_rows(args.paths, last=args.last, reach=args.reach)
+            columns = per_seed_columns(args.last, args.reach)
+        else:
+            rows = summarize(args.paths, key=sweep.group_key(args.group_by), last=args.last)
+            columns = sweep.table_columns(args.last, args.group_by)
+    print(markdown_table(rows, columns, digits=args.digits))
     return 0
 
 

@@ -51,6 +51,8 @@ __all__ = [
     "max_average_return",
     "last_evaluations_return",
     "summarize",
+    "per_seed_rows",
+    "per_seed_columns",
     "markdown_table",
     "plot_runs",
     "make_figure",
@@ -84,41 +86,57 @@ class Curve:
 
 
 def find_runs(paths: Iterable[str | Path]) -> list[Path]:
-    """Expand paths into run folders: a folder with ``evaluations.csv`` is a run;
-    any other folder stands for the runs found below it (e.g. ``runs/hopper``).
+    """Expand paths into runs: a folder with ``evaluations.csv`` is a run; any other
+    folder stands for the runs found below it (e.g. ``runs/hopper``) or, holding none,
+    for its ``seed*.csv`` files (the published layout of ``docs/results/``). A CSV file
+    is a run of its own.
 
     Raises:
         FileNotFoundError: a path does not exist, or holds no run at all.
     """
     runs: list[Path] = []
     for p in map(Path, paths):
+        if p.is_file() and p.suffix == ".csv":
+            runs.append(p)
+            continue
         if not p.is_dir():
             raise FileNotFoundError(f"run folder not found: {p}")
         if (p / EVALUATIONS_FILE).is_file():
             runs.append(p)
             continue
-        below = sorted(f.parent for f in p.rglob(EVALUATIONS_FILE))
+        below = sorted(f.parent for f in p.rglob(EVALUATIONS_FILE)) or sorted(p.glob("seed*.csv"))
         if not below:
-            raise FileNotFoundError(f"no {EVALUATIONS_FILE} in {p} or below it (has the run evaluated yet?)")
+            raise FileNotFoundError(
+                f"no {EVALUATIONS_FILE} in {p} or below it, nor seed*.csv files (has the run evaluated yet?)"
+            )
         runs.extend(below)
     return runs
 
 
 def load_curve(run_dir: str | Path) -> Curve:
-    """Read one run's ``evaluations.csv`` (and ``config.json`` if present).
+    """Read one run's ``evaluations.csv`` (and ``config.json`` if present), or one
+    evaluations CSV file such as ``docs/results/hopper500k/seed0.csv``: its task is
+    the folder name and its seed the number in the file name.
 
     Raises:
         FileNotFoundError: the folder or its ``evaluations.csv`` is missing.
     """
     run_dir = Path(run_dir)
-    path = run_dir / EVALUATIONS_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"no {EVALUATIONS_FILE} in {run_dir}")
+    if run_dir.is_file():
+        path = run_dir
+        digits = "".join(ch for ch in path.stem if ch.isdigit())
+        config: dict[str, Any] = {"task": path.parent.name}
+        if digits:
+            config["seed"] = int(digits)
+    else:
+        path = run_dir / EVALUATIONS_FILE
+        if not path.is_file():
+            raise FileNotFoundError(f"no {EVALUATIONS_FILE} in {run_dir}")
+        cfg_path = run_dir / "config.json"
+        config = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
     with path.open(newline="") as f:
         rows = [r for r in csv.DictReader(f) if r.get("step")]
     rows.sort(key=lambda r: int(float(r["step"])))
-    cfg_path = run_dir / "config.json"
-    config = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
     return Curve(
         run_dir=run_dir,
         config=config,
@@ -219,6 +237,70 @@ def summarize(
             }
         )
     return rows
+
+
+def per_seed_rows(run_dirs: Iterable[str | Path], last: int = 10, reach: float | None = None) -> list[dict[str, Any]]:
+    """One row per run: ``task``, ``seed``, ``steps`` (last evaluation), ``max`` and
+    ``max_step`` (its best evaluation), ``last_mean`` (mean of its last ``last``
+    evaluations), ``final`` (its last evaluation) and, given ``reach``, ``reached``:
+    the first step whose evaluation is at least ``reach``, or ``"never"``.
+
+    Example:
+        >>> import tempfile, json, pathlib
+        >>> run = pathlib.Path(tempfile.mkdtemp()) / "seed3"
+        >>> run.mkdir()
+        >>> _ = (run / "config.json").write_text(json.dumps({"task": "hopper", "seed": 3}))
+        >>> rows = "".join(f"{s},{r},1.0\\n" for s, r in [(5000, 5), (10000, 30), (15000, 20)])
+        >>> _ = (run / "evaluations.csv").write_text("step,mean_return,std_return\\n" + rows)
+        >>> row = per_seed_rows([run], last=2, reach=25)[0]
+        >>> row["seed"], row["max"], row["max_step"], row["last_mean"], row["final"], row["reached"]
+        (3, 30.0, 10000, 25.0, 20.0, 10000)
+
+    Raises:
+        FileNotFoundError: see :func:`find_runs`.
+        ValueError: no run has evaluated yet.
+    """
+    rows = []
+    for curves in load_curves(run_dirs).values():
+        for c in curves:
+            best = int(np.argmax(c.returns))
+            row: dict[str, Any] = {
+                "task": c.task,
+                "seed": c.config.get("seed", c.run_dir.name),
+                "steps": int(c.steps[-1]),
+                "max": float(c.returns[best]),
+                "max_step": int(c.steps[best]),
+                "last_mean": float(c.returns[-last:].mean()),
+                "final": float(c.returns[-1]),
+            }
+            if reach is not None:
+                hits = np.flatnonzero(c.returns >= reach)
+                row["reached"] = int(c.steps[hits[0]]) if len(hits) else "never"
+            rows.append(row)
+    if not rows:
+        raise ValueError("no run has any evaluation yet")
+    return rows
+
+
+def per_seed_columns(last: int = 10, reach: float | None = None) -> list[tuple[str, str | tuple[str, str]]]:
+    """:func:`markdown_table` columns for :func:`per_seed_rows`.
+
+    Example:
+        >>> [h for h, _ in per_seed_columns(5, 2341)][-2:]
+        ['final', 'first evaluation >= 2341']
+    """
+    columns: list[tuple[str, str | tuple[str, str]]] = [
+        ("task", "task"),
+        ("seed", "seed"),
+        ("steps", "steps"),
+        ("max avg return", "max"),
+        ("step of max", "max_step"),
+        (f"last-{last} avg return", "last_mean"),
+        ("final", "final"),
+    ]
+    if reach is not None:
+        columns.append((f"first evaluation >= {reach:g}", "reached"))
+    return columns
 
 
 # header, then how to print a row: a key, or a (mean key, std key) pair printed as "m ± s"

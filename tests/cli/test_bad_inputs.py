@@ -203,6 +203,8 @@ for argv, message in [
     (["sweep", "--task", "NoSuchTask-v0", "--seeds", "0"], "unknown task"),
     (["table", "{saved}", "--last", "0"], "--last must lie in"),
     (["table", "{saved}", "--digits", "-1"], "--digits must lie in"),
+    (["table", "{saved}", "--reach", "100"], "--reach needs --per-seed"),
+    (["table", "{saved}", "--per-seed", "--reach", "nan"], "--reach needs --per-seed and a finite"),
     (["table", "{tmp}/cwd/nothing"], "not found"),
     (["plot", "{tmp}/cwd/nothing"], "not found"),
 ]:

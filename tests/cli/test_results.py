@@ -17,6 +17,7 @@ from td3_rl.cli.results import (
     make_figure,
     markdown_table,
     max_average_return,
+    per_seed_rows,
     plot_runs,
     summarize,
 )
@@ -165,3 +166,38 @@ def test_same_grids_keep_their_exact_values(tmp_path):
     b = load_curve(make_run(tmp_path, "ant", 1, [3.0, 4.0, 5.0]))
     steps, mean, _ = aggregate([a, b])
     assert steps.tolist() == [5000, 10000, 15000] and mean.tolist() == [2.0, 3.0, 4.0]
+
+
+def test_per_seed_rows_give_each_runs_best_last_final_and_first_step_reaching(runs):
+    root, hop, _ = runs
+    make_run(root, "ant", 7, [1.0, 9.0, 4.0, 6.0])
+    rows = per_seed_rows([root / "ant", *hop], last=2, reach=5.0)
+    assert rows[0] == {
+        "task": "ant",
+        "seed": 7,
+        "steps": 20000,
+        "max": 9.0,
+        "max_step": 10000,
+        "last_mean": 5.0,
+        "final": 6.0,
+        "reached": 10000,
+    }
+    for row, run in zip(rows[1:], hop):
+        r = load_curve(run).returns
+        assert row["seed"] == json.loads((run / "config.json").read_text())["seed"]
+        assert row["max"] == r.max() and row["final"] == r[-1] and row["last_mean"] == pytest.approx(r[-2:].mean())
+    assert per_seed_rows([root / "ant"], reach=10.0)[0]["reached"] == "never"
+    assert "reached" not in per_seed_rows([root / "ant"])[0]
+
+
+def test_published_seed_csv_folders_read_like_runs(runs, tmp_path):
+    root, hop, _ = runs
+    published = tmp_path / "published" / "hopper500k"
+    published.mkdir(parents=True)
+    for k, run in enumerate(hop):
+        (published / f"seed{k}.csv").write_text((run / "evaluations.csv").read_text())
+    assert find_runs([published]) == sorted(published.glob("seed*.csv"))
+    curve = load_curve(published / "seed2.csv")
+    assert curve.task == "hopper500k" and curve.config["seed"] == 2
+    np.testing.assert_array_equal(curve.returns, load_curve(hop[2]).returns)
+    assert summarize([published])[0] == {**summarize([root / "hopper"])[0], "task": "hopper500k"}
