@@ -83,6 +83,7 @@ __all__ = [
     "set_aside_newer",
     "load_policy",
     "actor_from_payload",
+    "env_builder_of",
     "BEST",
     "save_best",
     "make_payload",
@@ -618,6 +619,16 @@ def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> tupl
 
 DEFAULT_ACTOR_BUILDER = "td3_rl.make_actor"  # checkpoints' "actor_builder" when td3_rl built the actor
 DEFAULT_ENV_BUILDER = "td3_rl.make_env"  # checkpoints' "env_builder" when the run trained on make_env(config.task)
+
+
+def env_builder_of(payload: dict[str, Any]) -> str:
+    """What built a loaded checkpoint's envs: a ``create_env_fn``'s name, or
+    :data:`DEFAULT_ENV_BUILDER` (also for checkpoints older than the field).
+
+    >>> env_builder_of({"policy": {"env_builder": "my_envs.make"}}), env_builder_of({"policy": {}})
+    ('my_envs.make', 'td3_rl.make_env')
+    """
+    return str((payload.get("policy") or {}).get("env_builder", DEFAULT_ENV_BUILDER))
 
 
 def actor_from_payload(payload: dict[str, Any], actor: TensorDictModule | None = None) -> tuple[TensorDictModule, Any]:

@@ -216,5 +216,5 @@ def load_policy(
         path=payload["path"],
         step=int(payload["step"]),
         evaluation=evaluation,
-        env_builder=meta.get("env_builder", ckpt.DEFAULT_ENV_BUILDER),
+        env_builder=ckpt.env_builder_of(payload),
     )

@@ -761,7 +761,7 @@ def _check_env_builder(plan: _Plan, create_env_fn: EnvFactory | None) -> None:
     """Refuse to resume a run trained on a ``create_env_fn`` env on ``make_env(task)`` instead."""
     if plan.payload is None or create_env_fn is not None:
         return
-    builder = (plan.payload.get("policy") or {}).get("env_builder", ckpt.DEFAULT_ENV_BUILDER)
+    builder = ckpt.env_builder_of(plan.payload)
     if builder != ckpt.DEFAULT_ENV_BUILDER:
         raise RunSetupError(
             f"{plan.payload.get('path')} was trained on the envs of create_env_fn={builder}: resume it in Python "
