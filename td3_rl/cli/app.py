@@ -364,7 +364,8 @@ def _configure_plot(p: argparse.ArgumentParser) -> None:
         nargs="+",
         type=Path,
         metavar="RUN_DIR",
-        help="Run folders, or folders holding runs (e.g. runs/hopper).",
+        help="Run folders, folders holding runs (e.g. runs/hopper), or folders of seed*.csv curves "
+        "(e.g. docs/results/hopper500k).",
     )
     p.add_argument("-o", "--output", type=Path, default=Path("curves.png"), help="PNG to write (default: curves.png).")
     p.add_argument(
@@ -484,7 +485,7 @@ def _configure_table(p: argparse.ArgumentParser) -> None:
         nargs="+",
         type=Path,
         metavar="SWEEP_OR_RUN_DIR",
-        help="Sweep folders, run folders, or folders holding them.",
+        help="Sweep folders, run folders, folders holding them, or folders of seed*.csv curves.",
     )
     p.add_argument(
         "--last",
