@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -45,8 +46,12 @@ def test_ctrl_c_to_a_sweep_then_the_same_command_resumes_every_seed_exactly(tmp_
     for seed in (0, 1):
         run_dir = tmp_path / "sweep" / f"seed{seed}"
         names = [p.name for p in ck.list_checkpoints(run_dir)]
-        assert names and names[-1].startswith("interrupt_step_"), (seed, names, out)
-        assert f"seed {seed}: stopped; checkpoint at step" in out
+        said = re.search(rf"seed {seed}: stopped; checkpoint at step (\d+)", out)
+        assert names and said, (seed, names, out)
+        # A signal that lands on a checkpoint boundary keeps that periodic checkpoint.
+        step = int(said.group(1))
+        assert names[-1] in (f"interrupt_step_{step:09d}.pt", f"step_{step:09d}.pt"), (seed, names, out)
+        assert 0 < step < 1500, out
 
     resumed = _sweep(tmp_path / "sweep")
     out, _ = resumed.communicate(timeout=600)
