@@ -50,7 +50,7 @@ def test_ctrl_c_to_a_sweep_then_the_same_command_resumes_every_seed_exactly(tmp_
         assert names and said, (seed, names, out)
         # A signal that lands on a checkpoint boundary keeps that periodic checkpoint.
         step = int(said.group(1))
-        assert names[-1] in (f"interrupt_step_{step:09d}.pt", f"step_{step:09d}.pt"), (seed, names, out)
+        assert names[-1] in (ck.checkpoint_name(step, "interrupt"), ck.checkpoint_name(step)), (seed, names, out)
         assert 0 < step < 1500, out
 
     resumed = _sweep(tmp_path / "sweep")
