@@ -35,7 +35,9 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import difflib
 import importlib.util
+import numbers
 import os
 import sys
 import warnings
@@ -323,10 +325,28 @@ def resolve_env_id(task: str) -> str:
     elif task in gym.registry:
         env_id = task
     else:
-        raise ValueError(f"unknown task {task!r}: use one of {', '.join(TASKS)} or a registered gymnasium id")
+        raise ValueError(
+            f"unknown task {task!r}{_did_you_mean(task)}: use one of {', '.join(TASKS)} or a registered gymnasium id"
+        )
     if _is_mujoco(env_id) and importlib.util.find_spec("mujoco") is None:
         raise ImportError(f"task {task!r} needs MuJoCo, which is not installed: pip install 'td3_rl[mujoco]'")
     return env_id
+
+
+def _did_you_mean(task: str) -> str:
+    """``" (did you mean 'hopper'?)"`` for a name close to a task name or, failing that, to a
+    registered gymnasium id (in any case); ``""`` when nothing is close.
+
+    Example:
+        >>> _did_you_mean("Hoper"), _did_you_mean("pendulum-v1"), _did_you_mean("xyz")
+        (" (did you mean 'hopper'?)", " (did you mean 'Pendulum-v1'?)", '')
+    """
+    for names in (list(TASKS), list(gym.registry)):
+        by_lower = {name.lower(): name for name in names}
+        close = difflib.get_close_matches(str(task).lower(), list(by_lower), n=2, cutoff=0.75)
+        if close:
+            return f" (did you mean {' or '.join(repr(by_lower[c]) for c in close)}?)"
+    return ""
 
 
 # --------------------------------------------------------------------------
@@ -398,7 +418,8 @@ def make_env(
         ``episode_reward`` and ``is_init`` entries; float64 specs cast to float32.
 
     Raises:
-        ValueError: unknown task, or an action space that is not continuous.
+        ValueError: unknown task, an action space that is not continuous, or a negative seed.
+        TypeError: a seed that is not an integer.
         ImportError: the task needs a package that is not installed (MuJoCo, or
             pygame to render a classic-control task).
 
@@ -410,6 +431,7 @@ def make_env(
         (torch.Size([1]), torch.Size([5]))
         >>> env.close()
     """
+    _check_seed(seed)
     env_id = resolve_env_id(task)
     if _is_mujoco(env_id):
         _prepare_mujoco(from_pixels or render)
@@ -437,6 +459,23 @@ def make_env(
     if seed is not None:
         env.set_seed(int(seed))
     return env
+
+
+def _check_seed(seed: object) -> None:
+    """Refuse a seed gymnasium would reject or silently truncate, naming the argument.
+
+    Example:
+        >>> _check_seed(-1)
+        Traceback (most recent call last):
+        ...
+        ValueError: make_env(seed=...) must be an integer >= 0 or None, got -1
+    """
+    if seed is None:
+        return
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+        raise TypeError(f"make_env(seed=...) must be an integer >= 0 or None, got {type(seed).__name__} {seed!r}")
+    if seed < 0:
+        raise ValueError(f"make_env(seed=...) must be an integer >= 0 or None, got {seed}")
 
 
 def render_frame(env: EnvBase) -> np.ndarray:

@@ -104,6 +104,7 @@ for opt, value, message in [
     ("--matmul-dtype", "float16", "invalid choice"),
     ("--collector", "fast", "invalid choice"),
     ("--task", "NoSuchTask-v0", "unknown task"),
+    ("--task", "Hoper", "unknown task 'Hoper' (did you mean 'hopper'?)"),
     ("--task", "", "task must be a non-empty task name"),
     ("--device", "banana", "device must be cpu, cuda, cuda:N or mps"),
     ("--device", "", "device must be cpu, cuda, cuda:N or mps"),

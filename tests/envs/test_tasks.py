@@ -78,6 +78,36 @@ def test_unknown_task_lists_known_names():
         resolve_env_id("NoSuchEnv-v9")
 
 
+@pytest.mark.parametrize(
+    ("typo", "suggestion"),
+    [("Hoper", "'hopper'"), ("halfchetah", "'halfcheetah'"), ("pendulum-v1", "'Pendulum-v1'")],
+)
+def test_a_task_typo_gets_a_one_line_did_you_mean(typo, suggestion):
+    with pytest.raises(ValueError) as err:
+        make_env(typo)
+    message = str(err.value)
+    assert f"unknown task {typo!r} (did you mean {suggestion}" in message and "\n" not in message
+    with pytest.raises(ValueError) as err:
+        make_env("qqqq")
+    assert "did you mean" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("seed", "error", "message"),
+    [
+        ("x", TypeError, "make_env(seed=...) must be an integer >= 0 or None, got str 'x'"),
+        (2.5, TypeError, "make_env(seed=...) must be an integer >= 0 or None, got float 2.5"),
+        (True, TypeError, "got bool True"),
+        (-1, ValueError, "make_env(seed=...) must be an integer >= 0 or None, got -1"),
+    ],
+)
+def test_a_bad_seed_is_a_one_line_error_naming_the_argument(seed, error, message):
+    with pytest.raises(error) as err:
+        make_env("Pendulum-v1", seed=seed)
+    assert message in str(err.value) and "\n" not in str(err.value)
+    make_env("Pendulum-v1", seed=np.int64(3)).close()  # numpy integers are integers
+
+
 def test_discrete_action_space_is_rejected():
     with pytest.raises(ValueError, match="Discrete action space; TD3 needs a continuous Box"):
         make_env("CartPole-v1")
