@@ -81,3 +81,32 @@ def test_interactive_examples_run(page):
         torchrl_log.setLevel(level)
         torch.set_num_threads(threads)
     assert result.attempted > 0 and result.failed == 0, f"{result.failed} of {result.attempted} examples failed"
+
+
+def _resolve(dotted: str) -> object:
+    """The object a dotted ``td3_rl...`` name in the docs refers to: the longest importable module, then attributes."""
+    import importlib
+
+    parts = dotted.split(".")
+    for i in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+        except ImportError:
+            continue
+        for attr in parts[i:]:
+            obj = getattr(obj, attr)
+        return obj
+    raise ImportError(dotted)  # pragma: no cover - td3_rl itself always imports
+
+
+def test_every_td3_rl_name_the_docs_use_exists_and_is_public():
+    """A name the docs tell users to call resolves, and none is a private internal that warns on access."""
+    import warnings
+
+    pages = [*DOCS.glob("*.md"), DOCS.parent / "README.md"]
+    names = sorted({n for p in pages for n in re.findall(r"(?<![\w/.])td3_rl(?:\.[A-Za-z_]\w*)+", p.read_text())})
+    assert "td3_rl.evaluate_policy" in names and len(names) > 20
+    for name in names:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("error", message=r"td3_rl\.\w+ is a private", category=DeprecationWarning)
+            _resolve(name)

@@ -328,17 +328,21 @@ def markdown_table(
     Args:
         rows: the rows.
         columns: ``(header, key)`` or ``(header, (mean_key, std_key))`` pairs; the
-            default shows the :func:`summarize` fields. Missing keys print empty.
+            default shows the :func:`summarize` fields. Missing keys print empty. A
+            ``(mean_key, std_key)`` pair prints ``mean ± std``, or the mean alone in a
+            row of a single run (``"runs": 1``), whose std across runs says nothing.
         digits: decimals of float values.
     """
     columns = list(columns or _COLUMNS)
     lines = ["| " + " | ".join(h for h, _ in columns) + " |", "|" + "---|" * len(columns)]
     for row in rows:
+        one_run = row.get("runs") == 1  # a std across one run is no spread: print the mean alone
         cells = []
         for _, spec in columns:
             if isinstance(spec, tuple):
                 m, s = row.get(spec[0]), row.get(spec[1])
-                cells.append("" if m is None else f"{_cell(float(m), digits)} ± {_cell(float(s or 0.0), digits)}")
+                spread = "" if one_run else f" ± {_cell(float(s or 0.0), digits)}"
+                cells.append("" if m is None else f"{_cell(float(m), digits)}{spread}")
             else:
                 cells.append("" if row.get(spec) is None else _cell(row[spec], digits))
         lines.append("| " + " | ".join(cells) + " |")

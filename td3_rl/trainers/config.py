@@ -31,10 +31,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import json
 import math
 import os
 import shutil
+import textwrap
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,7 +158,13 @@ def _f(default: Any, help: str, **kwargs: Any) -> Any:
 
 @dataclass
 class TD3Config:
-    """Everything that defines a TD3 training run."""
+    """Everything that defines a TD3 training run.
+
+    Build one with keyword arguments (``TD3Config(task="hopper", seed=1)``), from a
+    task's recipe settings (:meth:`for_task`) or from a JSON file (:meth:`load`);
+    :meth:`validate` checks it. The ``Attributes`` below are the fields, with their
+    defaults, generated from the same help texts as ``td3-rl train --help``.
+    """
 
     # --- task and budget ---------------------------------------------------
     task: str = _f(
@@ -496,3 +504,23 @@ class TD3Config:
     def replace(self, **changes: Any) -> TD3Config:
         """A copy with some fields changed."""
         return dataclasses.replace(self, **changes)
+
+
+def _attributes_section(cls: type) -> str:
+    """A Google-style ``Attributes:`` section of ``cls``'s fields: name, default and help text.
+
+    Example:
+        >>> print(_attributes_section(TD3Config).splitlines()[1])
+            task: Task name from td3_rl.envs.tasks.TASKS (e.g. hopper) or any registered
+    """
+    lines = ["Attributes:"]
+    for f in dataclasses.fields(cls):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        text = f"{f.name}: {f.metadata['help']} Default: {default!r}."
+        wrap = {"break_on_hyphens": False, "break_long_words": False}  # keep "half-range" and paths whole
+        lines += textwrap.wrap(text, 88, initial_indent="    ", subsequent_indent="        ", **wrap)
+    return "\n".join(lines)
+
+
+# help(TD3Config) lists every field's meaning, from the texts --help prints.
+TD3Config.__doc__ = f"{inspect.cleandoc(TD3Config.__doc__ or '')}\n\n{_attributes_section(TD3Config)}\n"

@@ -206,6 +206,19 @@ def test_recipes_hold_paper_settings_and_run_their_command_line(path, fake_train
     assert fake_train[-1] == cfg.replace(seed=4, total_steps=20_000)
 
 
+def test_help_of_td3config_gives_every_field_its_meaning_and_default():
+    """help(TD3Config) explains each field with the text --help prints, not one line."""
+    import pydoc
+
+    page = pydoc.render_doc(TD3Config, renderer=pydoc.plaintext)
+    text = " ".join(word for word in page.split() if word != "|")  # pydoc's margin of a class page
+    assert "Attributes:" in text
+    for f in dataclasses.fields(TD3Config):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        meaning = " ".join(f.metadata["help"].split())
+        assert f"{f.name}: {meaning} Default: {default!r}." in text, f.name
+
+
 def test_recipe_help_lists_every_option(capsys):
     with pytest.raises(SystemExit) as exc:
         run_recipe(TD3Config(task="ant"), ["--help"], description="TD3 on Ant.")

@@ -201,3 +201,17 @@ def test_published_seed_csv_folders_read_like_runs(runs, tmp_path):
     assert curve.task == "hopper500k" and curve.config["seed"] == 2
     np.testing.assert_array_equal(curve.returns, load_curve(hop[2]).returns)
     assert summarize([published])[0] == {**summarize([root / "hopper"])[0], "task": "hopper500k"}
+
+
+def test_td3_rl_table_prints_no_spread_for_a_single_seed(tmp_path, capsys):
+    from td3_rl.cli import main
+
+    make_run(tmp_path / "one", "hopper", 0, [10.0, 30.0, 20.0])
+    for s in range(2):
+        make_run(tmp_path / "two", "walker2d", s, [10.0 + s, 30.0 + s, 20.0 + s])
+    assert main(["table", str(tmp_path / "one"), str(tmp_path / "two"), "--group-by", "task"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    hopper = next(line for line in lines if line.startswith("| hopper |"))
+    walker = next(line for line in lines if line.startswith("| walker2d |"))
+    assert hopper == "| hopper | 1 | 15000 | 30.0 | 10000 | 20.0 |" and "±" not in hopper
+    assert walker == "| walker2d | 2 | 15000 | 30.5 ± 0.5 | 10000 | 20.5 ± 0.5 |"
