@@ -55,13 +55,13 @@ __all__ = [
 
 def _train_and_report(config: TD3Config, **options: Any) -> dict[str, Any]:
     """Run :func:`td3_rl.trainers.training.train` and print where the results went."""
+    from td3_rl.run_folder.lock import RunLockedError
+    from td3_rl.run_folder.state import RunFolderError
     from td3_rl.trainers import training
     from td3_rl.trainers.checkpoint import CheckpointError
     from td3_rl.trainers.config import ConfigFileError
     from td3_rl.trainers.health import DivergenceError
     from td3_rl.trainers.hook import NonFiniteLossError
-    from td3_rl.trainers.run_folder import RunFolderError
-    from td3_rl.trainers.run_lock import RunLockedError
 
     before_work = (
         FileNotFoundError,  # --resume without a run, --from an unknown checkpoint
@@ -104,7 +104,7 @@ def run_recipe(
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_config_arguments(parser, config)
-    from td3_rl.trainers.signals import restore_default_sigint
+    from td3_rl.run_folder.signals import restore_default_sigint
 
     restore_default_sigint()
     try:
@@ -246,8 +246,8 @@ def _add_checkpoint_argument(p: argparse.ArgumentParser) -> None:
 
 def _check_eval_args(args: argparse.Namespace) -> None:
     """Every ``td3-rl eval`` argument checked before a checkpoint is read or an env built."""
+    from td3_rl.run_folder.state import check_writable_folder
     from td3_rl.trainers.config import device_problem
-    from td3_rl.trainers.run_folder import check_writable_folder
 
     if not 1 <= args.episodes <= MAX_COUNT:
         raise CommandError(f"--episodes must lie in [1, {MAX_COUNT:.0e}], got {args.episodes}")
@@ -279,10 +279,10 @@ def _writes_into(path: Path | None, folder: Path) -> bool:
 
 def _run_eval(args: argparse.Namespace) -> int:
     from td3_rl.envs.tasks import make_env
+    from td3_rl.run_folder.lock import RunLock, RunLockedError
     from td3_rl.trainers import checkpoint
     from td3_rl.trainers import policy as policies
     from td3_rl.trainers.evaluate import evaluate_policy
-    from td3_rl.trainers.run_lock import RunLock, RunLockedError
 
     _check_eval_args(args)
     damaged = checkpoint.CheckpointError  # every checkpoint damaged or foreign
@@ -450,7 +450,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         >>> main(["plot", "/no/such/run"])  # prints "td3-rl plot: error: ..." to stderr
         2
     """
-    from td3_rl.trainers.signals import restore_default_sigint
+    from td3_rl.run_folder.signals import restore_default_sigint
 
     restore_default_sigint()  # started with SIGINT ignored (`cmd &` in a script): Ctrl-C works all the same
     parser = build_parser()

@@ -191,7 +191,7 @@ def check_config(config: TD3Config) -> None:
             package that is not installed (MuJoCo).
     """
     from td3_rl.envs.tasks import make_env, resolve_env_id
-    from td3_rl.trainers.run_folder import check_writable_folder
+    from td3_rl.run_folder.state import check_writable_folder
 
     with user_errors(ValueError, ImportError):
         config.validate()

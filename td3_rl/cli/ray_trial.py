@@ -6,7 +6,7 @@ waits for its run folder's lock, works out the command from the folder as
 starts it, and returns each new row of ``evaluations.csv`` to Tune as a result.
 Tune stopping the trial (a scheduler, the sweep's Ctrl-C) stops the training with
 SIGINT, so it writes a checkpoint first. The training inherits the lock
-(``<run_dir>/.trial.lock``, a ``flock``): it stays held until the training exits,
+(``<run_dir>/.trial.lock``, a :class:`~td3_rl.run_folder.lock.RunLock`): it stays held until the training exits,
 even if the Ray worker dies, so a retry never runs beside it. Only
 :func:`trial_class` imports Ray.
 
@@ -34,43 +34,23 @@ import os
 import signal
 import subprocess
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from td3_rl.cli.pool import LOG_FILE, Job, _child_setup, checkpoint_step
 from td3_rl.cli.sweep import Sweep, clear_run_dir
+from td3_rl.run_folder.atomic import write_text_atomic
+from td3_rl.run_folder.lock import RunLock, RunLockedError
 
-__all__ = ["LOCK_FILE", "ChildRun", "SearchTrials", "trial_class", "wait_for_runs"]
+__all__ = ["LOCK_FILE", "ChildRun", "SearchTrials", "trial_class", "trial_lock", "wait_for_runs"]
 
 LOCK_FILE = ".trial.lock"
 
 
-@contextlib.contextmanager
-def _flock(path: Path, timeout_s: float) -> Iterator[int]:
-    """Hold ``flock`` on ``path`` (created if missing); yield its descriptor.
-
-    Raises:
-        TimeoutError: another process held it for ``timeout_s``.
-    """
-    import fcntl
-
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() > deadline:
-                    raise TimeoutError(
-                        f"{path} is still held after {timeout_s:.0f} s (a training still runs)"
-                    ) from None
-                time.sleep(0.2)
-        yield fd
-    finally:
-        os.close(fd)  # releases the lock unless a child still has the descriptor
+def trial_lock(run_dir: Path) -> RunLock:
+    """The lock of a trial's run folder, ``<run_dir>/.trial.lock`` (the training takes ``.lock``)."""
+    return RunLock(run_dir, what="trial's run folder", name=LOCK_FILE)
 
 
 def wait_for_runs(run_dirs: Sequence[Path], timeout_s: float = 120.0) -> list[Path]:
@@ -81,9 +61,8 @@ def wait_for_runs(run_dirs: Sequence[Path], timeout_s: float = 120.0) -> list[Pa
         if not (run_dir / LOCK_FILE).is_file():
             continue
         try:
-            with _flock(run_dir / LOCK_FILE, max(0.0, deadline - time.monotonic())):
-                pass
-        except TimeoutError:
+            trial_lock(run_dir).acquire(max(0.0, deadline - time.monotonic())).release()
+        except RunLockedError:
             held.append(run_dir)
     return held
 
@@ -113,9 +92,7 @@ def _drop_rows_after(path: Path, step: int) -> None:
         return
     keep = [line for line in lines if not line[:1].isdigit() or int(float(line.split(",")[0])) <= step]
     if len(keep) != len(lines):
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        tmp.write_text("".join(keep))
-        os.replace(tmp, path)
+        write_text_atomic(path, "".join(keep))
 
 
 def _metrics(row: tuple[int, float, float]) -> dict[str, Any]:
@@ -148,8 +125,7 @@ class ChildRun:
         self.run_dir = self.sweep.run_dir(seed).resolve()
         self.total = self.sweep.template.total_steps
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self._lock = _flock(self.run_dir / LOCK_FILE, lock_timeout_s)
-        lock_fd = self._lock.__enter__()
+        self._lock: RunLock | None = trial_lock(self.run_dir).acquire(lock_timeout_s)
         self.proc: subprocess.Popen | None = None
         try:
             self.job: Job = self.sweep.jobs(threads)[0]
@@ -164,9 +140,9 @@ class ChildRun:
             self._evaluations = evaluations
             self._last: dict[str, Any] | None = None
             if self.job.argv is not None:
-                self._start(lock_fd)
+                self._start(self._lock.fd)
         except BaseException:
-            self._lock.__exit__(None, None, None)
+            self._release()
             raise
 
     def _start(self, lock_fd: int) -> None:
@@ -237,9 +213,13 @@ class ChildRun:
         self._release()
 
     def _release(self) -> None:
-        if self._lock is not None:
-            self._lock.__exit__(None, None, None)
-            self._lock = None
+        lock, self._lock = self._lock, None
+        if lock is None:
+            return
+        if self.proc is None:
+            lock.release()
+        else:  # the training holds the lock until it exits: drop only this process's copy
+            lock.hand_over()
 
 
 class _TrialBody:

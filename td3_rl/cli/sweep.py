@@ -44,6 +44,8 @@ from pathlib import Path
 from typing import Any
 
 from td3_rl.cli.pool import LOG_FILE, Job, checkpoint_step, run_jobs
+from td3_rl.run_folder.atomic import write_json_atomic
+from td3_rl.run_folder.lock import RunLock, RunLockedError
 from td3_rl.trainers.config import TD3Config
 
 __all__ = [
@@ -137,22 +139,14 @@ def clear_run_dir(run_dir: str | Path, keep: Sequence[str] = (LOG_FILE,)) -> Non
             p.unlink()
 
 
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-
-
 @contextlib.contextmanager
 def sweep_lock(folder: str | Path) -> Iterator[None]:
     """Hold ``<folder>/.lock`` so that two sweeps never run in one folder at once
-    (a :class:`~td3_rl.trainers.run_lock.RunLock`; each run folder has its own).
+    (a :class:`~td3_rl.run_folder.lock.RunLock`; each run folder has its own).
 
     Raises:
         SweepError: another process holds the lock (the message names its PID).
     """
-    from td3_rl.trainers.run_lock import RunLock, RunLockedError
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     lock = RunLock(folder, what="sweep folder")
@@ -268,7 +262,7 @@ class Sweep:
                 )
             seeds = list(saved.get("seeds", [])) + [s for s in seeds if s not in saved.get("seeds", [])]
         self.sweep_dir.mkdir(parents=True, exist_ok=True)
-        _write_json(
+        write_json_atomic(
             path,
             {
                 "task": self.task,

@@ -16,7 +16,7 @@ replay buffer. Three kinds share the folder:
   rotated; :func:`td3_rl.trainers.policy.load_policy` loads it with ``which="best"``.
 
 Writes go to a temporary file in the same folder, are flushed to disk, then
-``os.replace``-d into place (:mod:`td3_rl.trainers.atomic`), so a crash never
+``os.replace``-d into place (:mod:`td3_rl.run_folder.atomic`), so a crash never
 leaves a half-written checkpoint under a checkpoint's name; older checkpoints are
 deleted only after the new one is in place. On load, every entry of the file is
 checked against the CRC-32 its zip container records (``torch.load`` alone does
@@ -62,7 +62,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase, GymWrapper
 
 from td3_rl._fast.collector import unwrap_transforms
-from td3_rl.trainers.atomic import atomic_write
+from td3_rl.run_folder.atomic import atomic_write
 
 __all__ = [
     "FORMAT",

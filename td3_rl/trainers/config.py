@@ -473,7 +473,7 @@ class TD3Config:
 
     def save(self, path: str | Path) -> None:
         """Write the config as JSON, atomically (a reader never sees half a file)."""
-        from td3_rl.trainers.atomic import write_text_atomic
+        from td3_rl.run_folder.atomic import write_text_atomic
 
         write_text_atomic(Path(path), json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
 

@@ -37,7 +37,7 @@ from typing import Any
 
 import torch
 
-from td3_rl.trainers.atomic import atomic_write
+from td3_rl.run_folder.atomic import atomic_write
 from td3_rl.trainers.policy import Policy
 
 __all__ = ["FORMATS", "METADATA", "export_policy", "read_metadata"]

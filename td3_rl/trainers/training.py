@@ -17,7 +17,7 @@ a summary.
 What a run guarantees (docs/reliability.md):
 
 * **One writer.** ``build_trainer`` locks the run folder
-  (:mod:`~td3_rl.trainers.run_lock`) until training ends (``train`` returns,
+  (:mod:`~td3_rl.run_folder.lock`) until training ends (``train`` returns,
   ``trainer.train()`` shuts down, or ``trainer.td3.close()``).
 * **Stops at a batch boundary.** Under :func:`train`, SIGINT/SIGTERM let the batch
   in flight finish, write ``checkpoints/interrupt_step_<N>.pt`` and raise
@@ -77,16 +77,16 @@ from td3_rl.modules.exploration import AdditiveGaussianExploration
 from td3_rl.modules.networks import action_bounds, make_actor, make_critic
 from td3_rl.objectives.target_update import TargetUpdater
 from td3_rl.objectives.td3 import TD3Loss
+from td3_rl.run_folder.atomic import atomic_write, remove_temp_files
+from td3_rl.run_folder.lock import RunLock
+from td3_rl.run_folder.signals import GracefulStop, exit_code
+from td3_rl.run_folder.state import check_writable_folder, clear_outputs, folder_state
 from td3_rl.trainers import checkpoint as ckpt
-from td3_rl.trainers.atomic import atomic_write, remove_temp_files
 from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.evaluate import evaluate_policy
 from td3_rl.trainers.health import DivergenceError, find_divergence
 from td3_rl.trainers.hook import DelayedUpdateHook, NonFiniteLossError
 from td3_rl.trainers.progress import ProgressLog, is_terminal
-from td3_rl.trainers.run_folder import check_writable_folder, clear_outputs, folder_state
-from td3_rl.trainers.run_lock import RunLock
-from td3_rl.trainers.signals import GracefulStop, exit_code
 
 __all__ = [
     "TD3Run",
@@ -718,11 +718,11 @@ def build_trainer(
 
     Raises:
         ValueError: an invalid config value, an unknown task, clashing arguments
-            or an unusable run folder (:class:`~td3_rl.trainers.run_folder.RunFolderError`).
+            or an unusable run folder (:class:`~td3_rl.run_folder.state.RunFolderError`).
         FileExistsError: a fresh run into a folder that holds a saved run, without ``overwrite``.
         FileNotFoundError: ``resume`` without a run in the folder, or an unknown ``checkpoint``.
         ConfigMismatchError: ``resume`` with a config that differs from the run's.
-        td3_rl.trainers.run_lock.RunLockedError: another process writes into the folder.
+        td3_rl.run_folder.lock.RunLockedError: another process writes into the folder.
         td3_rl.trainers.checkpoint.CheckpointError: every checkpoint is damaged or foreign.
         ImportError: the logger's package is missing.
     """

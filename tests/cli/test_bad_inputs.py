@@ -312,7 +312,7 @@ def test_bad_input_is_one_line_exit_2_and_touches_nothing(name, argv, message, p
     args = [a.format(**places) for a in argv]
     lock = None
     if name == "locked run folder":
-        from td3_rl.trainers.run_lock import RunLock
+        from td3_rl.run_folder.lock import RunLock
 
         lock = RunLock(saved).acquire()
     try:

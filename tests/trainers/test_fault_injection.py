@@ -19,7 +19,7 @@ import pytest
 import torch
 
 import td3_rl.trainers.checkpoint as ck
-from td3_rl.trainers.run_lock import lock_holder
+from td3_rl.run_folder.lock import lock_holder
 
 pytestmark = pytest.mark.slow
 

@@ -11,9 +11,9 @@ import torch
 from tiny_runs import config_factory, restore_threads_fixture, tiny_pendulum
 
 import td3_rl.trainers.checkpoint as ck
-from td3_rl.trainers import atomic
+from td3_rl.run_folder import atomic
+from td3_rl.run_folder.state import RunFolderError, check_writable_folder, folder_state
 from td3_rl.trainers.config import TD3Config
-from td3_rl.trainers.run_folder import RunFolderError, check_writable_folder, folder_state
 from td3_rl.trainers.training import _truncate_csv, train
 
 BASE = tiny_pendulum(

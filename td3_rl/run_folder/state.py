@@ -28,7 +28,7 @@ Example:
     >>> check_writable_folder(run / "notes.txt")
     Traceback (most recent call last):
     ...
-    td3_rl.trainers.run_folder.RunFolderError: run_dir .../notes.txt is a file, not a folder
+    td3_rl.run_folder.state.RunFolderError: run_dir .../notes.txt is a file, not a folder
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ import os
 import shutil
 from pathlib import Path
 
+from td3_rl.errors import TD3RLError
 from td3_rl.trainers.checkpoint import list_checkpoints
 
 __all__ = ["OUTPUTS", "RunFolderError", "folder_state", "clear_outputs", "check_writable_folder"]
@@ -45,7 +46,7 @@ __all__ = ["OUTPUTS", "RunFolderError", "folder_state", "clear_outputs", "check_
 OUTPUTS = ("config.json", "evaluations.csv", "logs", "checkpoints", "final.mp4", "replay", "wandb")
 
 
-class RunFolderError(ValueError):
+class RunFolderError(TD3RLError, ValueError):
     """A run folder that cannot be used: a file, unwritable, on a read-only file system."""
 
 

@@ -13,7 +13,7 @@ import pytest
 from tiny_runs import config_factory, restore_threads_fixture, tiny_pendulum
 
 from td3_rl.cli import main
-from td3_rl.trainers.run_lock import LOCK_FILE, RunLock, RunLockedError, lock_holder
+from td3_rl.run_folder.lock import LOCK_FILE, RunLock, RunLockedError, lock_holder
 from td3_rl.trainers.training import build_trainer
 
 _cfg = config_factory(
@@ -26,7 +26,7 @@ def _holder(folder: Path) -> subprocess.Popen:
     """Another process holding ``folder``'s lock until it is killed."""
     code = (
         "import sys, time\n"
-        "from td3_rl.trainers.run_lock import RunLock\n"
+        "from td3_rl.run_folder.lock import RunLock\n"
         f"lock = RunLock({str(folder)!r}).acquire()\n"
         "print('locked', flush=True)\n"
         "time.sleep(120)\n"

@@ -13,6 +13,9 @@ Example:
     >>> write_text_atomic(folder / "config.json", '{"seed": 0}\\n')
     >>> (folder / "config.json").read_text()
     '{"seed": 0}\\n'
+    >>> write_json_atomic(folder / "config.json", {"seed": 1})
+    >>> (folder / "config.json").read_text()
+    '{\\n  "seed": 1\\n}\\n'
     >>> with atomic_write(folder / "data.bin") as f:
     ...     _ = f.write(b"abc")
     >>> (folder / "data.bin").read_bytes()
@@ -27,13 +30,14 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
-__all__ = ["atomic_write", "write_text_atomic", "temp_path", "remove_temp_files"]
+__all__ = ["atomic_write", "write_text_atomic", "write_json_atomic", "temp_path", "remove_temp_files"]
 
 _TEMP = re.compile(r"^\..+\.tmp-\d+$")
 
@@ -90,11 +94,16 @@ def write_text_atomic(path: str | Path, text: str, *, fsync: bool = True) -> Non
         f.write(text)
 
 
+def write_json_atomic(path: str | Path, data: Any, *, fsync: bool = True) -> None:
+    """Replace ``path`` with ``data`` as indented JSON with sorted keys, atomically."""
+    write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n", fsync=fsync)
+
+
 def remove_temp_files(folder: str | Path, *, recursive: bool = True) -> list[Path]:
     """Delete temporary files (``.<name>.tmp-<pid>``) under ``folder``; return them.
 
     Only call this while no other process writes into ``folder`` (hold its
-    :class:`~td3_rl.trainers.run_lock.RunLock`).
+    :class:`~td3_rl.run_folder.lock.RunLock`).
     """
     folder = Path(folder)
     if not folder.is_dir():

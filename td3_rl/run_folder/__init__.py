@@ -1,0 +1,28 @@
+"""Run-folder safety: one writer per folder, atomic writes, graceful stops, folder state.
+
+* :mod:`~td3_rl.run_folder.lock` - :class:`RunLock`, the one lock of a run or sweep folder;
+* :mod:`~td3_rl.run_folder.atomic` - :func:`atomic_write`, files replaced whole or not at all;
+* :mod:`~td3_rl.run_folder.signals` - :class:`GracefulStop`, SIGINT/SIGTERM at a batch boundary;
+* :mod:`~td3_rl.run_folder.state` - what a run folder holds, and clearing it for a fresh start.
+"""
+
+from td3_rl._lazy import lazy_exports
+
+_EXPORTS = {
+    "LOCK_FILE": ".lock",
+    "RunLock": ".lock",
+    "RunLockedError": ".lock",
+    "lock_holder": ".lock",
+    "atomic_write": ".atomic",
+    "write_text_atomic": ".atomic",
+    "write_json_atomic": ".atomic",
+    "remove_temp_files": ".atomic",
+    "GracefulStop": ".signals",
+    "restore_default_sigint": ".signals",
+    "RunFolderError": ".state",
+    "folder_state": ".state",
+    "clear_outputs": ".state",
+    "check_writable_folder": ".state",
+}
+__all__ = list(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -1,0 +1,164 @@
+"""One writer per folder: an exclusive lock on a file in it, taken with ``filelock``.
+
+Training, resuming, evaluations that write into a run folder and sweeps hold
+``<folder>/.lock`` while they write; a second writer is refused at once with
+one line naming the holder's PID, or waits up to a timeout when asked to. The
+lock is the operating system's (``flock`` on POSIX, ``LockFileEx`` on Windows,
+through :func:`filelock.lock_descriptor`), which the kernel releases when its
+holder dies (even by ``kill -9``): a lock left by a killed process is simply
+taken over, and there is no stale-lock file to delete by hand.
+
+The holder writes its PID into the lock file while it holds it and empties the
+file before letting go, so a folder at rest is byte-identical before and after a
+run that was refused or that released its lock. :meth:`RunLock.hand_over`
+passes the lock to a child process (a sweep's training): the child holds it
+until it exits, even if the parent dies first.
+
+This module uses filelock's descriptor functions rather than its ``FileLock``
+class because a lock handed to a child must outlive the parent's copy of the
+descriptor: ``FileLock`` unlocks on release, which would release the child too.
+
+Example:
+    >>> import tempfile
+    >>> folder = tempfile.mkdtemp()
+    >>> with RunLock(folder) as lock:
+    ...     try:
+    ...         RunLock(folder).acquire()
+    ...     except RunLockedError as err:
+    ...         print("in use by this process" in str(err))
+    True
+    >>> lock.held
+    False
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import filelock
+
+from td3_rl.errors import TD3RLError
+
+__all__ = ["LOCK_FILE", "RunLock", "RunLockedError", "lock_holder"]
+
+LOCK_FILE = ".lock"
+_POLL_S = 0.2  # between attempts while waiting for a lock
+
+
+class RunLockedError(TD3RLError, RuntimeError):
+    """Another process (or another object of this one) holds the folder's lock."""
+
+
+def lock_holder(folder: str | Path, name: str = LOCK_FILE) -> int | None:
+    """The PID written in ``folder``'s lock file (``None``: none written or unreadable)."""
+    try:
+        text = (Path(folder) / name).read_text().strip()
+        return int(text) if text else None
+    except (OSError, ValueError):
+        return None
+
+
+class RunLock:
+    """An exclusive lock of one folder (a context manager).
+
+    Args:
+        folder: the folder to lock; it must exist when :meth:`acquire` is called.
+        what: how the refusal names the folder ("run folder", "sweep folder").
+        name: the lock file's name in the folder.
+    """
+
+    def __init__(self, folder: str | Path, what: str = "run folder", name: str = LOCK_FILE) -> None:
+        self.folder = Path(folder)
+        self.what = what
+        self.name = name
+        self._fd: int | None = None
+
+    @property
+    def path(self) -> Path:
+        """``<folder>/<name>``."""
+        return self.folder / self.name
+
+    @property
+    def held(self) -> bool:
+        """Whether this object holds the lock."""
+        return self._fd is not None
+
+    @property
+    def fd(self) -> int | None:
+        """The lock file's descriptor while held (what :meth:`hand_over` passes to a child)."""
+        return self._fd
+
+    def acquire(self, timeout_s: float = 0.0) -> RunLock:
+        """Take the lock, or raise :class:`RunLockedError` naming its holder.
+
+        Args:
+            timeout_s: how long to wait for a held lock (``0``: refuse at once).
+
+        Raises:
+            RunLockedError: another holder kept the lock for ``timeout_s``.
+            OSError: the folder cannot hold the lock file (missing, read-only).
+        """
+        if self.held:
+            return self
+        # No O_TRUNC: opening must not erase the holder's PID before we know we own it.
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        deadline = time.monotonic() + timeout_s
+        try:
+            while not filelock.lock_descriptor(fd, blocking=False):
+                if time.monotonic() >= deadline:
+                    raise self._refusal(timeout_s)
+                time.sleep(_POLL_S)
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+        except BaseException:
+            os.close(fd)
+            raise
+        self._fd = fd
+        return self
+
+    def _refusal(self, timeout_s: float) -> RunLockedError:
+        pid = lock_holder(self.folder, self.name)
+        who = "this process" if pid == os.getpid() else (f"process {pid}" if pid else "another process")
+        waited = f" after waiting {timeout_s:.0f} s" if timeout_s > 0 else ""
+        return RunLockedError(
+            f"{self.what} {self.folder} is in use by {who} (it holds {self.path}){waited}; "
+            "wait for it to finish or stop it (Ctrl-C saves a checkpoint), then run again"
+        )
+
+    def release(self) -> None:
+        """Empty the lock file and let go (a no-op when not held)."""
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)
+        with contextlib.suppress(OSError):
+            filelock.unlock_descriptor(fd)
+        os.close(fd)
+
+    def hand_over(self) -> None:
+        """Let go of this process's copy only: a child started with :attr:`fd` keeps the lock.
+
+        The kernel releases the lock when the last process holding the descriptor
+        exits. The file is emptied first: the child holds it, but writes no PID.
+        """
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)
+        os.close(fd)
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.release()
+
+    def __del__(self) -> None:  # dropped while held (a trainer never trained): let go
+        with contextlib.suppress(Exception):
+            self.release()
