@@ -44,6 +44,7 @@ _EXPORTS = {
     "make_env": "td3_rl.envs.tasks",
     "TASKS": "td3_rl.envs.tasks",
     "make_replay_buffer": "td3_rl.data.replay",
+    "TD3RLError": "td3_rl.errors",
 }
 
 # Speed internals: importable from here too, with a warning, since they are private

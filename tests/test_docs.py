@@ -44,6 +44,11 @@ COMPOSITION_EXAMPLES = [
     ("composing_the_loss.md", "# A critic ensemble", "DDPGLoss ['loss_actor', 'loss_value']"),
     pytest.param("hook.md", "# A Trainer with TorchRL's own hooks", "250 updates", marks=pytest.mark.needs_per),
     ("hook.md", "# Other keys and an ensemble in the hook", "hand-written gradients: True"),
+    (
+        "hook.md",
+        "# Learning-rate schedulers per optimizer",
+        "250 critic and 125 actor updates; lr decayed 0.081 and 0.285",
+    ),
 ]
 
 

@@ -50,12 +50,13 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers.trainers import OptimizationStepper, Trainer
 
 from td3_rl._fast import manual_update
+from td3_rl.errors import TD3RLError
 from td3_rl.trainers import stepper_contract as contract
 
 __all__ = ["DelayedUpdateHook", "NonFiniteLossError"]
 
 
-class NonFiniteLossError(FloatingPointError):
+class NonFiniteLossError(TD3RLError, FloatingPointError):
     """A TD3 loss came out NaN or infinite; no optimizer stepped on it."""
 
 
@@ -87,9 +88,14 @@ class DelayedUpdateHook(OptimizationStepper):
     **What a Trainer expects of the step** (:mod:`td3_rl.trainers.stepper_contract`):
     its ``clip_grad_norm`` / ``clip_norm`` clip each optimizer's parameters before
     its step, as TorchRL's ``TD3OptimizationStepper`` does; its ``post_loss`` hooks
-    run after the critic loss; options and hook points the step cannot honour
-    (``process_loss`` and ``optimizer`` hooks, another ``optimizer``, a
-    ``TargetNetUpdaterHook``) are refused with the fix at the first step.
+    run after the critic loss; its ``post_optim`` hooks run after every step, so once
+    per critic update; options and hook points the step cannot honour or that break
+    TD3's cadence (``process_loss`` and ``optimizer`` hooks, another ``optimizer``, a
+    ``TargetNetUpdaterHook`` at any stage, an ``LRSchedulerHook`` stepping the actor
+    optimizer's scheduler per critic update) are refused with the fix at the first step.
+
+    **Learning-rate schedulers**: :meth:`add_scheduler` steps a scheduler right after
+    its optimizer, the critic's every step and the actor's every ``policy_delay``-th.
 
     Replay priorities: when a replay buffer with a
     :class:`~torchrl.data.PrioritizedSampler` is known (``replay_buffer=`` here, the
@@ -165,8 +171,76 @@ class DelayedUpdateHook(OptimizationStepper):
         self.manual_grads = manual_grads
         self.num_updates = 0  # critic updates done; the phase of the delay
         self.num_actor_updates = 0
+        # Learning-rate schedulers stepped right after their optimizer (add_scheduler).
+        self.critic_schedulers: list[Any] = []
+        self.actor_schedulers: list[Any] = []
+        self._saved_schedulers: dict[str, list] = {}  # states loaded before their schedulers were added
         self._last_actor_loss: torch.Tensor | None = None
         self._plan: tuple[tuple, contract.StepPlan] | None = None  # (trainer signature, plan)
+
+    def add_scheduler(self, scheduler: Any) -> Any:
+        """Step ``scheduler`` right after the optimizer it schedules, at that optimizer's cadence.
+
+        A scheduler of ``critic_optimizer`` steps after every critic update, one of
+        ``actor_optimizer`` after every actor update (every ``policy_delay``-th), so
+        ``StepLR(step_size=k)`` means k updates of *its* optimizer. The Trainer's own
+        routes cannot do this for the actor: a ``post_optim`` hook runs after every critic
+        update. Schedulers are stepped in the order added; their states are part of
+        :meth:`state_dict`, and a state loaded before a scheduler is added is applied when
+        it is added (a resumed run that attaches its schedulers after building the hook).
+
+        Args:
+            scheduler: a ``torch.optim.lr_scheduler`` scheduler (anything with
+                ``step()`` and an ``optimizer`` attribute) of one of the hook's optimizers.
+
+        Returns:
+            ``scheduler``.
+
+        Raises:
+            ValueError: it schedules neither of the hook's optimizers, or is added twice.
+
+        Example:
+            >>> from torch.optim.lr_scheduler import ExponentialLR
+            >>> from td3_rl import TD3Loss, TargetUpdater, make_actor, make_critic
+            >>> from torchrl.data import Bounded
+            >>> spec = Bounded(-1.0, 1.0, shape=(1,))
+            >>> loss = TD3Loss(make_actor(spec, 3, hidden_sizes=(8,)),
+            ...                make_critic(spec, 3, hidden_sizes=(8,)), action_spec=spec)
+            >>> actor_opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-3)
+            >>> hook = DelayedUpdateHook(loss, torch.optim.Adam(loss.qvalue_network_params.values(True, True)),
+            ...                          actor_opt, TargetUpdater(loss, tau=0.005), policy_delay=2)
+            >>> _ = hook.add_scheduler(ExponentialLR(actor_opt, gamma=0.5))
+            >>> batch = TensorDict({
+            ...     "observation": torch.randn(4, 3), "action": torch.rand(4, 1),
+            ...     "next": {"observation": torch.randn(4, 3), "reward": torch.randn(4, 1),
+            ...              "done": torch.zeros(4, 1, dtype=torch.bool),
+            ...              "terminated": torch.zeros(4, 1, dtype=torch.bool)}}, [4])
+            >>> for _ in range(4):
+            ...     _ = hook.step(batch)
+            >>> hook.num_actor_updates, actor_opt.param_groups[0]["lr"]  # halved once per actor update
+            (2, 0.00025)
+        """
+        optimizer = getattr(scheduler, "optimizer", None)
+        if not callable(getattr(scheduler, "step", None)) or optimizer is None:
+            raise ValueError(
+                f"add_scheduler takes a learning-rate scheduler (step() and .optimizer), got {type(scheduler).__name__}"
+            )
+        if optimizer is self.critic_optimizer:
+            role, schedulers = "critic", self.critic_schedulers
+        elif optimizer is self.actor_optimizer:
+            role, schedulers = "actor", self.actor_schedulers
+        else:
+            raise ValueError(
+                "the scheduler's optimizer is neither the hook's critic_optimizer nor its actor_optimizer: "
+                "build it on one of them (hook.critic_optimizer, hook.actor_optimizer)"
+            )
+        if any(scheduler is other for other in (*self.critic_schedulers, *self.actor_schedulers)):
+            raise ValueError("this scheduler was already added to the hook: it would step twice per update")
+        saved = self._saved_schedulers.get(role, [])
+        if len(saved) > len(schedulers):  # a loaded state waits for this scheduler
+            scheduler.load_state_dict(saved[len(schedulers)])
+        schedulers.append(scheduler)
+        return scheduler
 
     @property
     def priority_key(self) -> Any:
@@ -234,12 +308,16 @@ class DelayedUpdateHook(OptimizationStepper):
         contract.clip_gradients_(self.critic_optimizer, plan)
         self.critic_optimizer.step()
         self.critic_optimizer.zero_grad(set_to_none=True)
+        for scheduler in self.critic_schedulers:
+            scheduler.step()
 
         if step % self.policy_delay == 0:
             a_loss, _ = self._loss_and_grads("actor", batch, step, manual)
             contract.clip_gradients_(self.actor_optimizer, plan)
             self.actor_optimizer.step()
             self.actor_optimizer.zero_grad(set_to_none=True)
+            for scheduler in self.actor_schedulers:
+                scheduler.step()
             # Targets move only after an actor step (TD3 paper, author code).
             self.target_updater.step()
             self.num_actor_updates += 1
@@ -285,9 +363,9 @@ class DelayedUpdateHook(OptimizationStepper):
 
     # -- state -----------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        """Counters, both optimizers and the updater: all a resumed run needs from the hook."""
+        """Counters, both optimizers, the updater and the added schedulers: all a resumed run needs from the hook."""
         updater_sd = getattr(self.target_updater, "state_dict", None)
-        return {
+        state = {
             "num_updates": self.num_updates,
             "num_actor_updates": self.num_actor_updates,
             "policy_delay": self.policy_delay,
@@ -297,6 +375,12 @@ class DelayedUpdateHook(OptimizationStepper):
             # The updater's own bookkeeping; the targets live in the loss's state_dict.
             "target_updater": updater_sd() if callable(updater_sd) else {},
         }
+        if self.critic_schedulers or self.actor_schedulers:
+            state["schedulers"] = {
+                "critic": [s.state_dict() for s in self.critic_schedulers],
+                "actor": [s.state_dict() for s in self.actor_schedulers],
+            }
+        return state
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` output (the delay phase continues where it was).
@@ -320,3 +404,8 @@ class DelayedUpdateHook(OptimizationStepper):
         updater_state = state_dict.get("target_updater") or {}
         if updater_state and callable(getattr(self.target_updater, "load_state_dict", None)):
             self.target_updater.load_state_dict(updater_state)
+        # Schedulers added already take their states now; the others when add_scheduler adds them.
+        self._saved_schedulers = {role: list(states) for role, states in (state_dict.get("schedulers") or {}).items()}
+        for role, schedulers in (("critic", self.critic_schedulers), ("actor", self.actor_schedulers)):
+            for scheduler, saved in zip(schedulers, self._saved_schedulers.get(role, [])):
+                scheduler.load_state_dict(saved)

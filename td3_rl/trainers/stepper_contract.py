@@ -21,7 +21,12 @@ fix in the message:
 ``optimizer=``                  refused unless it is one of the hook's own optimizers
 ``loss_module=``                refused unless it is the hook's loss
 ``target_net_updater=``         refused unless it is the hook's updater
-a ``TargetNetUpdaterHook``      refused: it would move the targets after every critic step
+a ``TargetNetUpdaterHook``      refused at any stage (``post_optim``: after every critic step;
+                                ``post_steps``, where its ``register`` puts it: every batch)
+``LRSchedulerHook``             at ``post_optim`` (``interval="optim"``) on the actor optimizer:
+                                refused, it would step after every critic update (use
+                                ``hook.add_scheduler``); on the critic optimizer, or per batch,
+                                run by the Trainer; one the hook also steps: refused
 ==============================  ============================================================
 
 The other options (logger, ``log_interval``, ``progress_bar``, ``log_timings``,
@@ -46,7 +51,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import unravel_key
 from torchrl.data.replay_buffers import PrioritizedSampler
-from torchrl.trainers.trainers import ReplayBufferTrainer, TargetNetUpdaterHook
+from torchrl.trainers.trainers import LRSchedulerHook, ReplayBufferTrainer, TargetNetUpdaterHook
 
 __all__ = ["StepPlan", "plan_for", "clip_gradients_", "refuse_unknown_prioritized_batch", "signature"]
 
@@ -60,6 +65,7 @@ OP_LISTS = (
     "_process_loss_ops",
     "_optimizer_ops",
     "_post_optim_ops",
+    "_post_steps_ops",
 )
 
 
@@ -180,12 +186,7 @@ def plan_for(hook: Any, trainer: Any) -> StepPlan:
             "computes the critic and actor losses separately: change the loss in a TD3Loss subclass "
             "(value_loss / actor_loss) instead"
         )
-    if any(isinstance(_owner(op), TargetNetUpdaterHook) for op, _ in _ops(trainer, "_post_optim_ops")):
-        raise ValueError(
-            "a TargetNetUpdaterHook at 'post_optim' would move the targets after every critic step; "
-            "DelayedUpdateHook moves them after each actor step: do not register it (TorchRL's TD3Trainer "
-            "registers one: build a plain torchrl Trainer with optimization_stepper=hook)"
-        )
+    _refuse_cadence_breakers(hook, trainer)
     post_loss = _ops(trainer, "_post_loss_ops")
     buffer = getattr(hook, "replay_buffer", None)
     if buffer is None:
@@ -204,6 +205,41 @@ def plan_for(hook: Any, trainer: Any) -> StepPlan:
         post_loss=post_loss,
         updates_priorities=buffer is not None or any(_is_prioritized(b) for b in updated_by_hooks),
     )
+
+
+def _all_ops(trainer: Any) -> list[tuple[str, Any]]:
+    """``(stage, hook owner)`` of every hook registered on ``trainer``, at any stage."""
+    names = [n for n in getattr(trainer, "__dict__", ()) if n.startswith("_") and n.endswith("_ops")]
+    return [(n[1:-4], _owner(op)) for n in names for op, _ in _ops(trainer, n)]
+
+
+def _refuse_cadence_breakers(hook: Any, trainer: Any) -> None:
+    """Refuse TorchRL hooks that would move the targets or a learning rate off TD3's cadence."""
+    for stage, owner in _all_ops(trainer):
+        if isinstance(owner, TargetNetUpdaterHook):
+            when = {"post_optim": "after every critic step", "post_steps": "after every collected batch"}.get(
+                stage, f"at every {stage!r} call"
+            )
+            raise ValueError(
+                f"a TargetNetUpdaterHook at {stage!r} would move the targets {when}; DelayedUpdateHook moves "
+                "them after each actor step: do not register it (TargetNetUpdaterHook(...).register(trainer) "
+                "puts it at 'post_steps', TorchRL's TD3Trainer at 'post_optim': build a plain torchrl Trainer "
+                "with optimization_stepper=hook)"
+            )
+        if hook is None or not isinstance(owner, LRSchedulerHook):
+            continue
+        scheduler = owner.scheduler
+        if any(scheduler is s for s in (*hook.critic_schedulers, *hook.actor_schedulers)):
+            raise ValueError(
+                "this scheduler is both added to DelayedUpdateHook (add_scheduler) and registered as an "
+                "LRSchedulerHook, so it would step twice: keep one of the two"
+            )
+        if stage == "post_optim" and getattr(scheduler, "optimizer", None) is hook.actor_optimizer:
+            raise ValueError(
+                "LRSchedulerHook(interval='optim') on the actor optimizer steps after every critic update, "
+                f"but the actor updates once every {hook.policy_delay} of them: use hook.add_scheduler(scheduler), "
+                "which steps it after each actor update, or interval='batch'"
+            )
 
 
 def refuse_unknown_prioritized_batch(batch: TensorDictBase, loss: Any, plan: StepPlan) -> None:

@@ -14,11 +14,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
+from torch.optim.lr_scheduler import ExponentialLR, StepLR
 from torchrl.data import Bounded, LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
 from torchrl.objectives import SoftUpdate
 from torchrl.trainers import Trainer
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
-from torchrl.trainers.trainers import OptimizerHook, ReplayBufferTrainer, TargetNetUpdaterHook
+from torchrl.trainers.trainers import LRSchedulerHook, OptimizerHook, ReplayBufferTrainer, TargetNetUpdaterHook
 
 from td3_rl import AdditiveGaussianExploration, TargetUpdater, TD3Loss, make_actor, make_critic
 from td3_rl.trainers import stepper_contract
@@ -258,6 +259,16 @@ def _refusals():
     def target_hook(trainer, loss, hook):
         trainer.register_op("post_optim", TargetNetUpdaterHook(SoftUpdate(loss, tau=0.005)))
 
+    def registered_target_hook(trainer, loss, hook):  # TorchRL's own way: it lands at post_steps
+        TargetNetUpdaterHook(SoftUpdate(loss, tau=0.005)).register(trainer, "target_net_updater")
+
+    def actor_lr_per_optim_step(trainer, loss, hook):
+        LRSchedulerHook(ExponentialLR(hook.actor_optimizer, 0.99), interval="optim").register(trainer)
+
+    def scheduler_stepped_twice(trainer, loss, hook):
+        scheduler = hook.add_scheduler(ExponentialLR(hook.critic_optimizer, 0.99))
+        LRSchedulerHook(scheduler, interval="batch").register(trainer)
+
     def other_optimizer(trainer, loss, hook):
         trainer.optimizer = torch.optim.Adam(loss.parameters())
 
@@ -271,6 +282,9 @@ def _refusals():
         "optimizer hook": (optimizer_hook, r"remove the hook"),
         "process_loss hook": (process_loss, r"TD3Loss subclass"),
         "TargetNetUpdaterHook": (target_hook, r"after every critic step.*do not register it"),
+        "TargetNetUpdaterHook.register": (registered_target_hook, r"'post_steps'.*after every collected batch"),
+        "actor LRSchedulerHook per optim step": (actor_lr_per_optim_step, r"hook\.add_scheduler\(scheduler\)"),
+        "a scheduler added and registered": (scheduler_stepped_twice, r"step twice: keep one"),
         "Trainer optimizer": (other_optimizer, r"pass optimizer=None"),
         "another loss": (other_loss, r"pass the same loss"),
         "another updater": (other_updater, r"pass the same updater or none"),
@@ -304,3 +318,71 @@ def test_registering_with_something_other_than_a_trainer_is_refused():
     hook = _hook(_loss())
     with pytest.raises(TypeError, match="learner_backend='local'"):
         hook.register(object())
+
+
+# ------------------------------------------------------------------------------ cadence of hooks
+def _lr(optimizer) -> float:
+    return optimizer.param_groups[0]["lr"]
+
+
+def test_torchrls_registered_target_hook_is_refused_before_it_moves_a_target():
+    """TargetNetUpdaterHook(...).register(trainer) would add a target move per batch (131 against 125)."""
+    loss = _loss()
+    hook = _hook(loss)
+    trainer = _pendulum_trainer(loss, hook)
+    TargetNetUpdaterHook(SoftUpdate(loss, tau=0.005)).register(trainer, "target_net_updater")
+    targets = loss.target_qvalue_network_params.clone()
+    with pytest.raises(ValueError, match=r"TargetNetUpdaterHook at 'post_steps'.*do not register it"):
+        trainer.train()
+    assert hook.num_updates == 0 and (loss.target_qvalue_network_params == targets).all()
+
+
+def test_schedulers_added_to_the_hook_step_with_their_own_optimizer_in_a_stock_trainer():
+    """250 critic updates, 125 actor updates: each scheduler steps as often as its optimizer."""
+    loss = _loss()
+    hook = _hook(loss)
+    hook.add_scheduler(ExponentialLR(hook.critic_optimizer, gamma=0.99))
+    hook.add_scheduler(ExponentialLR(hook.actor_optimizer, gamma=0.99))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=r".*lr_scheduler\.step\(\)")  # "before optimizer.step()"
+        _pendulum_trainer(loss, hook).train()
+    assert (hook.num_updates, hook.num_actor_updates) == (250, 125)
+    assert _lr(hook.critic_optimizer) == pytest.approx(1e-3 * 0.99**250, rel=1e-12)
+    assert _lr(hook.actor_optimizer) == pytest.approx(1e-3 * 0.99**125, rel=1e-12)
+
+
+def test_torchrls_scheduler_hook_on_the_critic_matches_the_hooks_route():
+    """post_optim runs once per critic update, so interval='optim' is right for the critic optimizer."""
+    lrs = []
+    for route in ("hook", "torchrl"):
+        loss = _loss()
+        hook = _hook(loss)
+        scheduler = StepLR(hook.critic_optimizer, step_size=100, gamma=0.5)
+        trainer = _pendulum_trainer(loss, hook)
+        if route == "hook":
+            hook.add_scheduler(scheduler)
+        else:
+            LRSchedulerHook(scheduler, interval="optim").register(trainer)
+        trainer.train()
+        lrs.append(_lr(hook.critic_optimizer))
+    assert lrs == [2.5e-4, 2.5e-4]  # 250 critic updates: halved at 100 and 200
+
+
+def test_scheduler_states_resume_with_the_hook_even_when_added_after_loading():
+    loss = _loss()
+    hook = _hook(loss)
+    hook.add_scheduler(StepLR(hook.actor_optimizer, step_size=1, gamma=0.5))
+    for _ in range(4):
+        hook.step(_batch())
+    state = hook.state_dict()
+    resumed = _hook(loss)
+    resumed.load_state_dict(state)  # as a resumed run does, before the user adds the scheduler
+    scheduler = resumed.add_scheduler(StepLR(resumed.actor_optimizer, step_size=1, gamma=0.5))
+    assert scheduler.last_epoch == 2 and _lr(resumed.actor_optimizer) == pytest.approx(2.5e-4)
+    resumed.step(_batch())
+    resumed.step(_batch())
+    assert _lr(resumed.actor_optimizer) == pytest.approx(1.25e-4)
+    with pytest.raises(ValueError, match="neither the hook's critic_optimizer nor its actor_optimizer"):
+        resumed.add_scheduler(StepLR(torch.optim.SGD(loss.parameters(), lr=1.0), step_size=1))
+    with pytest.raises(ValueError, match="already added"):
+        resumed.add_scheduler(scheduler)
