@@ -6,6 +6,10 @@ Each error also keeps the builtin base that says what kind of mistake it is
 catches everything td3_rl reports, which is how the ``td3-rl`` command turns
 them into one-line messages.
 
+:class:`~td3_rl.trainers.training.TrainingInterrupted` is the one exception outside
+this tree: it is a ``KeyboardInterrupt`` (a stop the user asked for, not an error),
+so that ``except Exception`` never swallows it.
+
 Example:
     >>> from td3_rl.run_folder.state import RunFolderError
     >>> issubclass(RunFolderError, TD3RLError), issubclass(RunFolderError, ValueError)

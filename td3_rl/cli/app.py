@@ -41,6 +41,7 @@ from td3_rl.cli.options import (
     resolve_config,
     user_errors,
 )
+from td3_rl.errors import TD3RLError
 from td3_rl.trainers.config import MAX_COUNT, MAX_SEED, TD3Config
 
 __all__ = [
@@ -55,28 +56,13 @@ __all__ = [
 
 def _train_and_report(config: TD3Config, **options: Any) -> dict[str, Any]:
     """Run :func:`td3_rl.trainers.training.train` and print where the results went."""
-    from td3_rl.run_folder.lock import RunLockedError
-    from td3_rl.run_folder.state import RunFolderError
     from td3_rl.trainers import training
-    from td3_rl.trainers.checkpoint import CheckpointError
-    from td3_rl.trainers.config import ConfigFileError
-    from td3_rl.trainers.health import DivergenceError
-    from td3_rl.trainers.hook import NonFiniteLossError
 
-    before_work = (
-        FileNotFoundError,  # --resume without a run, --from an unknown checkpoint
-        FileExistsError,  # a fresh run into a saved one, without --overwrite
-        training.ConfigMismatchError,
-        training.RunSetupError,
-        ConfigFileError,
-        RunFolderError,
-        RunLockedError,
-        CheckpointError,  # every checkpoint damaged
-        ImportError,  # the logger's package (tensorboard, wandb)
-    )
-    # During training; what was saved is kept and the message names it.
-    stopped = (NonFiniteLossError, DivergenceError, OSError, MemoryError)  # OSError: a full disk
-    with user_errors(*before_work, *stopped):
+    # td3_rl's own errors (TD3RLError) reach main() as they are. Of the builtin ones:
+    # FileNotFoundError (--resume without a run, --from an unknown checkpoint), FileExistsError
+    # (a fresh run into a saved one, without --overwrite), ImportError (the logger's package),
+    # and, during training, OSError (a full disk) and MemoryError; what was saved is kept.
+    with user_errors(OSError, ImportError, MemoryError):
         summary = training.train(config, **options)
     final = summary.get("final_eval_mean")
     print(
@@ -112,7 +98,7 @@ def run_recipe(
             cfg = resolve_config(parser.parse_args(argv), config)
             check_config(cfg)
             return _train_and_report(cfg)
-    except CommandError as err:
+    except TD3RLError as err:  # a CommandError or any other error td3_rl reports on purpose
         parser.exit(2, f"{parser.prog}: error: {err}\n")
     except KeyboardInterrupt as err:  # td3_rl.trainers.training.TrainingInterrupted says where it saved
         parser.exit(getattr(err, "exit_code", 130), f"{parser.prog}: {err or 'interrupted'}\n")
@@ -279,20 +265,18 @@ def _writes_into(path: Path | None, folder: Path) -> bool:
 
 def _run_eval(args: argparse.Namespace) -> int:
     from td3_rl.envs.tasks import make_env
-    from td3_rl.run_folder.lock import RunLock, RunLockedError
+    from td3_rl.run_folder.lock import RunLock
     from td3_rl.trainers import checkpoint
     from td3_rl.trainers import policy as policies
     from td3_rl.trainers.evaluate import evaluate_policy
 
     _check_eval_args(args)
-    damaged = checkpoint.CheckpointError  # every checkpoint damaged or foreign
     # A video written into the run folder is a write: one writer at a time.
     lock = RunLock(args.run_dir) if _writes_into(args.video, args.run_dir) and args.run_dir.is_dir() else None
-    with user_errors(RunLockedError):
-        if lock is not None:
-            lock.acquire()
+    if lock is not None:
+        lock.acquire()  # a RunLockedError reaches main() as a one-line error
     try:
-        with user_errors(FileNotFoundError, ValueError, damaged):
+        with user_errors(FileNotFoundError, ValueError):  # a damaged checkpoint is a TD3RLError
             policy = policies.load_policy(args.run_dir, args.checkpoint, device=args.device)
             config = policy.config
         if policy.env_builder != checkpoint.DEFAULT_ENV_BUILDER:
@@ -341,11 +325,10 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
 
 
 def _run_export(args: argparse.Namespace) -> int:
-    from td3_rl.trainers import checkpoint
     from td3_rl.trainers import policy as policies
     from td3_rl.trainers.export import export_policy
 
-    with user_errors(FileNotFoundError, ValueError, checkpoint.CheckpointError, OSError):
+    with user_errors(FileNotFoundError, ValueError, OSError):
         policy = policies.load_policy(args.run_dir, args.checkpoint)
         folder = args.run_dir if args.run_dir.is_dir() else args.run_dir.parent
         out = args.output or folder / ("actor.pt2" if args.format == "export" else "actor.ts")
@@ -459,7 +442,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         with _one_line_warnings(prog):
             return int(args._run(args) or 0)
-    except CommandError as err:
+    except TD3RLError as err:  # a CommandError or any other error td3_rl reports on purpose
         print(f"{prog}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as err:  # training saved a checkpoint first (TrainingInterrupted)
@@ -475,8 +458,7 @@ def _configure_sweep(p: argparse.ArgumentParser) -> None:
 
 
 def _run_sweep(args: argparse.Namespace) -> int:
-    with user_errors(sweep.SweepError):
-        return sweep.run_sweep_command(args)
+    return sweep.run_sweep_command(args)
 
 
 def _configure_table(p: argparse.ArgumentParser) -> None:

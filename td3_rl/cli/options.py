@@ -21,6 +21,7 @@ import typing
 from collections.abc import Iterator
 from typing import Any
 
+from td3_rl.errors import TD3RLError
 from td3_rl.trainers.config import TD3Config
 
 __all__ = [
@@ -35,7 +36,7 @@ __all__ = [
 ]
 
 
-class CommandError(Exception):
+class CommandError(TD3RLError):
     """A user mistake: printed as ``td3-rl: error: <message>``, exit code 2."""
 
 

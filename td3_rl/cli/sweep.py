@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from td3_rl.cli.pool import LOG_FILE, Job, checkpoint_step, run_jobs
+from td3_rl.errors import TD3RLError
 from td3_rl.run_folder.atomic import write_json_atomic
 from td3_rl.run_folder.lock import RunLock, RunLockedError
 from td3_rl.trainers.config import TD3Config
@@ -77,7 +78,7 @@ NOT_IDENTITY = ("seed", "run_dir", "resume", "progress", "threads", "total_steps
 _SWEEP_OWNED = ("seed", "run_dir", "resume")
 
 
-class SweepError(Exception):
+class SweepError(TD3RLError):
     """A user mistake in a sweep (bad options, a sweep folder of another experiment)."""
 
 

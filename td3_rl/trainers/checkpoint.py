@@ -62,6 +62,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase, GymWrapper
 
 from td3_rl._fast.collector import unwrap_transforms
+from td3_rl.errors import TD3RLError
 from td3_rl.run_folder.atomic import atomic_write
 
 __all__ = [
@@ -105,11 +106,11 @@ _NAME = re.compile(r"^(interrupt_)?step_(\d+)\.pt$")
 ABANDONED = "abandoned"  # checkpoints/abandoned/: newer checkpoints set aside by a resume from an older one
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(TD3RLError, RuntimeError):
     """A checkpoint file is truncated, corrupt, foreign or from an incompatible version."""
 
 
-class CheckpointWriteError(OSError):
+class CheckpointWriteError(TD3RLError, OSError):
     """A checkpoint could not be written (full disk, read-only or vanished folder); nothing was replaced."""
 
 

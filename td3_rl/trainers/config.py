@@ -42,6 +42,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from td3_rl.errors import TD3RLError
+
 __all__ = ["TD3Config", "ConfigFileError", "device_problem", "MAX_SEED", "MAX_COUNT", "MAX_THREADS"]
 
 MAX_SEED = 2**32 - 1  # seeds are 32-bit: numpy's legacy RNG takes no more
@@ -49,7 +51,7 @@ MAX_COUNT = 10**15  # any step count, size or interval beyond this is a typo, no
 MAX_THREADS = 1024
 
 
-class ConfigFileError(ValueError):
+class ConfigFileError(TD3RLError, ValueError):
     """A config file or dict that cannot be read as a :class:`TD3Config` (the message names the file)."""
 
 

@@ -33,6 +33,8 @@ from typing import Any
 
 import torch
 
+from td3_rl.errors import TD3RLError
+
 __all__ = ["PARAMETER_LIMIT", "DivergenceError", "find_divergence"]
 
 # No sane TD3 weight comes near this: initial weights are O(1), and even the last
@@ -40,7 +42,7 @@ __all__ = ["PARAMETER_LIMIT", "DivergenceError", "find_divergence"]
 PARAMETER_LIMIT = 1e6
 
 
-class DivergenceError(FloatingPointError):
+class DivergenceError(TD3RLError, FloatingPointError):
     """Training diverged (a NaN/inf or exploding value); nothing of it was checkpointed."""
 
 

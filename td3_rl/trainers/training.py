@@ -73,6 +73,7 @@ from td3_rl._fast.optim import make_optimizers
 from td3_rl._fast.replay_reader import UniformBatchReader
 from td3_rl.data.replay import make_replay_buffer
 from td3_rl.envs.tasks import make_env, resolve_env_id
+from td3_rl.errors import TD3RLError
 from td3_rl.modules.exploration import AdditiveGaussianExploration
 from td3_rl.modules.networks import action_bounds, make_actor, make_critic
 from td3_rl.objectives.target_update import TargetUpdater
@@ -164,11 +165,11 @@ class TrainingInterrupted(KeyboardInterrupt):
         self.checkpoint = checkpoint
 
 
-class ConfigMismatchError(ValueError):
+class ConfigMismatchError(TD3RLError, ValueError):
     """``resume=True`` with a config that differs from the run folder's."""
 
 
-class RunSetupError(ValueError):
+class RunSetupError(TD3RLError, ValueError):
     """Arguments of a run that clash (``overwrite`` with ``resume``, ...) or name what cannot change."""
 
 
