@@ -51,6 +51,8 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_collect.py
 	$(PY) benchmarks/bench_train.py
 	$(PY) benchmarks/bench_train.py --buffer-sweep
+	@echo "Pairing: td3_rl vs SB3, CleanRL and LeanRL (whole processes; the peers' scripts under peers/ or TD3_RL_PEERS)"
+	$(PY) benchmarks/bench_train.py --only td3_rl sb3 cleanrl leanrl
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -39,6 +39,36 @@ Implementations:
    what it buys (steps/s with it / steps/s without it) and whether that is at
    least 2%.
 
+8. ``cleanrl``: CleanRL's ``cleanrl/td3_continuous_action.py`` (eager PyTorch, SB3's replay
+   buffer), from https://github.com/vwxyzjn/cleanrl;
+9. ``leanrl``: LeanRL's ``leanrl/td3_continuous_action_torchcompile.py --compile`` (no CUDA
+   graphs on the CPU), from https://github.com/pytorch-labs/LeanRL.
+
+The peers' scripts are baselines, not part of td3_rl: bring each in, unedited, under
+``--peers DIR`` (default: ``$TD3_RL_PEERS``, else ``peers/`` at the repository root, which
+git ignores) at its path in its repository, i.e. ``DIR/cleanrl/td3_continuous_action.py``
+and ``DIR/leanrl/td3_continuous_action_torchcompile.py``; their imports (``tyro``,
+``tensorboard``) come with ``pip install .[bench]``. A row whose script is missing is
+skipped with a line saying how to bring it in. ``benchmarks/peer_runner.py`` runs each
+script with the protocol's settings (the task, hidden 400-300 instead of their 256-256,
+batch 256, Adam lr 1e-3, ``--random`` steps before learning starts, one env, 2 threads, no
+video or tracking, in a temporary directory).
+
+How a rate is measured (``--method``):
+
+- ``in-process`` (the default without peer rows): inside the child process, over the
+  training steps only, as described above;
+- ``two-run`` (the default when ``cleanrl`` or ``leanrl`` is among the rows, for every
+  row then): the peers' scripts cannot be timed from inside, so each row runs as two
+  whole processes, ``--random`` + ``--short-steps`` and ``--random`` + ``--steps`` steps,
+  and the rate is ``(steps - short_steps) / (t_long - t_short)`` over the processes' wall
+  times: start-up, the random phase and LeanRL's compilation (each run compiles from an
+  empty inductor cache) cancel. The two runs swap order every other repeat. The
+  td3_rl and SB3 rows print their in-process rate of the long run beside it.
+
+The header names the CPU (model, logical CPUs, whether AVX2, AVX-512F and AMX are
+present), and ``td3_rl / this`` is the ratio against each row.
+
 The td3_rl rows flush subnormal floats to zero while training (``flush_denormal``,
 on by default in td3_rl); the peers run as they ship, with PyTorch's default.
 
@@ -52,13 +82,16 @@ Run::
     .venv/bin/python benchmarks/bench_train.py --only td3_rl td3_rl_compile
     .venv/bin/python benchmarks/bench_train.py --only td3_rl td3_rl_no_flush --steps 6000
     .venv/bin/python benchmarks/bench_train.py --only td3_rl sb3 torchrl plain td3_rl_autograd
+    .venv/bin/python benchmarks/bench_train.py --only td3_rl sb3 cleanrl leanrl --peers /path/to/peers
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import importlib.util
 import json
+import os
 import resource
 import statistics
 import subprocess
@@ -418,7 +451,222 @@ def run_plain(random_steps: int, steps: int, buffer: int, frames_per_batch: int)
 
 
 RUNNERS = {"sb3": run_sb3, "torchrl": run_torchrl, "plain": run_plain}
-IMPLS = ("td3_rl", *RUNNERS, *(name for name in TD3_RL_ROWS if name != "td3_rl"))
+
+
+# ----------------------------------------------------------------- peers
+ROOT = Path(__file__).resolve().parents[1]
+PEER_RUNNER = Path(__file__).resolve().with_name("peer_runner.py")
+
+
+@dataclass(frozen=True)
+class Peer:
+    """A peer's single-file TD3 script, run by ``peer_runner.py`` as a baseline.
+
+    Attributes:
+        repo: its GitHub repository.
+        path: the script's path in the repository, and under ``--peers``.
+        needs: modules it imports beyond td3_rl's own dependencies.
+        args: its command line for ``(total steps, random steps, buffer)``.
+    """
+
+    repo: str
+    path: str
+    needs: tuple[str, ...]
+    args: Callable[[int, int, int], list[str]]
+
+    def bring_in(self, peers: Path) -> str:
+        return (
+            f"git clone https://github.com/{self.repo} && mkdir -p {peers / Path(self.path).parent} && "
+            f"cp {self.repo.split('/')[1]}/{self.path} {peers / self.path}"
+        )
+
+
+def _common_args(total: int, random_steps: int, buffer: int) -> list[str]:
+    return [
+        "--env-id",
+        TASK_ID,
+        "--total-timesteps",
+        str(total),
+        "--learning-starts",
+        str(random_steps),
+        "--batch-size",
+        str(BATCH),
+        "--learning-rate",
+        str(LR),
+        "--buffer-size",
+        str(buffer),
+    ]
+
+
+def _cleanrl_args(total: int, random_steps: int, buffer: int) -> list[str]:
+    # argparse with strtobool flags
+    return [
+        *_common_args(total, random_steps, buffer),
+        "--cuda",
+        "False",
+        "--track",
+        "False",
+        "--capture-video",
+        "False",
+    ]
+
+
+def _leanrl_args(total: int, random_steps: int, buffer: int) -> list[str]:
+    # tyro: each bool field has --x / --no-x; CUDA graphs need CUDA
+    return [
+        *_common_args(total, random_steps, buffer),
+        "--no-cuda",
+        "--no-capture-video",
+        "--compile",
+        "--no-cudagraphs",
+    ]
+
+
+PEERS = {
+    "cleanrl": Peer("vwxyzjn/cleanrl", "cleanrl/td3_continuous_action.py", ("tensorboard",), _cleanrl_args),
+    "leanrl": Peer("pytorch-labs/LeanRL", "leanrl/td3_continuous_action_torchcompile.py", ("tyro",), _leanrl_args),
+}
+
+
+def default_peers_dir() -> Path:
+    """``$TD3_RL_PEERS`` if set, else ``peers/`` at the repository root (git-ignored)."""
+    return Path(os.environ.get("TD3_RL_PEERS") or ROOT / "peers")
+
+
+def peer_missing(name: str, peers: Path) -> str | None:
+    """Why row ``name`` cannot run (one line, with how to fix it), or None when it can."""
+    peer = PEERS[name]
+    script = peers / peer.path
+    if not script.is_file():
+        return f"skipped {name}: no {script}; bring it in with: {peer.bring_in(peers)} (or pass --peers DIR)"
+    lacking = [m for m in peer.needs if importlib.util.find_spec(m) is None]
+    if lacking:
+        return f"skipped {name}: it imports {', '.join(lacking)}; pip install -e '.[bench]'"
+    return None
+
+
+def peer_command(name: str, peers: Path, total: int, random_steps: int, buffer: int, threads: int = 2) -> list[str]:
+    peer = PEERS[name]
+    script = peers / peer.path
+    hidden = [str(h) for h in HIDDEN]
+    return [
+        sys.executable,
+        str(PEER_RUNNER),
+        str(script),
+        "--threads",
+        str(threads),
+        "--hidden",
+        *hidden,
+        "--",
+        *peer.args(total, random_steps, buffer),
+    ]
+
+
+def timed_process(cmd: list[str], what: str, marker: str, cwd: str | None = None, env: dict | None = None):
+    """Run ``cmd`` to its end: (wall seconds of the whole process, the JSON of its ``marker`` line)."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env)
+    seconds = time.perf_counter() - t0
+    for line in reversed(proc.stdout.splitlines()):
+        if line.startswith(marker + " "):
+            return seconds, json.loads(line[len(marker) + 1 :])
+    raise RuntimeError(f"{what} failed (exit {proc.returncode}):\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+
+
+def run_whole(impl: str, args: argparse.Namespace, steps: int, buffer: int) -> tuple[float, dict]:
+    """One whole process of row ``impl`` with ``--random`` + ``steps`` steps: (seconds, its result)."""
+    if impl not in PEERS:
+        return timed_process(child_command(impl, args, buffer, steps), impl, "RESULT")
+    with tempfile.TemporaryDirectory(prefix=f"bench_{impl}_") as tmp:
+        # The script writes (CleanRL's TensorBoard runs/) under its working directory, and
+        # every run compiles from an empty inductor cache so that compilation cancels.
+        env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(Path(tmp) / "inductor")}
+        cmd = peer_command(impl, args.peers, args.random + steps, args.random, buffer)
+        return timed_process(cmd, impl, "PEER_RESULT", cwd=tmp, env=env)
+
+
+def two_run_rate(short: tuple[int, float], long: tuple[int, float]) -> float:
+    """Training steps/s from two whole runs ``(training steps, seconds)`` that differ only in steps.
+
+    Example:
+        >>> two_run_rate((500, 40.0), (2000, 100.0))
+        25.0
+    """
+    (n1, t1), (n2, t2) = short, long
+    if n2 <= n1 or t2 <= t1:
+        raise RuntimeError(
+            f"the longer run ({n2} steps, {t2:.1f} s) must take longer than the shorter ({n1}, {t1:.1f} s)"
+        )
+    return (n2 - n1) / (t2 - t1)
+
+
+def measure_two_run(impl: str, args: argparse.Namespace, buffer: int | None = None, long_first: bool = False) -> dict:
+    """Row ``impl``'s training steps/s as the difference of a short and a long whole-process run."""
+    buffer = buffer or args.buffer
+    runs = {}
+    for steps in (args.steps, args.short_steps) if long_first else (args.short_steps, args.steps):
+        runs[steps] = run_whole(impl, args, steps, buffer)
+    (t1, _), (t2, res) = runs[args.short_steps], runs[args.steps]
+    out = {
+        "steps_per_s": two_run_rate((args.short_steps, t1), (args.steps, t2)),
+        "peak_rss_mib": max(r["peak_rss_mib"] for _, r in runs.values()),
+        "seconds": [t1, t2],
+    }
+    if "steps_per_s" in res:  # a td3_rl or in-process row also timed itself
+        out["in_process_steps_per_s"] = res["steps_per_s"]
+    return out
+
+
+# ------------------------------------------------------------------- CPU
+def cpu_description(cpuinfo: str | None = None, lscpu: str | None = None) -> str:
+    r"""The CPU's model, logical CPUs, and whether AVX2, AVX-512F and AMX are present.
+
+    Read from ``/proc/cpuinfo`` (or ``cpuinfo``), else from ``lscpu``'s output (or ``lscpu``).
+
+    Example:
+        >>> cpu_description("processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2 fma\n")
+        'AMD EPYC, 1 logical CPU(s); AVX2 yes, AVX-512F no, AMX no'
+    """
+    model, flags, n = None, set(), 0
+    if cpuinfo is None and lscpu is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            try:
+                lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+            except (OSError, subprocess.SubprocessError):
+                lscpu = ""
+    for line in (cpuinfo or "").splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "processor":
+            n += 1
+        elif key == "model name" and model is None:
+            model = value.strip()
+        elif key == "flags" and not flags:
+            flags = set(value.split())
+    for line in (lscpu or "").splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "Model name" and model is None:
+            model = value.strip()
+        elif key == "Flags" and not flags:
+            flags = set(value.split())
+        elif key == "CPU(s)" and not n:
+            n = int(value.strip() or 0)
+    n = n or os.cpu_count() or 0
+
+    def has(present: bool) -> str:
+        return "yes" if present else "no"
+
+    amx = any(f.startswith("amx") for f in flags)
+    return (
+        f"{model or 'unknown CPU'}, {n} logical CPU(s); "
+        f"AVX2 {has('avx2' in flags)}, AVX-512F {has('avx512f' in flags)}, AMX {has(amx)}"
+    )
+
+
+IMPLS = ("td3_rl", *RUNNERS, *PEERS, *(name for name in TD3_RL_ROWS if name != "td3_rl"))
 DEFAULT_IMPLS = IMPLS[:4]  # the others on request (--only, --internals): bf16 is not an fp32 figure
 
 
@@ -443,8 +691,10 @@ def child_result(cmd: list[str], what: str) -> dict:
     raise RuntimeError(f"{what} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
 
 
-def measure(impl: str, args: argparse.Namespace, buffer: int | None = None) -> dict:
-    cmd = [
+def child_command(
+    impl: str, args: argparse.Namespace, buffer: int | None = None, steps: int | None = None
+) -> list[str]:
+    return [
         sys.executable,
         __file__,
         "--child",
@@ -452,13 +702,16 @@ def measure(impl: str, args: argparse.Namespace, buffer: int | None = None) -> d
         "--random",
         str(args.random),
         "--steps",
-        str(args.steps),
+        str(steps or args.steps),
         "--buffer",
         str(buffer or args.buffer),
         "--frames-per-batch",
         str(args.frames_per_batch),
     ]
-    return child_result(cmd, impl)
+
+
+def measure(impl: str, args: argparse.Namespace, buffer: int | None = None) -> dict:
+    return child_result(child_command(impl, args, buffer), impl)
 
 
 def what_internals_buy(rates: dict[str, list[float]]) -> list[dict[str, Any]]:
@@ -514,6 +767,15 @@ def _print_internals(rates: dict[str, list[float]]) -> None:
         print(f"fused program alone (both on autograd): without_manual_grads / without_fused_program = {alone:.3f}")
 
 
+def _version(dist: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return "not installed"
+
+
 def main(argv: list[str] | None = None) -> dict[tuple[str, int], float] | None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--random", type=int, default=1000, help="untimed uniform-random warm-up steps (default 1000)")
@@ -523,6 +785,25 @@ def main(argv: list[str] | None = None) -> dict[tuple[str, int], float] | None:
         "--frames-per-batch", type=int, default=50, help="collection batch of the TorchRL-based loops (default 50)"
     )
     p.add_argument("--repeats", type=int, default=3, help="alternating repeats; medians reported (default 3)")
+    p.add_argument(
+        "--method",
+        choices=("in-process", "two-run"),
+        help="in-process: timed inside the child over the training steps; two-run: the difference of two whole "
+        "processes, --random + --short-steps and --random + --steps (default: two-run when cleanrl or leanrl is a "
+        "row, else in-process)",
+    )
+    p.add_argument(
+        "--short-steps",
+        type=int,
+        default=500,
+        help="training steps of the shorter run with --method two-run (default 500)",
+    )
+    p.add_argument(
+        "--peers",
+        type=Path,
+        help="folder with the peers' scripts at their repository paths (default: $TD3_RL_PEERS, else peers/ at the "
+        "repository root)",
+    )
     rows = p.add_mutually_exclusive_group()
     rows.add_argument(
         "--only",
@@ -550,17 +831,46 @@ def main(argv: list[str] | None = None) -> dict[tuple[str, int], float] | None:
         variants = [(impl, args.buffer) for impl in ("td3_rl", *INTERNAL_ROWS)]
     else:
         variants = [(impl, args.buffer) for impl in dict.fromkeys(args.only)]
-    if args.steps < 2 * args.frames_per_batch and any(impl in TD3_RL_ROWS for impl, _ in variants):
+    args.peers = args.peers or default_peers_dir()
+    two_run = (args.method or ("two-run" if any(impl in PEERS for impl, _ in variants) else "in-process")) == "two-run"
+    if not two_run and any(impl in PEERS for impl, _ in variants):
+        p.error("the cleanrl and leanrl rows are measured with --method two-run (whole processes)")
+    shortest = min(args.steps, args.short_steps) if two_run else args.steps
+    if shortest < 2 * args.frames_per_batch and any(impl in TD3_RL_ROWS for impl, _ in variants):
         # td3_rl's rate is timed from the first training batch to the last: two at least.
-        p.error(f"--steps must be at least 2 x --frames-per-batch ({2 * args.frames_per_batch}) for the td3_rl rows")
+        p.error(
+            f"--steps (and --short-steps) must be at least 2 x --frames-per-batch ({2 * args.frames_per_batch}) "
+            "for the td3_rl rows"
+        )
+    if two_run and args.short_steps >= args.steps:
+        p.error("--short-steps must be less than --steps")
+    how = (
+        f"each rate the difference of two whole processes, {args.random} + {args.short_steps} and "
+        f"{args.random} + {args.steps} steps: (steps - short steps) / (t_long - t_short)"
+        if two_run
+        else f"each rate timed inside its process over {args.steps} training steps after {args.random} random ones"
+    )
+    print(f"CPU: {cpu_description()}; torch {_version('torch')}, 2 threads", flush=True)
+    print(f"Measured: {how}", flush=True)
+    for impl, _ in list(variants):
+        why = peer_missing(impl, args.peers) if impl in PEERS else None
+        if why:
+            print("  " + why, flush=True)
+            variants = [v for v in variants if v[0] != impl]
+    if not variants:
+        return None
     width = max(len(impl) for impl, _ in variants)
     results: dict[tuple[str, int], list[dict]] = {v: [] for v in variants}
     for r in range(args.repeats):
         order = variants[r % len(variants) :] + variants[: r % len(variants)]
         for impl, buf in order:
-            res = measure(impl, args, buf)
+            res = measure_two_run(impl, args, buf, long_first=r % 2 == 1) if two_run else measure(impl, args, buf)
             results[(impl, buf)].append(res)
             extra = f", storage {res['buffer_mib']:.0f} MiB" if "buffer_mib" in res else ""
+            if two_run:
+                extra += f", runs {res['seconds'][0]:.1f} s and {res['seconds'][1]:.1f} s"
+                if "in_process_steps_per_s" in res:
+                    extra += f", in-process {res['in_process_steps_per_s']:.1f} steps/s"
             print(
                 f"  repeat {r + 1}: {impl:{width}s} buffer {buf:>9,d}: {res['steps_per_s']:7.1f} steps/s, peak RSS {res['peak_rss_mib']:.0f} MiB{extra}",
                 flush=True,
@@ -575,17 +885,39 @@ def main(argv: list[str] | None = None) -> dict[tuple[str, int], float] | None:
         for v, rs in results.items()
     }
     print()
-    print(
-        f"{TASK_ID}, hidden {HIDDEN}, batch {BATCH}, UTD 1, CPU, 2 threads; "
-        f"{args.random} random + {args.steps} timed steps; median of {args.repeats}"
+    steps = (
+        f"{args.random} random + {args.short_steps} / {args.steps} steps"
+        if two_run
+        else (f"{args.random} random + {args.steps} timed steps")
     )
+    print(
+        f"{TASK_ID}, hidden {HIDDEN}, batch {BATCH}, UTD 1, CPU, 2 threads; {steps}; median of {args.repeats}; "
+        f"{'two-run difference of whole processes' if two_run else 'timed in the process'}"
+    )
+    print(f"CPU: {cpu_description()}")
+    in_proc = {
+        v: statistics.median(x["in_process_steps_per_s"] for x in rs)
+        for v, rs in results.items()
+        if all("in_process_steps_per_s" in x for x in rs)
+    }
+    extra_head, extra_rule = (" in-process steps/s (long run) |", "---:|") if two_run else ("", "")
     print(
         f"| implementation | buffer | env steps/s | peak RSS (MiB) | {ref[0]} / this | same, median of per-repeat ratios |"
+        + extra_head
     )
-    print("|---|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|" + extra_rule)
     for (impl, buf), v in med.items():
+        extra = (f" {in_proc[(impl, buf)]:.1f} |" if (impl, buf) in in_proc else " - |") if two_run else ""
         print(
             f"| {impl} | {buf:,d} | {v:.1f} | {rss[(impl, buf)]:.0f} | {med[ref] / v:.2f} | {per_repeat[(impl, buf)]:.2f} |"
+            + extra
+        )
+    pairing = [(impl, buf) for impl, buf in med if impl in ("sb3", *PEERS) and ref[0] == "td3_rl"]
+    if pairing:
+        print(
+            "Pairing: "
+            + ", ".join(f"{ref[0]} / {impl} = {med[ref] / med[(impl, buf)]:.2f}" for impl, buf in pairing)
+            + " (ratio of medians)"
         )
     if args.internals:
         _print_internals({impl: [x["steps_per_s"] for x in rs] for (impl, _), rs in results.items()})

@@ -391,3 +391,183 @@ def test_bench_train_only_accepts_the_internal_rows_and_internals_excludes_only(
     with pytest.raises(SystemExit):
         bench_train.main(["--internals", "--only", "td3_rl"])
     assert "not allowed with argument" in capsys.readouterr().err
+
+
+# ------------------------------------------------------- peers (CleanRL, LeanRL)
+peer_runner = _load("peer_runner")
+
+
+def test_peer_runner_size_map_resizes_only_the_peer_width():
+    hidden = (400, 300)
+    assert peer_runner.map_sizes(26, 256, hidden) == (26, 400)  # first hidden layer
+    assert peer_runner.map_sizes(256, 256, hidden) == (400, 300)  # second
+    assert peer_runner.map_sizes(256, 6, hidden) == (300, 6)  # output
+    assert peer_runner.map_sizes(32, 6, hidden) == (32, 6)  # not a peer-width layer
+    built = [{"peer": [26, 256], "built": [26, 400]}, {"peer": [256, 256], "built": [400, 300]}]
+    with pytest.raises(AssertionError, match="output"):
+        peer_runner.check_resized(built, hidden)
+    peer_runner.check_resized([*built, {"peer": [256, 1], "built": [300, 1]}], hidden)
+    with pytest.raises(AssertionError, match="256 wide"):
+        peer_runner.check_resized([*built, {"peer": [256, 1], "built": [300, 1]}, {"built": [3, 256]}], hidden)
+
+
+def test_peer_runner_resized_linear_builds_the_mapped_shapes_and_restores_linear():
+    original = torch.nn.Linear.__init__
+    with peer_runner.resized_linear((40, 30)) as built:
+        layers = [torch.nn.Linear(5, 256), torch.nn.Linear(256, 256, device="meta"), torch.nn.Linear(256, 2)]
+    assert [tuple(m.weight.shape) for m in layers] == [(40, 5), (30, 40), (2, 30)]
+    assert [b["peer"] for b in built] == [[5, 256], [256, 256], [256, 2]]
+    assert torch.nn.Linear.__init__ is original and torch.nn.Linear(3, 256).weight.shape == (256, 3)
+
+
+_FAKE_PEER = """
+import sys
+
+import gymnasium as gym
+import torch
+import wandb
+
+if __name__ == "__main__":
+    wandb.init(project="x")
+    wandb.log({"speed": 1.0})
+    assert "HalfCheetahBulletEnv-v0" in gym.registry  # the runner registered the Bullet tasks
+    nets = [torch.nn.Linear(10, 256), torch.nn.Linear(256, 256), torch.nn.Linear(256, 3)]
+    print("SHAPES", [tuple(n.weight.shape) for n in nets], "THREADS", torch.get_num_threads(), "ARGV", sys.argv[1:])
+"""
+
+
+def test_peer_runner_runs_a_script_resized_with_its_arguments_and_no_tracking(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    script = tmp_path / "fake_td3.py"
+    script.write_text(_FAKE_PEER)
+    cmd = [sys.executable, str(ROOT / "peer_runner.py"), str(script), "--threads", "1", "--hidden", "40", "30"]
+    proc = subprocess.run([*cmd, "--", "--env-id", "X", "--compile"], capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "SHAPES [(256, 10), (256, 256), (3, 256)]" not in proc.stdout
+    assert "SHAPES [(40, 10), (30, 40), (3, 30)] THREADS 1 ARGV ['--env-id', 'X', '--compile']" in proc.stdout
+    result = json.loads(proc.stdout.splitlines()[-1].removeprefix("PEER_RESULT "))
+    assert [layer["built"] for layer in result["layers"]] == [[10, 40], [40, 30], [30, 3]]
+
+
+def test_peer_runner_gives_the_scripts_gymnasium_029s_final_observation(monkeypatch):
+    import gymnasium as gym
+    import numpy as np
+
+    monkeypatch.setattr(gym.vector, "SyncVectorEnv", gym.vector.SyncVectorEnv)  # restored after the test
+    peer_runner.legacy_vector_api()
+
+    def make():
+        return gym.wrappers.RecordEpisodeStatistics(gym.make("Pendulum-v1", max_episode_steps=3))
+
+    envs = gym.vector.SyncVectorEnv([make])
+    obs, _ = envs.reset(seed=0)
+    for _ in range(3):
+        next_obs, rewards, terminations, truncations, infos = envs.step(envs.action_space.sample())
+    envs.close()
+    assert truncations[0]
+    final = infos["final_observation"][0]
+    assert final.shape == (3,) and not np.array_equal(final, next_obs[0])  # the last obs; next_obs is the reset's
+    (info,) = infos["final_info"]  # CleanRL's and LeanRL's loops read it like this
+    assert float(np.asarray(info["episode"]["r"]).reshape(())) == pytest.approx(float(np.asarray(info["episode"]["r"])))
+    assert int(info["episode"]["l"]) == 3
+
+
+_INTEL = (
+    "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum 8480C\nflags\t\t: fpu avx2 avx512f amx_tile amx_bf16\n"
+)
+
+
+def test_bench_train_cpu_description_names_the_model_and_the_vector_units():
+    assert bench_train.cpu_description(_INTEL * 2) == (
+        "Intel(R) Xeon(R) Platinum 8480C, 2 logical CPU(s); AVX2 yes, AVX-512F yes, AMX yes"
+    )
+    lscpu = "CPU(s):   2\nModel name:   AMD EPYC\nFlags:   fpu sse avx avx2 fma\n"
+    assert bench_train.cpu_description(lscpu=lscpu) == "AMD EPYC, 2 logical CPU(s); AVX2 yes, AVX-512F no, AMX no"
+    assert bench_train.cpu_description().count("AVX2 ") == 1  # this machine's
+
+
+def _fake_peers(tmp_path, monkeypatch):
+    import dataclasses
+
+    for peer in bench_train.PEERS.values():
+        (tmp_path / peer.path).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / peer.path).write_text("")
+    peers = {name: dataclasses.replace(p, needs=()) for name, p in bench_train.PEERS.items()}
+    monkeypatch.setattr(bench_train, "PEERS", peers)
+    return tmp_path
+
+
+def test_bench_train_peer_rows_are_two_run_differences_for_every_row(tmp_path, monkeypatch):
+    peers = _fake_peers(tmp_path, monkeypatch)
+    rates = {"td3_rl": 30.0, "sb3": 20.0, "cleanrl": 25.0, "leanrl": 24.0}
+    calls = []
+
+    def fake_whole(impl, args, steps, buffer):
+        calls.append((impl, steps))
+        result = {"peak_rss_mib": 1.0}
+        if impl in ("td3_rl", "sb3"):
+            result["steps_per_s"] = 99.0
+        return 7.0 + steps / rates[impl], result  # a fixed start-up cost, then the rate
+
+    monkeypatch.setattr(bench_train, "run_whole", fake_whole)
+    monkeypatch.setattr(bench_train, "measure", lambda *a, **k: pytest.fail("measured in the process"))
+    out = io.StringIO()
+    argv = ["--only", "td3_rl", "sb3", "cleanrl", "leanrl", "--repeats", "2", "--peers", str(peers)]
+    with contextlib.redirect_stdout(out):
+        med = bench_train.main([*argv, "--short-steps", "500", "--steps", "2000"])
+    assert {impl: round(v, 6) for (impl, _), v in med.items()} == rates  # start-up cancels
+    assert calls[:2] == [("td3_rl", 500), ("td3_rl", 2000)]  # short, then long
+    assert calls[8:10] == [("sb3", 2000), ("sb3", 500)]  # the next repeat starts one row later, long first
+    text = out.getvalue()
+    assert text.startswith("CPU: ") and "two-run difference of whole processes" in text
+    assert "| cleanrl | 1,000,000 | 25.0 | 1 | 1.20 | 1.20 | - |" in text
+    assert "| sb3 | 1,000,000 | 20.0 | 1 | 1.50 | 1.50 | 99.0 |" in text
+    assert "Pairing: td3_rl / sb3 = 1.50, td3_rl / cleanrl = 1.20, td3_rl / leanrl = 1.25" in text
+    with pytest.raises(SystemExit):
+        bench_train.main([*argv, "--method", "in-process"])
+
+
+def test_bench_train_skips_a_missing_peer_and_says_how_to_bring_it_in(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_train, "run_whole", lambda impl, args, steps, buffer: (steps / 10, {"peak_rss_mib": 1.0}))
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        med = bench_train.main(["--only", "td3_rl", "leanrl", "--repeats", "1", "--peers", str(tmp_path)])
+    assert [impl for impl, _ in med] == ["td3_rl"]
+    line = next(x for x in out.getvalue().splitlines() if "skipped leanrl" in x)
+    assert str(tmp_path / "leanrl/td3_continuous_action_torchcompile.py") in line
+    assert "git clone https://github.com/pytorch-labs/LeanRL" in line
+
+
+def test_bench_train_peer_command_runs_the_script_through_the_runner_with_the_protocol(tmp_path):
+    cmd = bench_train.peer_command("leanrl", tmp_path, total=3000, random_steps=1000, buffer=10_000)
+    assert cmd[1].endswith("peer_runner.py") and cmd[2] == str(
+        tmp_path / "leanrl/td3_continuous_action_torchcompile.py"
+    )
+    ours, theirs = cmd[: cmd.index("--")], cmd[cmd.index("--") + 1 :]
+    assert ours[3:] == ["--threads", "2", "--hidden", "400", "300"]
+    pairs = dict(zip(theirs[::2], theirs[1::2]))
+    assert pairs["--env-id"] == "HalfCheetahBulletEnv-v0" and pairs["--total-timesteps"] == "3000"
+    assert (
+        pairs["--learning-starts"] == "1000" and pairs["--batch-size"] == "256" and pairs["--learning-rate"] == "0.001"
+    )
+    assert {"--compile", "--no-cudagraphs", "--no-cuda"} <= set(theirs)
+    clean = bench_train.peer_command("cleanrl", tmp_path, total=3000, random_steps=1000, buffer=10_000)
+    assert clean[clean.index("--cuda") + 1] == "False" and clean[clean.index("--track") + 1] == "False"
+
+
+def test_peer_runner_historical_to_module_gives_leanrl_a_policy_without_gradients(monkeypatch):
+    from tensordict import TensorDictBase, from_module
+
+    monkeypatch.setattr(TensorDictBase, "to_module", TensorDictBase.to_module)  # restored after the test
+    actor, actor_detach = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
+    if peer_runner.historical_to_module() is None:
+        pytest.skip("this tensordict's to_module has no preserve_module_state")
+    from_module(actor).data.to_module(actor_detach)  # as LeanRL builds its exploration policy
+    out = actor_detach(torch.ones(1, 3))
+    assert not out.requires_grad and torch.equal(out, actor(torch.ones(1, 3)).detach())
+    with from_module(actor).data.to_module(actor_detach):  # the context-manager form still restores
+        pass
+    assert not actor_detach(torch.ones(1, 3)).requires_grad
