@@ -370,7 +370,7 @@ def _rb_parts():
     _expect(rb._storage is rb.storage and rb._sampler is rb.sampler and rb._writer is rb.writer, "not the public parts")
 
 
-@guard("ReplayBuffer._batch_size", *_RB, "td3_rl/trainers/training.py", names=("_batch_size",))
+@guard("ReplayBuffer._batch_size", *_RB, "td3_rl/trainers/resume.py", names=("_batch_size",))
 def _rb_batch_size():
     rb = _buffer()
     _expect(rb._batch_size == 8 and rb.batch_size == 8, "_batch_size is not the batch size given")
@@ -502,7 +502,7 @@ def _prioritized_rng():
     _expect(torch.equal(*draws), "PrioritizedSampler no longer draws from self._rng")
 
 
-@guard("PrioritizedSampler._beta", "td3_rl/trainers/training.py", names=("_beta",))
+@guard("PrioritizedSampler._beta", "td3_rl/trainers/resume.py", names=("_beta",))
 def _prioritized_beta():
     _per_available()
     sampler = _buffer(n=10, capacity=16, prioritized=True, beta=0.4).sampler
@@ -582,7 +582,7 @@ def _prepare_value_estimator():
 @guard(
     "LossModule._value_estimator/_forward_value_estimator_keys",
     *_LOSS,
-    "td3_rl/trainers/training.py",
+    "td3_rl/trainers/resume.py",
     names=("_value_estimator", "_forward_value_estimator_keys"),
 )
 def _value_estimator():
@@ -675,10 +675,10 @@ def pendulum_run(tmp_path_factory):
     )
     try:
         with pytest.MonkeyPatch.context() as patch:  # a bar is drawn only on a terminal: pretend stderr is one
-            patch.setattr("td3_rl.trainers.training.is_terminal", lambda stream: True)
+            patch.setattr("td3_rl.trainers.assembly.is_terminal", lambda stream: True)
             trainer = build_trainer(cfg)
         built = {"stop": trainer._stop_training, "carriers": []}
-        # Read where training.py reads it: in a post_steps hook, while the collector runs.
+        # Read where a checkpoint reads it (td3_rl._fast.collector.collector_carrier): in a post_steps hook, while the collector runs.
         trainer.register_op(
             "post_steps", lambda: built["carriers"].append(getattr(trainer.collector, "_carrier", None))
         )
@@ -691,7 +691,7 @@ def pendulum_run(tmp_path_factory):
 
 @guard(
     "Trainer._optim_count",
-    "td3_rl/trainers/training.py",
+    "td3_rl/trainers/resume.py",
     "td3_rl/trainers/checkpoint.py",
     names=("_optim_count",),
     needs_run=True,
@@ -700,14 +700,14 @@ def _optim_count(trainer, built):
     _expect(trainer._optim_count == trainer.td3.hook.num_updates > 0, f"_optim_count is {trainer._optim_count}")
 
 
-@guard("Trainer._stop_training", "td3_rl/trainers/training.py", names=("_stop_training",), needs_run=True)
+@guard("Trainer._stop_training", "td3_rl/trainers/schedule.py", names=("_stop_training",), needs_run=True)
 def _stop_training(trainer, built):
     _expect(built["stop"] is False, "a fresh Trainer's _stop_training is not False")
     trainer.request_stop()
     _expect(trainer._stop_training is True, "request_stop() does not set _stop_training")
 
 
-@guard("Trainer._pbar", "td3_rl/trainers/training.py", names=("_pbar",), needs_run=True)
+@guard("Trainer._pbar", "td3_rl/trainers/schedule.py", names=("_pbar",), needs_run=True)
 def _pbar(trainer, built):
     from tqdm import tqdm
 
@@ -716,7 +716,7 @@ def _pbar(trainer, built):
     _expect(bar.unit == "step", "the bar did not exist yet when the setup hook ran")
 
 
-@guard("Collector._carrier", "td3_rl/trainers/training.py", names=("_carrier",), needs_run=True)
+@guard("Collector._carrier", "td3_rl/_fast/collector.py", names=("_carrier",), needs_run=True)
 def _carrier(trainer, built):
     from td3_rl.trainers.checkpoint import env_state
 

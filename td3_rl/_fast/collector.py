@@ -42,7 +42,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from td3_rl.modules.networks import action_bounds
 
-__all__ = ["TransitionCollector", "gym_env_of", "lean_collector_fits", "unwrap_transforms"]
+__all__ = ["TransitionCollector", "collector_carrier", "gym_env_of", "lean_collector_fits", "unwrap_transforms"]
 
 # The transforms whose outputs the collector computes itself (make_env's standard set).
 _REPRODUCED = (StepCounter, RewardSum, InitTracker, DoubleToFloat)
@@ -166,6 +166,12 @@ class TransitionCollector:
         self._obs = None  # next batch starts with a seeded reset
         return self._seed
 
+    @property
+    def carrier(self) -> TensorDict | None:
+        """The step TorchRL's collector would carry between batches: none here, since the
+        pending episode lives in the gym env and in :meth:`state_dict`."""
+        return None
+
     def update_policy_weights_(self, *args: Any, **kwargs: Any) -> None:
         """No-op: the actor's parameters are shared, not copied."""
 
@@ -281,3 +287,14 @@ class TransitionCollector:
             },
             batch_size=[n],
         )
+
+
+def collector_carrier(collector: Any) -> TensorDict | None:
+    """The pending step a collector carries into its next batch (``None``: it carries none).
+
+    TorchRL's ``Collector`` keeps it in ``_carrier`` (a private attribute, guarded by
+    tests/test_private_apis.py); :class:`TransitionCollector` answers :attr:`~TransitionCollector.carrier`.
+    """
+    if isinstance(collector, TransitionCollector):
+        return collector.carrier
+    return getattr(collector, "_carrier", None)

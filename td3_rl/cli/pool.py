@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Job", "LOG_FILE", "checkpoint_step", "run_jobs", "run_progress"]
+__all__ = ["Job", "LOG_FILE", "checkpoint_step", "child_setup", "run_jobs", "run_progress"]
 
 LOG_FILE = "stdout.log"
 
@@ -129,7 +129,7 @@ class Job:
     env: dict[str, str] = field(default_factory=dict)
 
 
-def _child_setup() -> None:  # pragma: no cover (runs in the child, before exec)
+def child_setup() -> None:  # pragma: no cover (runs in the child, before exec)
     """Make SIGINT reach the child as Ctrl-C (it saves a checkpoint), also when the pool
     was started with SIGINT ignored (``cmd &`` in a script); on Linux send it SIGINT
     when the pool dies, even by SIGKILL."""
@@ -154,7 +154,7 @@ def _start(job: Job) -> tuple[subprocess.Popen, Any]:
         stdin=subprocess.DEVNULL,
         env=env,
         start_new_session=True,  # Ctrl-C reaches the pool only; it stops the children itself
-        preexec_fn=_child_setup,
+        preexec_fn=child_setup,
     )
     return proc, log
 

@@ -38,7 +38,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from td3_rl.cli.pool import LOG_FILE, Job, _child_setup, checkpoint_step
+from td3_rl.cli.pool import LOG_FILE, Job, checkpoint_step, child_setup
 from td3_rl.cli.sweep import Sweep, clear_run_dir
 from td3_rl.run_folder.atomic import write_text_atomic
 from td3_rl.run_folder.lock import RunLock, RunLockedError
@@ -156,7 +156,7 @@ class ChildRun:
                 stdin=subprocess.DEVNULL,
                 env={**os.environ, "PYTHONUNBUFFERED": "1", **self.job.env},
                 start_new_session=True,  # signals reach it from this object only (or on this process's death)
-                preexec_fn=_child_setup,
+                preexec_fn=child_setup,
                 pass_fds=(lock_fd,),
             )
 

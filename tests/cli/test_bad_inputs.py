@@ -292,10 +292,10 @@ def _tripwire(what: str):
 def tripwires(monkeypatch):
     """Training envs, networks, evaluation and the sweep pool must never be reached."""
     from td3_rl.cli import sweep
-    from td3_rl.trainers import evaluate, training
+    from td3_rl.trainers import assembly, evaluate
 
-    monkeypatch.setattr(training, "make_env", _tripwire("building the training env"))
-    monkeypatch.setattr(training, "make_actor", _tripwire("building the networks"))
+    monkeypatch.setattr(assembly, "make_env", _tripwire("building the training env"))
+    monkeypatch.setattr(assembly, "make_actor", _tripwire("building the networks"))
     monkeypatch.setattr(evaluate, "evaluate_policy", _tripwire("evaluating"))
     monkeypatch.setattr(sweep, "run_jobs", _tripwire("starting the sweep's runs"))
 

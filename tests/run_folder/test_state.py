@@ -14,7 +14,8 @@ import td3_rl.trainers.checkpoint as ck
 from td3_rl.run_folder import atomic
 from td3_rl.run_folder.state import RunFolderError, check_writable_folder, folder_state
 from td3_rl.trainers.config import TD3Config
-from td3_rl.trainers.training import _truncate_csv, train
+from td3_rl.trainers.schedule import truncate_csv
+from td3_rl.trainers.training import train
 
 BASE = tiny_pendulum(
     total_steps=200,
@@ -110,12 +111,12 @@ def test_csv_truncation_on_resume_is_atomic_and_drops_a_torn_last_line(tmp_path,
     written = []
     real = atomic.os.replace
     monkeypatch.setattr(atomic.os, "replace", lambda src, dst: (written.append(Path(src).name), real(src, dst)))
-    _truncate_csv(path, 200, has_header=True)
+    truncate_csv(path, 200, has_header=True)
     assert path.read_text() == "step,mean_return,std_return\n100,-5.0,0.0\n200,-4.0,0.0\n"
     assert written == [f".evaluations.csv.tmp-{os.getpid()}"]  # replaced whole, never rewritten in place
     # The csv module ends rows with \r\n: kept byte for byte, so appended rows match the kept ones.
     path.write_bytes(b"step,mean_return,std_return\r\n100,-5.0,0.0\r\n200,-4.0,0.0\r\n")
-    _truncate_csv(path, 100, has_header=True)
+    truncate_csv(path, 100, has_header=True)
     assert path.read_bytes() == b"step,mean_return,std_return\r\n100,-5.0,0.0\r\n"
 
 

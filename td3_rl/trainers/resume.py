@@ -1,0 +1,298 @@
+"""The resume policy: what a run folder holds decides between a fresh start, a resume
+and a refusal, before anything is written; a resume loads the checkpoint into the new pieces.
+
+:data:`RUNTIME_FIELDS` may change freely on resume; :data:`OVERRIDABLE_FIELDS` only
+when named (``allow_changes`` / ``--override``); any other difference from the saved
+config is refused with :class:`ConfigMismatchError`.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Collection
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.trainers import Trainer
+
+from td3_rl._fast.collector import collector_carrier
+from td3_rl.errors import TD3RLError
+from td3_rl.run_folder.atomic import remove_temp_files
+from td3_rl.run_folder.lock import RunLock
+from td3_rl.run_folder.state import check_writable_folder, clear_outputs, folder_state
+from td3_rl.trainers import checkpoint as ckpt
+from td3_rl.trainers.config import TD3Config
+from td3_rl.trainers.run import EnvFactory, RunSetupError, TD3Run
+
+__all__ = [
+    "RUNTIME_FIELDS",
+    "OVERRIDABLE_FIELDS",
+    "ConfigMismatchError",
+    "RunPlan",
+    "prepare_run_dir",
+    "check_env_builder",
+    "clean_run_dir",
+    "restore",
+]
+
+# Fields a resumed run may change freely: they move no number of the training itself.
+# flush_denormal moves no weight (tests/test_optim.py); manual_grads gives autograd's
+# gradients up to rounding (tests/test_manual_grad.py); evaluations are reseeded and
+# draw from no RNG of the training.
+RUNTIME_FIELDS = (
+    "resume",
+    "total_steps",
+    "progress",
+    "run_dir",
+    "flush_denormal",
+    "manual_grads",
+    "threads",
+    "device",
+    "eval_every",
+    "eval_episodes",
+    "logger",
+    "checkpoint_every",
+    "save_buffer",
+    "video",
+)
+RESUMABLE_FIELDS = RUNTIME_FIELDS  # the older name
+# Algorithm settings a resume may change only when asked to (allow_changes / --override):
+# the run continues from the checkpoint with the new value.
+OVERRIDABLE_FIELDS = (
+    "lr_actor",
+    "lr_critic",
+    "tau",
+    "gamma",
+    "policy_noise",
+    "noise_clip",
+    "exploration_noise",
+    "policy_delay",
+    "batch_size",
+    "updates_per_step",
+    "frames_per_batch",
+    "init_random_steps",
+    "priority_beta",
+    "matmul_dtype",
+)
+
+
+class ConfigMismatchError(TD3RLError, ValueError):
+    """``resume=True`` with a config that differs from the run folder's."""
+
+
+def config_diff(saved: TD3Config, given: TD3Config, allowed: Collection[str] = ()) -> list[str]:
+    a, b = saved.to_dict(), given.to_dict()
+    return [
+        f"{k}: saved {a[k]!r}, given {b[k]!r}"
+        for k in a
+        if k not in RUNTIME_FIELDS and k not in allowed and a[k] != b.get(k)
+    ]
+
+
+def mismatch_error(what: str, diffs: list[str]) -> ConfigMismatchError:
+    names = [d.split(":", 1)[0] for d in diffs]
+    changeable = [f for f in names if f in OVERRIDABLE_FIELDS]
+    hint = (
+        f"; to change {', '.join(changeable)} on resume, name it: --override {changeable[0]}=VALUE "
+        f"(allow_changes=({changeable[0]!r},))"
+        if changeable
+        else ""
+    )
+    fixed = [f for f in names if f not in OVERRIDABLE_FIELDS]
+    if fixed:
+        hint += f"; {', '.join(fixed)} cannot change on resume: start a new run (another run_dir)"
+    return ConfigMismatchError(f"cannot resume {what} with a different config: " + "; ".join(diffs) + hint)
+
+
+def check_allow_changes(allow_changes: Collection[str]) -> tuple[str, ...]:
+    names = {f for f in TD3Config.__dataclass_fields__}
+    allowed = tuple(dict.fromkeys(str(a).replace("-", "_") for a in allow_changes))
+    for name in allowed:
+        if name not in names:
+            raise RunSetupError(f"cannot override {name!r}: not a config field")
+        if name not in OVERRIDABLE_FIELDS and name not in RUNTIME_FIELDS:
+            raise RunSetupError(
+                f"cannot override {name} on resume: the saved networks, buffer or env depend on it "
+                f"(overridable: {', '.join(OVERRIDABLE_FIELDS)}); start a new run instead"
+            )
+    return allowed
+
+
+@dataclass
+class RunPlan:
+    """What :func:`prepare_run_dir` decided: the checkpoint to resume and what to clear."""
+
+    run_dir: Path
+    lock: RunLock
+    payload: dict[str, Any] | None = None
+    clear: str | None = None  # why the folder's outputs are cleared before starting, if they are
+    changed: tuple[str, ...] = ()  # overridden fields whose value differs from the checkpoint's
+    chosen: bool = False  # the checkpoint was named (`checkpoint=`), not the newest good one
+
+
+def _check_arguments(
+    cfg: TD3Config, overwrite: bool, checkpoint: str | Path | int | None, allow_changes: Collection[str]
+) -> tuple[str, ...]:
+    """Refuse clashing arguments; return the fields a resume may change."""
+    allowed = check_allow_changes(allow_changes)
+    if overwrite and cfg.resume:
+        raise RunSetupError("overwrite and resume clash: overwrite starts the run afresh, resume continues it")
+    if checkpoint is not None and not cfg.resume:
+        raise RunSetupError("a checkpoint to resume from (--from) needs resume=True (--resume)")
+    if allowed and not cfg.resume:
+        raise RunSetupError("allow_changes (--override) applies to resume=True (--resume); a fresh run takes any value")
+    return allowed
+
+
+def prepare_run_dir(
+    cfg: TD3Config,
+    *,
+    overwrite: bool = False,
+    checkpoint: str | Path | int | None = None,
+    allow_changes: Collection[str] = (),
+) -> RunPlan:
+    """Check the run folder against ``resume``, lock it, pick the checkpoint to resume.
+
+    Nothing is written before every check passed, except the lock file.
+    """
+    run_dir = cfg.resolved_run_dir
+    allowed = _check_arguments(cfg, overwrite, checkpoint, allow_changes)
+    check_writable_folder(run_dir)
+    if cfg.resume and folder_state(run_dir) in ("absent", "empty"):
+        raise FileNotFoundError(f"cannot resume: {run_dir / 'config.json'} does not exist (no run in {run_dir})")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(run_dir).acquire()
+    try:
+        plan = RunPlan(run_dir, lock)
+        state = folder_state(run_dir)  # again, now that no one else writes here
+        if not cfg.resume:
+            if state == "saved" and not overwrite:
+                raise FileExistsError(
+                    f"run folder {run_dir} already holds a run; pass resume=True (--resume) to continue it, "
+                    "overwrite=True (--overwrite) to replace it, or choose another run_dir (nothing was changed)"
+                )
+            if state == "saved":
+                plan.clear = "overwriting the run it held (overwrite)"
+            elif state == "unsaved":
+                plan.clear = "its earlier run stopped before writing a checkpoint: starting afresh"
+            return plan
+        config_file = run_dir / "config.json"
+        if config_file.is_file():
+            diffs = config_diff(TD3Config.load(config_file), cfg, allowed)
+            if diffs and state == "saved":
+                raise mismatch_error(str(run_dir), diffs)
+        if state == "unsaved":
+            plan.clear = "it holds no checkpoint (its run stopped before the first): starting from step 0"
+            return plan
+        if checkpoint is not None:
+            path = ckpt.find_checkpoint(run_dir, checkpoint)
+            payload = ckpt.load_checkpoint(path)
+        else:
+            payload = ckpt.load_latest(run_dir)
+        saved = TD3Config.from_dict(payload["config"], source=payload["path"])
+        diffs = config_diff(saved, cfg, allowed)
+        if diffs:
+            raise mismatch_error(f"from checkpoint {payload['path']}", diffs)
+        plan.payload, plan.chosen = payload, checkpoint is not None
+        plan.changed = tuple(k for k in allowed if getattr(saved, k) != getattr(cfg, k))
+        return plan
+    except BaseException:
+        lock.release()
+        raise
+
+
+def check_env_builder(plan: RunPlan, create_env_fn: EnvFactory | None) -> None:
+    """Refuse to resume a run trained on a ``create_env_fn`` env on ``make_env(task)`` instead."""
+    if plan.payload is None or create_env_fn is not None:
+        return
+    builder = ckpt.env_builder_of(plan.payload)
+    if builder != ckpt.DEFAULT_ENV_BUILDER:
+        raise RunSetupError(
+            f"{plan.payload.get('path')} was trained on the envs of create_env_fn={builder}: resume it in Python "
+            "with the same create_env_fn, build_trainer(config, create_env_fn=...) (nothing was changed)"
+        )
+
+
+def clean_run_dir(plan: RunPlan) -> None:
+    """The writes of a start, all checks passed: stale temporary files, a cleared or branched folder."""
+    run_dir = plan.run_dir
+    remove_temp_files(run_dir)
+    if plan.clear is not None:
+        removed = clear_outputs(run_dir)
+        if removed:
+            warnings.warn(f"run folder {run_dir}: {plan.clear}", stacklevel=4)
+    if plan.payload is not None:
+        moved = ckpt.set_aside_newer(run_dir, int(plan.payload["step"]))
+        # Without `checkpoint`, the newer ones were damaged: load_latest's warning named them.
+        if moved and plan.chosen:
+            warnings.warn(
+                f"resuming {run_dir} from {Path(plan.payload['path']).name}: its {len(moved)} newer checkpoint(s) "
+                f"moved to {moved[0].parent}",
+                stacklevel=4,
+            )
+
+
+def apply_changes(run: TD3Run, trainer: Trainer, changed: Collection[str]) -> None:
+    """Put overridden settings back on the pieces whose loaded state carries the saved value.
+
+    Everything else of :data:`OVERRIDABLE_FIELDS` is read from the config when the
+    pieces are built, and no checkpoint state overrides it.
+    """
+    cfg = run.config
+    if "lr_critic" in changed:
+        for group in run.hook.critic_optimizer.param_groups:
+            group["lr"] = cfg.lr_critic
+    if "lr_actor" in changed:
+        for group in run.hook.actor_optimizer.param_groups:
+            group["lr"] = cfg.lr_actor
+    if "tau" in changed:
+        run.updater.tau = cfg.tau
+    if "gamma" in changed:
+        with torch.no_grad():
+            run.loss._value_estimator.gamma.fill_(cfg.gamma)
+    if "batch_size" in changed:
+        run.replay_buffer._batch_size = cfg.batch_size
+    if "priority_beta" in changed and hasattr(run.replay_buffer.sampler, "_beta"):
+        run.replay_buffer.sampler._beta = cfg.priority_beta
+
+
+def restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any], changed: Collection[str] = ()) -> None:
+    """Load a checkpoint into freshly built pieces (RNG states last), then the overridden settings."""
+    try:
+        run.loss.load_state_dict(payload["loss"])
+        hook_state = payload["hook"]
+        if "policy_delay" in changed:  # the delay phase (num_updates) carries on under the new delay
+            hook_state = {**hook_state, "policy_delay": run.hook.policy_delay}
+        run.hook.load_state_dict(hook_state)
+        if payload.get("collector") is not None:
+            run.collector.load_state_dict(payload["collector"])
+        counters = payload.get("trainer") or {}
+        trainer.collected_frames = int(counters.get("collected_frames", payload["step"]))
+        trainer._optim_count = int(counters.get("optim_count", run.hook.num_updates))
+        if payload.get("replay_buffer") is not None:
+            ckpt.load_buffer_state(run.replay_buffer, payload["replay_buffer"])
+        elif int(payload["step"]) > 0:
+            warnings.warn(
+                f"{payload.get('path')} holds no replay buffer (it was written with save_buffer=False): "
+                "training resumes from an empty buffer, so the first updates see only new transitions; "
+                "pass save_buffer=True (--save-buffer) for an exact resume",
+                stacklevel=4,  # build_trainer
+            )
+    except (KeyError, RuntimeError, ValueError, TypeError) as err:
+        raise ckpt.CheckpointError(f"checkpoint {payload.get('path')} does not fit this run: {err}") from err
+    carrier = collector_carrier(run.collector)
+    run.exact_resume = ckpt.restore_env_state(run.env, payload.get("env"), carrier)
+    if not run.exact_resume:
+        run.collector.reset()  # a fresh episode, drawn from the restored env RNG
+    evaluation = payload.get("evaluation") or {}
+    run.last_eval_step = int(evaluation.get("last_eval_step", -1))
+    run.last_eval = evaluation.get("last_eval")
+    run.best_eval_mean = float(evaluation.get("best_eval_mean", -math.inf))
+    run.best_eval_step = int(evaluation.get("best_eval_step", -1))
+    run.last_checkpoint, run.last_checkpoint_step = payload["path"], int(payload["step"])
+    run.resumed_from, run.resume_step = payload["path"], int(payload["step"])
+    apply_changes(run, trainer, changed)
+    ckpt.set_rng_state(payload["rng"])
