@@ -29,6 +29,7 @@ from torchrl.trainers import Trainer
 from td3_rl._fast.collector import TransitionCollector, lean_collector_fits
 from td3_rl._fast.optim import make_optimizers
 from td3_rl._fast.replay_reader import UniformBatchReader
+from td3_rl._fast.threads import ThreadGovernor
 from td3_rl.data.replay import make_replay_buffer
 from td3_rl.envs.tasks import make_env
 from td3_rl.modules.exploration import AdditiveGaussianExploration
@@ -320,6 +321,9 @@ def _register_hooks(trainer: Trainer, run: TD3Run, device: torch.device, bar: bo
     trainer.register_op("batch_process", ExtendBuffer(run.replay_buffer))
     trainer.register_op("process_optim_batch", SampleBatch(run.batch_reader, device))
     trainer.register_op("pre_steps_log", TrainReturn())
+    if run.config.threads == 0 and (governor := ThreadGovernor.for_machine()) is not None:
+        governor.register(trainer)  # before the schedule's hook, so evaluations are not timed
+        run.thread_governor = governor
     trainer.register_op("post_steps", schedule.after_batch)
     if run.config.progress and not bar:
         trainer.register_op("post_steps", ProgressLog(trainer, run))

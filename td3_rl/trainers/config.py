@@ -245,7 +245,11 @@ class TD3Config:
 
     # --- compute -----------------------------------------------------------
     device: str = _f("cpu", "Torch device for the networks and updates (cpu, cuda, cuda:1, ...).")
-    threads: int = _f(0, "torch.set_num_threads for the run (0 = leave torch's default).")
+    threads: int = _f(
+        0,
+        "torch threads for the run; 0 = chosen while training: all free cores or one, whichever "
+        "runs the updates faster at the moment (only where both compute the same bits).",
+    )
     matmul_dtype: str = _f(
         "float32",
         "Dtype of the hidden layers' matrix products in the updates: 'float32', or 'bfloat16' (AMX CPUs, GPUs; fp32 master weights, output layers, targets and losses; see docs/benchmarks.md for its speed and docs/results.md for its learning).",

@@ -16,6 +16,7 @@ from torchrl.record.loggers import Logger
 
 from td3_rl._fast.collector import TransitionCollector
 from td3_rl._fast.replay_reader import UniformBatchReader
+from td3_rl._fast.threads import ThreadGovernor
 from td3_rl.errors import TD3RLError
 from td3_rl.objectives.target_update import TargetUpdater
 from td3_rl.objectives.td3 import TD3Loss
@@ -70,6 +71,7 @@ class TD3Run:
     lock: RunLock | None = None  # the run folder's lock, held while the run may write
     stop: GracefulStop | None = None  # set by train(): signals stop at a batch boundary
     interrupt_checkpoint: str | None = None  # written when a signal stopped the run
+    thread_governor: ThreadGovernor | None = None  # chooses torch's threads when config.threads == 0
     check_health: bool = True  # the divergence check before evaluations and checkpoints (td3_rl.trainers.health)
     actor_builder: str = ckpt.DEFAULT_ACTOR_BUILDER  # what built the actor (checkpoints say it, for load_policy)
     env_builder: str = ckpt.DEFAULT_ENV_BUILDER  # what built the envs: a create_env_fn run cannot resume without it

@@ -1,0 +1,142 @@
+"""Torch's thread count chosen while training, from the measured time of the updates.
+
+Why: at TD3's sizes one update is a few dozen small GEMMs. Splitting each of them
+over every core pays only when every core is free: on a quiet two-core machine
+two threads beat one, but once another process takes a core, each parallel
+region waits for a thread the scheduler has parked, and two threads become many
+times slower than one. Which count is faster therefore depends on the CPU, the
+sizes and on what else the machine runs, and it changes during a run.
+
+:class:`ThreadGovernor` times the updates of each collected batch (the Trainer's
+``pre_optim_steps`` to ``post_steps``), runs one batch in every ``probe_every`` at
+the other candidate count, and keeps whichever count has the lower recent time
+per batch. It only chooses when :func:`kernels_thread_invariant` holds: the
+update's products and reductions give the same bits at every candidate count, so
+the choice changes how fast a run is, never what it computes.
+
+Example:
+    >>> import torch
+    >>> gov = ThreadGovernor(choices=(2, 1), probe_every=4)
+    >>> before = torch.get_num_threads()
+    >>> for _ in range(8):
+    ...     gov.start()
+    ...     gov.stop()
+    >>> sorted(gov.seconds) == [1, 2] and gov.current in (1, 2)
+    True
+    >>> torch.set_num_threads(before)
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+
+import torch
+
+__all__ = ["ThreadGovernor", "available_cores", "kernels_thread_invariant"]
+
+
+def available_cores() -> int:
+    """CPUs this process may run on (its affinity mask; ``os.cpu_count()`` where there is none)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def kernels_thread_invariant(choices: Sequence[int], batch: int = 256, width: int = 400) -> bool:
+    """Whether an update's kinds of kernel give identical bits at every thread count in ``choices``.
+
+    Checks ``addmm`` (forward), ``mm`` with a transposed operand (weight gradients,
+    a reduction over the batch), ``bmm`` (the critic ensemble) and a column sum
+    (bias gradients) at TD3-like sizes. Restores the thread count it found.
+    """
+    g = torch.Generator().manual_seed(0)
+    x, w = torch.randn(batch, width, generator=g), torch.randn(width, width - 100, generator=g)
+    b = torch.randn(width - 100, generator=g)
+    xs, ws = torch.randn(2, batch, width, generator=g), torch.randn(2, width, width - 100, generator=g)
+
+    def kernels() -> list[torch.Tensor]:
+        return [torch.addmm(b, x, w), x.t() @ (x @ w), torch.bmm(xs, ws), torch.bmm(xs.transpose(1, 2), xs), x.sum(0)]
+
+    before = torch.get_num_threads()
+    try:
+        results = []
+        for n in choices:
+            torch.set_num_threads(n)
+            results.append(kernels())
+    finally:
+        torch.set_num_threads(before)
+    return all(torch.equal(a, r) for other in results[1:] for a, r in zip(results[0], other))
+
+
+class ThreadGovernor:
+    """Keeps torch at the faster of a few thread counts, measured batch by batch.
+
+    Args:
+        choices: candidate thread counts; the first is the starting one.
+        probe_every: every this many batches, one batch runs at the next other candidate.
+        margin: a candidate replaces the current count only when its recent time per
+            batch is at least this fraction lower (hysteresis against noise).
+        skip: first batches not measured (their updates allocate workspaces).
+
+    Register :meth:`start` at the Trainer's ``"pre_optim_steps"`` and :meth:`stop`
+    at ``"post_steps"`` (:meth:`register` does both).
+    """
+
+    def __init__(self, choices: Sequence[int], *, probe_every: int = 20, margin: float = 0.05, skip: int = 2) -> None:
+        if not choices or any(int(n) < 1 for n in choices):
+            raise ValueError(f"choices must be thread counts >= 1, got {list(choices)}")
+        self.choices = tuple(dict.fromkeys(int(n) for n in choices))
+        self.probe_every, self.margin, self.skip = max(2, probe_every), margin, skip
+        self.current = self.choices[0]
+        self.seconds: dict[int, float] = {}  # recent seconds per batch of updates, per thread count
+        self.batches = 0
+        self._probes = 0
+        self._running: int | None = None
+        self._t0 = 0.0
+        torch.set_num_threads(self.current)
+
+    @classmethod
+    def for_machine(cls, max_threads: int | None = None) -> ThreadGovernor | None:
+        """All free cores vs one; ``None`` when there is nothing to choose or results would differ."""
+        top = min(available_cores(), max_threads or available_cores())
+        choices = (top, 1)
+        if top == 1 or not kernels_thread_invariant(choices):
+            return None
+        return cls(choices)
+
+    def register(self, trainer) -> None:  # a torchrl.trainers.Trainer
+        """Time every batch's updates of ``trainer``."""
+        trainer.register_op("pre_optim_steps", self.start)
+        trainer.register_op("post_steps", self.stop)
+
+    def start(self) -> None:
+        """Before a batch's updates: pick the count to run them at."""
+        self.batches += 1
+        n = self.current
+        probing = self.batches > self.skip and (self.batches - self.skip) % self.probe_every == 1
+        if len(self.choices) > 1 and probing:
+            others = [c for c in self.choices if c != self.current]
+            n = others[self._probes % len(others)]
+            self._probes += 1
+        if n != torch.get_num_threads():
+            torch.set_num_threads(n)
+        self._running, self._t0 = n, time.perf_counter()
+
+    def stop(self) -> None:
+        """After a batch's updates: record their time and keep the faster count."""
+        if self._running is None:  # a batch without updates (the random warm-up)
+            return
+        dt, n, self._running = time.perf_counter() - self._t0, self._running, None
+        if self.batches <= self.skip:
+            return
+        old = self.seconds.get(n)
+        # The current count is measured every batch, a probe only now and then: weigh accordingly.
+        self.seconds[n] = dt if old is None else (0.8 * old + 0.2 * dt if n == self.current else 0.3 * old + 0.7 * dt)
+        best = min(self.seconds, key=self.seconds.__getitem__)
+        if best != self.current and self.seconds[best] < (1 - self.margin) * self.seconds.get(self.current, 0.0):
+            self.current = best
+        if torch.get_num_threads() != self.current:
+            torch.set_num_threads(self.current)
