@@ -1,4 +1,4 @@
-"""Learning curves of td3_rl against Stable-Baselines3 TD3, side by side (DESIGN.md §8).
+"""Learning curves of td3_rl against Stable-Baselines3 TD3, side by side.
 
 Same task, seeds, budget and hyperparameters on both sides; the same evaluation
 protocol: every ``--eval-every`` steps (and at the end), ``--eval-episodes``

@@ -1,6 +1,6 @@
 """Training-phase throughput (env steps/s) of TD3 loops, side by side.
 
-Protocol (DESIGN.md §8): HalfCheetahBulletEnv-v0, hidden 400-300, batch 256, one
+Protocol (docs/benchmarks.md): HalfCheetahBulletEnv-v0, hidden 400-300, batch 256, one
 update per env step, Adam lr 1e-3, CPU, 2 threads. Each implementation runs
 ``--random`` uniform-random steps (not timed), then ``--steps`` training steps;
 the rate is measured over the training steps only. Every measurement runs in its

@@ -2,7 +2,7 @@
 
 An "update" is what TD3 does per env step: a critic step every call, and an actor
 step plus a soft update of all targets every second call, all with Adam. Sizes are
-the benchmark protocol's (DESIGN.md §8): hidden 400-300, batch 256, obs 26, act 6.
+the benchmark protocol's (docs/benchmarks.md): hidden 400-300, batch 256, obs 26, act 6.
 The td3_rl row is the hook as the trainer runs it (hand-written gradients); the
 "autograd backward" row is the same update with ``manual_grads=False``.
 
