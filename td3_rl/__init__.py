@@ -5,7 +5,7 @@ The tiers, each a subpackage:
 * :mod:`td3_rl.objectives` - the algorithm: :class:`TD3Loss`, soft/hard target updates;
 * :mod:`td3_rl.modules` - actor, critic and critic-ensemble builders, exploration noise;
 * :mod:`td3_rl.trainers` - :class:`DelayedUpdateHook`, :class:`TD3Config`, :func:`train`, :func:`load_policy`,
-  checkpoints, evaluation;
+  checkpoints, evaluation (:func:`evaluate_policy`);
 * :mod:`td3_rl.envs` - the task table and :func:`make_env`;
 * :mod:`td3_rl.data` - replay buffers;
 * :mod:`td3_rl.cli` - the ``td3-rl`` command, sweeps, tables and plots;
@@ -41,6 +41,7 @@ _EXPORTS = {
     "load_policy": "td3_rl.trainers.policy",
     "Policy": "td3_rl.trainers.policy",
     "export_policy": "td3_rl.trainers.export",
+    "evaluate_policy": "td3_rl.trainers.evaluate",
     "make_env": "td3_rl.envs.tasks",
     "TASKS": "td3_rl.envs.tasks",
     "make_replay_buffer": "td3_rl.data.replay",

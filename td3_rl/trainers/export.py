@@ -3,9 +3,18 @@
 :func:`export_policy` writes the actor network (``observation -> action``, the
 tanh output already scaled to the action bounds) as a ``torch.export`` program
 (``.pt2``, the default) or as TorchScript (``torch.jit.trace``; deprecated by
-PyTorch, kept for runtimes that still load it). Both take a float32 batch
-``[batch, obs_dim]`` (any batch size >= 1) and return ``[batch, act_dim]``; the
-file carries a JSON note of the task, step, sizes and bounds (:data:`METADATA`).
+PyTorch, kept for runtimes that still load it). Both take a batch ``[batch, obs_dim]``
+(any batch size >= 1) of floats of any precision (float64 from gymnasium's MuJoCo
+envs included: the program casts to float32 first) and return ``[batch, act_dim]``.
+One observation is a batch of one, ``program(obs[None])[0]``: a ``torch.export``
+program's input rank is fixed, and torch checks it before the program runs.
+
+A policy loaded with its env's transforms (``load_policy(run, env=create_env_fn())``)
+exports them too: the program applies them to raw observations, as
+:meth:`~td3_rl.trainers.policy.Policy.predict` does. The file carries a JSON note of
+the task, step, sizes, bounds, input and transforms (:data:`METADATA`); a program of
+a ``create_env_fn`` run exported without its env takes transformed observations, which
+the note's ``input`` says and a warning repeats.
 
 Example:
     >>> import tempfile
@@ -25,6 +34,8 @@ Example:
     True
     >>> read_metadata(path)["obs_dim"]
     3
+    >>> program(torch.from_numpy(obs.astype(np.float64))).dtype  # float64 in: cast first
+    torch.float32
 """
 
 from __future__ import annotations
@@ -46,17 +57,38 @@ FORMATS = ("export", "torchscript")
 METADATA = "td3_rl.json"  # the extra file holding the policy's description
 
 
+class _Program(torch.nn.Module):
+    """What the file holds: float32 cast, the env's observation transforms (if carried), the actor."""
+
+    def __init__(self, net: torch.nn.Module, transform: torch.nn.Module | None) -> None:
+        super().__init__()
+        self.net = net
+        self.transform = transform
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        # A copy into float32, not obs.to(): torch.export records .to() of its float32 example as a
+        # dtype assertion, which would refuse float64 instead of casting it.
+        x = torch.empty_like(obs, dtype=torch.float32).copy_(obs)
+        if self.transform is not None:
+            x = self.transform(x)
+        return self.net(x)
+
+
 def _metadata(policy: Policy, fmt: str) -> dict[str, Any]:
+    transform = policy.observation_transform
     return {
         "format": fmt,
         "task": policy.config.task,
         "step": policy.step,
         "checkpoint": None if policy.path is None else str(policy.path),
+        "env_builder": policy.env_builder,
         "obs_dim": policy.obs_dim,
         "act_dim": policy.act_dim,
         "action_low": policy.action_low.tolist(),
         "action_high": policy.action_high.tolist(),
-        "input": f"float32 observations [batch, {policy.obs_dim}]",
+        "input": f"{policy.input} (any float dtype, cast to float32; one observation: obs[None])",
+        # the env transforms the program applies; None: unknown (a create_env_fn run exported without its env)
+        "transforms": transform.descriptions if transform is not None else ([] if policy.transforms_known else None),
         "output": f"float32 actions [batch, {policy.act_dim}]",
     }
 
@@ -74,11 +106,18 @@ def export_policy(policy: Policy, path: str | Path, *, format: str = "export") -
         The path written.
 
     Raises:
+        TypeError: ``policy`` is not a :class:`~td3_rl.trainers.policy.Policy`.
         ValueError: an unknown format.
     """
+    if not isinstance(policy, Policy):
+        raise TypeError(f"export_policy takes a Policy (td3_rl.load_policy(run)), got {type(policy).__name__}")
     if format not in FORMATS:
         raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
-    net = copy.deepcopy(policy.module.module).cpu().eval()  # the plain nn.Module inside the TensorDictModule
+    if not policy.transforms_known:
+        warnings.warn(f"the exported program takes {policy.input}", UserWarning, stacklevel=2)
+    transform = copy.deepcopy(policy.observation_transform)
+    # the plain nn.Module inside the TensorDictModule, behind the cast and the env's transforms
+    net = _Program(copy.deepcopy(policy.module.module), transform).cpu().eval()
     for p in net.parameters():
         p.requires_grad_(False)
     example = torch.zeros(2, policy.obs_dim)

@@ -13,6 +13,16 @@ wraps it in a :class:`Policy`::
 :class:`~td3_rl.trainers.config.TD3Config`. A policy unpacks as ``(module, config)``,
 what ``load_policy`` returned before it returned a :class:`Policy`.
 
+**The env's transforms.** The actor acts on observations as the run's env gave them,
+after its transforms. A run on ``make_env(task)`` has none that change values (its
+``DoubleToFloat`` is the float32 cast ``predict`` does), so raw observations are right.
+A run on a ``create_env_fn`` may have some (an ``ObservationNorm``): give that env,
+``load_policy(run, env=create_env_fn())``, and ``predict`` (and the program
+:func:`~td3_rl.trainers.export.export_policy` writes) applies its observation
+transforms to raw observations (:class:`ObservationTransform`; a transform it cannot
+carry is refused). Without it, such a policy takes transformed observations, and says
+so (``policy.input``, a warning when it is loaded).
+
 Example:
     >>> import tempfile
     >>> from td3_rl.trainers.config import TD3Config
@@ -34,6 +44,8 @@ Example:
 
 from __future__ import annotations
 
+import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -41,14 +53,137 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
+from torchrl.envs import Compose, DTypeCastTransform, EnvBase, ObservationNorm, TransformedEnv
+from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from td3_rl.trainers import checkpoint as ckpt
 from td3_rl.trainers.config import TD3Config
 
-__all__ = ["Policy", "load_policy", "resolve_checkpoint", "CHECKPOINT_CHOICES"]
+__all__ = ["Policy", "ObservationTransform", "load_policy", "resolve_checkpoint", "CHECKPOINT_CHOICES"]
 
 CHECKPOINT_CHOICES = "latest, best, a step (300000) or a checkpoint file"
+
+
+class ObservationTransform(torch.nn.Module):
+    """An env's observation transforms as plain torch ops: raw observations in, the actor's input out.
+
+    Built by :meth:`from_env` from the ``TransformedEnv`` chain of an env, innermost
+    transform first. It carries what can be written as tensor arithmetic on the
+    actor's input key: ``ObservationNorm`` (its ``loc`` and ``scale`` as they are now,
+    the same float operations as TorchRL's) and dtype casts (``DoubleToFloat``; the input
+    is float32 anyway). Transforms that do not touch that key (``StepCounter``,
+    ``RewardSum``, ``InitTracker``, reward transforms) are irrelevant to the actor and
+    skipped; any other transform of it is refused, since the actor would silently get
+    other inputs.
+
+    Attributes:
+        descriptions: one line per carried transform, in order (``"ObservationNorm(loc=0.0,
+            scale=0.5, standard_normal=False)"``, ``"DoubleToFloat"``).
+
+    Example:
+        >>> from torchrl.envs import ObservationNorm
+        >>> from td3_rl.envs.tasks import make_env
+        >>> env = make_env("Pendulum-v1").append_transform(ObservationNorm(1.0, 0.5, in_keys=["observation"]))
+        >>> transform = ObservationTransform.from_env(env)
+        >>> transform.descriptions
+        ['ObservationNorm(loc=1.0, scale=0.5, standard_normal=False)']
+        >>> transform(torch.tensor([[2.0, 0.0, 4.0]])).tolist()  # obs * scale + loc
+        [[2.0, 1.0, 3.0]]
+    """
+
+    def __init__(self, steps: list[tuple[str, Any]]) -> None:
+        super().__init__()
+        self.descriptions: list[str] = []
+        self._affine: list[int] = []  # which steps are affine, by buffer index
+        for kind, value in steps:
+            if kind == "affine":
+                mul, sub, div, add, text = value
+                i = len(self._affine)
+                for name, t in zip(("mul", "sub", "div", "add"), (mul, sub, div, add)):
+                    self.register_buffer(f"_{name}{i}", t.detach().to(torch.float32).clone())
+                self._affine.append(i)
+                self.descriptions.append(text)
+            else:
+                self.descriptions.append(str(value))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """The transformed observations (float32), ``[..., obs_dim]`` in, the same shape out."""
+        x = obs.to(torch.float32)
+        for i in self._affine:
+            # (value * mul - sub) / div + add: ObservationNorm's own float operations, so the same numbers.
+            x = (x * getattr(self, f"_mul{i}") - getattr(self, f"_sub{i}")) / getattr(self, f"_div{i}")
+            x = x + getattr(self, f"_add{i}")
+        return x
+
+    @classmethod
+    def from_env(cls, env: EnvBase, in_key: Any = "observation") -> ObservationTransform:
+        """The observation transforms ``env`` applies to ``in_key`` (what the actor reads).
+
+        Args:
+            env: one env as the run's ``create_env_fn`` builds it (not a batched env).
+            in_key: the actor's input key.
+
+        Raises:
+            TypeError: ``env`` is not a TorchRL env.
+            ValueError: a batched env, an ``ObservationNorm`` without statistics yet, or a
+                transform of ``in_key`` that cannot be carried (named in the message).
+        """
+        if not isinstance(env, EnvBase):
+            raise TypeError(f"env must be a TorchRL env (what create_env_fn returns), got {type(env).__name__}")
+        chain: list[Any] = []
+        while isinstance(env, TransformedEnv):
+            chain = _flatten(env.transform) + chain  # an outer env's transforms run after the inner ones
+            env = env.base_env
+        if isinstance(env, BatchedEnvBase):
+            raise ValueError(
+                f"env is a batched {type(env).__name__}, whose envs' transforms cannot be read: "
+                "pass one env as create_env_fn() builds it"
+            )
+        steps: list[tuple[str, Any]] = []
+        for t in chain:
+            keys = [*(t.in_keys or []), *(t.out_keys or [])]
+            if isinstance(t, DTypeCastTransform) and (not keys or in_key in keys):
+                steps.append(("cast", type(t).__name__))
+            elif in_key not in keys:
+                continue  # leaves the actor's input alone
+            elif isinstance(t, ObservationNorm) and _maps_in_place(t, in_key):
+                steps.append(("affine", _affine_of(t)))
+            else:
+                raise ValueError(
+                    f"the env's {type(t).__name__} transforms {in_key!r}, which the policy cannot carry (it "
+                    "carries ObservationNorm and dtype casts): apply the env's transforms to observations "
+                    "yourself and load the policy without env="
+                )
+        return cls(steps)
+
+
+def _flatten(transform: Any) -> list[Any]:
+    if isinstance(transform, Compose):
+        return [t for inner in transform for t in _flatten(inner)]
+    return [transform]
+
+
+def _maps_in_place(t: ObservationNorm, key: Any) -> bool:
+    """Whether ``t`` reads ``key`` and writes the result back under ``key`` (and only there)."""
+    pairs = list(zip(t.in_keys, t.out_keys))
+    return (key, key) in pairs and sum(out == key for _, out in pairs) == 1
+
+
+def _affine_of(t: ObservationNorm) -> tuple[torch.Tensor, ...]:
+    """ObservationNorm's map as ``(value * mul - sub) / div + add`` coefficients, and its description."""
+    if not t.initialized:
+        raise ValueError("the env's ObservationNorm has no loc and scale yet: call its init_stats() first")
+    loc, scale, normalize = t.loc.detach(), t.scale.detach(), t.standard_normal.detach()
+    one, zero = torch.ones_like(scale), torch.zeros_like(loc)
+    coefficients = (
+        torch.where(normalize, one, scale),
+        torch.where(normalize, loc, zero),
+        torch.where(normalize, scale, one),
+        torch.where(normalize, zero, loc),
+    )
+    text = f"ObservationNorm(loc={loc.tolist()}, scale={scale.tolist()}, standard_normal={bool(normalize)})"
+    return (*coefficients, text)
 
 
 class Policy:
@@ -64,6 +199,9 @@ class Policy:
             or the name of the run's ``create_env_fn``, whose env ``config.task`` does not describe.
         obs_dim, act_dim: observation and action sizes.
         action_low, action_high: the action bounds (float32 numpy arrays).
+        observation_transform: the env's observation transforms that :meth:`predict` and
+            an exported program apply before the actor (:class:`ObservationTransform`), or
+            ``None``: they take the actor's input as it is.
     """
 
     def __init__(
@@ -78,8 +216,10 @@ class Policy:
         step: int = 0,
         evaluation: dict[str, Any] | None = None,
         env_builder: str = ckpt.DEFAULT_ENV_BUILDER,
+        observation_transform: ObservationTransform | None = None,
     ) -> None:
         self.module = module
+        self.observation_transform = observation_transform
         self.config = config
         self.obs_dim = int(obs_dim)
         self.action_low = np.asarray(torch.as_tensor(action_low).cpu(), dtype=np.float32)
@@ -91,6 +231,35 @@ class Policy:
         self.env_builder = env_builder
 
     @property
+    def transforms_known(self) -> bool:
+        """Whether the observations :meth:`predict` takes are the env's raw ones: a ``make_env``
+        run (no transform that changes values), or the env's transforms are carried."""
+        return self.observation_transform is not None or self.env_builder == ckpt.DEFAULT_ENV_BUILDER
+
+    @property
+    def input(self) -> str:
+        """What :meth:`predict` (and an exported program) takes, in words.
+
+        Example:
+            >>> from torchrl.data import Bounded
+            >>> from td3_rl.modules.networks import make_actor
+            >>> spec = Bounded(-1.0, 1.0, shape=(1,))
+            >>> Policy(make_actor(spec, 3, hidden_sizes=(8,)), TD3Config(task="Pendulum-v1"), obs_dim=3,
+            ...        action_low=spec.space.low, action_high=spec.space.high).input
+            "observations [batch, 3] of make_env('Pendulum-v1')"
+        """
+        shape = f"[batch, {self.obs_dim}]"
+        if self.observation_transform is not None:
+            carried = ", ".join(self.observation_transform.descriptions) or "none that change values"
+            return f"raw observations {shape} of the env of {self.env_builder}, its transforms applied: {carried}"
+        if self.env_builder == ckpt.DEFAULT_ENV_BUILDER:
+            return f"observations {shape} of make_env({self.config.task!r})"
+        return (
+            f"observations {shape} after the transforms of the env of create_env_fn={self.env_builder}, which are "
+            "not applied: load_policy(run, env=create_env_fn()) applies them to raw observations"
+        )
+
+    @property
     def device(self) -> torch.device:
         """Where the actor's parameters are (the CPU for a module without any)."""
         return next(self.module.parameters(), torch.empty(0)).device
@@ -99,7 +268,9 @@ class Policy:
         """The deterministic action for one observation or a batch of them.
 
         Args:
-            obs: ``[obs_dim]`` or ``[batch, obs_dim]`` numbers (numpy array, list, tensor).
+            obs: ``[obs_dim]`` or ``[batch, obs_dim]`` numbers (numpy array, list, tensor),
+                as :attr:`input` says: raw, or after the env's transforms for a
+                ``create_env_fn`` run loaded without ``env=``.
 
         Returns:
             ``[act_dim]`` or ``[batch, act_dim]`` float32 numpy actions, within the bounds.
@@ -116,6 +287,8 @@ class Policy:
                 f"(batch, {self.obs_dim}), got shape {x.shape}"
             )
         tensor = torch.from_numpy(x).to(self.device)
+        if self.observation_transform is not None:
+            tensor = self.observation_transform.to(self.device)(tensor)
         (in_key,), (out_key,) = self.module.in_keys, self.module.out_keys
         td = TensorDict({in_key: tensor}, batch_size=tensor.shape[:-1], device=tensor.device)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -137,7 +310,11 @@ class Policy:
 
     def __repr__(self) -> str:
         source = f"{self.path}" if self.path is not None else "not from a file"
-        return f"Policy({self.config.task}, step {self.step}, obs_dim {self.obs_dim}, act_dim {self.act_dim}, {source})"
+        inputs = "" if self.transforms_known else ", takes transformed observations"
+        return (
+            f"Policy({self.config.task}, step {self.step}, obs_dim {self.obs_dim}, act_dim {self.act_dim}, "
+            f"{source}{inputs})"
+        )
 
 
 def resolve_checkpoint(run: str | Path, which: str | int | Path = "latest") -> Path | None:
@@ -183,6 +360,7 @@ def load_policy(
     *,
     device: str | torch.device = "cpu",
     actor: TensorDictModule | None = None,
+    env: EnvBase | None = None,
 ) -> Policy:
     """The trained policy of a run folder (or of one checkpoint file).
 
@@ -196,25 +374,49 @@ def load_policy(
         device: where the actor goes.
         actor: the module to load the weights into, for a run trained with its own
             ``actor_fn`` (build it the same way); ``None`` rebuilds td3_rl's actor.
+        env: for a run trained on a ``create_env_fn``, one env it builds
+            (``create_env_fn()``): its observation transforms are applied by
+            :meth:`Policy.predict` and by the exported program, which then take raw
+            observations (:class:`ObservationTransform`). Without it, a policy of such a
+            run takes transformed observations, and a warning says so.
 
     Raises:
+        TypeError: ``run`` is not a path, or ``env`` not a TorchRL env.
         FileNotFoundError: no such run folder or checkpoint.
+        ValueError: ``env`` has a transform of the observation that cannot be carried,
+            or observations of another size than the actor's.
         td3_rl.trainers.checkpoint.CheckpointError: the checkpoint is damaged,
             foreign, or its actor does not fit its config.
     """
+    if not isinstance(run, (str, os.PathLike)):
+        raise TypeError(
+            f"load_policy(run=...) must be a run folder or checkpoint path, got {type(run).__name__} {run!r}"
+        )
     path = resolve_checkpoint(run, which)
     payload = ckpt.load_latest(run) if path is None else ckpt.load_checkpoint(path)
     actor, config = ckpt.actor_from_payload(payload, actor)
     meta = payload["policy"]
     evaluation = (payload.get("evaluation") or {}).get("last_eval")
-    return Policy(
+    obs_dim = int(meta["obs_dim"])
+    transform = None
+    if env is not None:
+        (in_key,) = actor.in_keys
+        transform = ObservationTransform.from_env(env, in_key)
+        size = env.observation_spec[in_key].shape[-1]
+        if size != obs_dim:
+            raise ValueError(f"env's {in_key!r} has {size} entries, the actor takes {obs_dim}: not the run's env")
+    policy = Policy(
         actor.to(device).eval(),
         config,
-        obs_dim=int(meta["obs_dim"]),
+        obs_dim=obs_dim,
         action_low=meta["action_low"],
         action_high=meta["action_high"],
         path=payload["path"],
         step=int(payload["step"]),
         evaluation=evaluation,
         env_builder=ckpt.env_builder_of(payload),
+        observation_transform=transform,
     )
+    if not policy.transforms_known:
+        warnings.warn(f"{policy.path}: the policy takes {policy.input}", UserWarning, stacklevel=2)
+    return policy

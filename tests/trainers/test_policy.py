@@ -175,3 +175,135 @@ def test_readme_policy_example_runs(run, tmp_path, monkeypatch):
     exec(compile(code.replace('"runs/hopper/seed0"', repr(str(run))), "README.md", "exec"), scope)
     assert scope["action"].shape == (1,) and scope["actions"].shape == (32, 1)
     assert scope["config"].task == "Pendulum-v1" and (tmp_path / "hopper.pt2").is_file()
+
+
+# --------------------------------------------------------------------- a create_env_fn run's transforms
+def half_pendulum():
+    """Pendulum with its observations halved and shifted: a transform of the user's env."""
+    from torchrl.envs import ObservationNorm
+
+    from td3_rl.envs.tasks import make_env
+
+    return make_env("Pendulum-v1").append_transform(ObservationNorm(1.0, 0.5, in_keys=["observation"]))
+
+
+@pytest.fixture(scope="module")
+def user_env_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("half-pendulum") / "run"
+    cfg = TD3Config(
+        task="Pendulum-v1",
+        total_steps=300,
+        init_random_steps=100,
+        hidden_sizes=(16, 16),
+        batch_size=16,
+        eval_every=0,
+        eval_episodes=1,
+        progress=False,
+        threads=1,
+        run_dir=str(run_dir),
+    )
+    train(cfg, create_env_fn=half_pendulum)
+    return run_dir
+
+
+def _raw_and_transformed(n: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """Raw Pendulum observations, and what the env of half_pendulum hands the actor for them."""
+    raw = (np.random.default_rng(3).uniform(-1, 1, size=(n, 3)) * [1, 1, 8]).astype(np.float32)
+    norm = half_pendulum().transform[-1]
+    transformed = norm(TensorDict({"observation": torch.from_numpy(raw)}, [n]))["observation"]
+    return raw, transformed.numpy()
+
+
+def test_a_policy_loaded_with_its_env_acts_on_raw_observations(user_env_run):
+    raw, transformed = _raw_and_transformed()
+    with pytest.warns(UserWarning, match=r"after the transforms of the env of create_env_fn=.*half_pendulum"):
+        as_trained = load_policy(user_env_run)  # without env=: the actor's input as it is, and it says so
+    assert not as_trained.transforms_known and "takes transformed observations" in repr(as_trained)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        policy = load_policy(user_env_run, env=half_pendulum())
+    assert policy.observation_transform.descriptions == ["ObservationNorm(loc=1.0, scale=0.5, standard_normal=False)"]
+    assert policy.input.startswith("raw observations [batch, 3] of the env of ")
+    assert np.array_equal(policy.predict(raw), as_trained.predict(transformed))  # the env's own float ops
+    np.testing.assert_allclose(policy.predict(raw[0]), policy.predict(raw)[0], rtol=1e-6)  # one row: other kernels
+    assert not np.allclose(as_trained.predict(raw), policy.predict(raw))  # raw into the bare actor: other actions
+
+
+@pytest.mark.parametrize("fmt", ["export", "torchscript"])
+def test_the_exported_program_carries_the_envs_transforms_and_says_so(user_env_run, tmp_path, fmt):
+    raw, transformed = _raw_and_transformed()
+    policy = load_policy(user_env_run, env=half_pendulum())
+    path = export_policy(policy, tmp_path / "actor", format=fmt)
+    if fmt == "export":
+        program = torch.export.load(str(path)).module()
+    else:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)  # PyTorch deprecates TorchScript
+            program = torch.jit.load(str(path))
+    np.testing.assert_allclose(program(torch.from_numpy(raw)).numpy(), policy.predict(raw), rtol=1e-6, atol=1e-6)
+    meta = read_metadata(path)
+    assert meta["transforms"] == ["ObservationNorm(loc=1.0, scale=0.5, standard_normal=False)"]
+    assert meta["input"].startswith("raw observations [batch, 3]") and meta["env_builder"].endswith("half_pendulum")
+    # Exported without its env, the program takes transformed observations: the note and a warning say so.
+    with pytest.warns(UserWarning):
+        bare = load_policy(user_env_run)
+    with pytest.warns(UserWarning, match="the exported program takes observations .* after the transforms"):
+        path = export_policy(bare, tmp_path / "bare", format=fmt)
+    meta = read_metadata(path)
+    assert meta["transforms"] is None and "load_policy(run, env=create_env_fn())" in meta["input"]
+
+
+def test_a_make_env_run_exports_with_no_transform_to_apply(run, tmp_path):
+    meta = read_metadata(export_policy(load_policy(run), tmp_path / "actor.pt2"))
+    assert meta["transforms"] == [] and meta["input"].startswith("observations [batch, 3] of make_env('Pendulum-v1')")
+
+
+def test_a_transform_the_policy_cannot_carry_is_refused_in_one_line(user_env_run):
+    from torchrl.envs import CatFrames, SerialEnv
+
+    def framed():
+        return half_pendulum().append_transform(CatFrames(2, dim=-1, in_keys=["observation"]))
+
+    with pytest.raises(ValueError) as err:
+        load_policy(user_env_run, env=framed())
+    assert "the env's CatFrames transforms 'observation', which the policy cannot carry" in str(err.value)
+    assert "\n" not in str(err.value)
+    with pytest.raises(ValueError, match="pass one env as create_env_fn"):
+        load_policy(user_env_run, env=SerialEnv(2, half_pendulum))
+    with pytest.raises(TypeError, match="env must be a TorchRL env"):
+        load_policy(user_env_run, env="Pendulum-v1")
+
+
+def test_the_exported_program_takes_float64_and_one_observation_as_a_batch_of_one(run, tmp_path):
+    """gymnasium's MuJoCo envs give float64; a torch.export program's rank is fixed: [batch, obs_dim]."""
+    policy = load_policy(run)
+    program = torch.export.load(str(export_policy(policy, tmp_path / "actor.pt2"))).module()
+    obs = np.random.default_rng(4).normal(size=(5, 3))  # float64
+    out = program(torch.from_numpy(obs))
+    assert out.dtype == torch.float32
+    np.testing.assert_allclose(out.numpy(), policy.predict(obs), rtol=1e-6, atol=1e-6)
+    one = program(torch.from_numpy(obs[0])[None])[0]  # one observation, as the note says
+    np.testing.assert_allclose(one.numpy(), policy.predict(obs[0]), rtol=1e-6, atol=1e-6)
+    assert "one observation: obs[None]" in read_metadata(tmp_path / "actor.pt2")["input"]
+
+
+@pytest.mark.parametrize("bad", [123, None, 1.5])
+def test_load_policy_of_something_that_is_no_path_is_a_one_line_type_error(bad):
+    with pytest.raises(TypeError) as err:
+        td3_rl.load_policy(bad)
+    assert str(err.value).startswith(
+        "load_policy(run=...) must be a run folder or checkpoint path"
+    ) and "\n" not in str(err.value)
+
+
+def test_the_eval_hint_for_a_create_env_fn_run_runs_as_written(user_env_run, capsys):
+    """td3-rl eval refuses such a run and names the Python call that evaluates it: that call works."""
+    import re
+
+    assert main(["eval", str(user_env_run), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    call = re.search(r"td3_rl\.evaluate_policy\([^\n]*?, env, \d+\)", err).group(0)
+    env = half_pendulum()
+    with pytest.warns(UserWarning):
+        result = eval(call, {"td3_rl": td3_rl, "run": str(user_env_run), "env": env})
+    assert len(result["returns"]) == 10 and np.isfinite(result["mean"])
