@@ -177,7 +177,8 @@ _AUTOGRAD = Variant(
     "manual_grads=False (autograd's backward)", config={"manual_grads": False}, internal="hand-written backward"
 )
 TD3_RL_ROWS: dict[str, Variant] = {
-    "td3_rl": Variant("as the recipes run it"),
+    "td3_rl": Variant("as the recipes run it (threads=0: the count chosen while training)"),
+    "td3_rl_2_threads": Variant("threads=2, fixed", config={"threads": 2}),
     "td3_rl_bf16": Variant("matmul_dtype='bfloat16'", config={"matmul_dtype": "bfloat16"}),
     "td3_rl_compile": Variant("TD3Loss.compile_losses()", patch=_compile_losses),
     "td3_rl_no_flush": _NO_FLUSH,
@@ -211,7 +212,7 @@ def build_td3_rl(
     task: str = "halfcheetah",
     hidden: tuple[int, ...] = HIDDEN,
     batch: int = BATCH,
-    threads: int = 2,
+    threads: int = 0,
 ):
     """The trainer of a td3_rl row (``TD3_RL_ROWS``), built and patched, not yet trained."""
     from td3_rl import TD3Config

@@ -9,8 +9,9 @@ sizes and on what else the machine runs, and it changes during a run.
 
 :class:`ThreadGovernor` times the updates of each collected batch (the Trainer's
 ``pre_optim_steps`` to ``post_steps``), runs one batch in every ``probe_every`` at
-the other candidate count, and keeps whichever count has the lower recent time
-per batch. It only chooses when :func:`kernels_thread_invariant` holds: the
+the other candidate count (and at once when the current count's batches get
+much slower: the machine got busier), and keeps whichever count has the lower
+recent time per batch. It only chooses when :func:`kernels_thread_invariant` holds: the
 update's products and reductions give the same bits at every candidate count, so
 the choice changes how fast a run is, never what it computes.
 
@@ -85,7 +86,7 @@ class ThreadGovernor:
     at ``"post_steps"`` (:meth:`register` does both).
     """
 
-    def __init__(self, choices: Sequence[int], *, probe_every: int = 20, margin: float = 0.05, skip: int = 2) -> None:
+    def __init__(self, choices: Sequence[int], *, probe_every: int = 50, margin: float = 0.05, skip: int = 2) -> None:
         if not choices or any(int(n) < 1 for n in choices):
             raise ValueError(f"choices must be thread counts >= 1, got {list(choices)}")
         self.choices = tuple(dict.fromkeys(int(n) for n in choices))
@@ -94,6 +95,7 @@ class ThreadGovernor:
         self.seconds: dict[int, float] = {}  # recent seconds per batch of updates, per thread count
         self.batches = 0
         self._probes = 0
+        self._probe_at = skip + 1  # the first measured batch tries the other count
         self._running: int | None = None
         self._t0 = 0.0
         torch.set_num_threads(self.current)
@@ -116,11 +118,11 @@ class ThreadGovernor:
         """Before a batch's updates: pick the count to run them at."""
         self.batches += 1
         n = self.current
-        probing = self.batches > self.skip and (self.batches - self.skip) % self.probe_every == 1
-        if len(self.choices) > 1 and probing:
+        if len(self.choices) > 1 and self.batches >= self._probe_at:
             others = [c for c in self.choices if c != self.current]
             n = others[self._probes % len(others)]
             self._probes += 1
+            self._probe_at = self.batches + self.probe_every
         if n != torch.get_num_threads():
             torch.set_num_threads(n)
         self._running, self._t0 = n, time.perf_counter()
@@ -133,10 +135,15 @@ class ThreadGovernor:
         if self.batches <= self.skip:
             return
         old = self.seconds.get(n)
-        # The current count is measured every batch, a probe only now and then: weigh accordingly.
-        self.seconds[n] = dt if old is None else (0.8 * old + 0.2 * dt if n == self.current else 0.3 * old + 0.7 * dt)
+        if n == self.current and old is not None:
+            if dt > 1.5 * old:  # the machine got busier: try the other count at the next batch
+                self._probe_at = self.batches + 1
+            self.seconds[n] = 0.8 * old + 0.2 * dt
+        else:  # a probe: the fresh figure replaces one from long ago
+            self.seconds[n] = dt
         best = min(self.seconds, key=self.seconds.__getitem__)
         if best != self.current and self.seconds[best] < (1 - self.margin) * self.seconds.get(self.current, 0.0):
             self.current = best
+            self._probe_at = self.batches + 3  # confirm the switch against the count just left
         if torch.get_num_threads() != self.current:
             torch.set_num_threads(self.current)
