@@ -60,6 +60,27 @@ def cpu_description() -> str:
     return f"{model}, {os.cpu_count()} cores, {ext}" + (f" (no {', no '.join(lack)})" if lack else "")
 
 
+def nominal_peak() -> float | None:
+    """Float32 GFLOP/s of every core at its listed clock: 2 FMA pipes x lanes x 2 flops per cycle.
+
+    Lanes: 16 with AVX-512, 8 with AVX2 and FMA; ``None`` where the clock or the flags are unknown.
+    """
+    mhz, flags = None, set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "cpu MHz" and mhz is None:
+                mhz = float(value)
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
+    except (OSError, ValueError):
+        return None
+    lanes = 16 if "avx512f" in flags else 8 if {"avx2", "fma"} <= flags else 0
+    if not mhz or not lanes:
+        return None
+    return (os.cpu_count() or 1) * mhz / 1e3 * 2 * lanes * 2
+
+
 def update_gemms(updates: int = 4) -> Counter:
     """``{(op, shapes): calls per update}`` of td3_rl's update at the protocol's sizes."""
     step = td3_rl_update((400, 300), 1e-3)
@@ -150,6 +171,11 @@ def main(argv: list[str] | None = None) -> None:
     peak = {n: ceiling(n) for n in args.threads}
     print("ceiling (2048^3 float32 MKL GEMM): " + ", ".join(f"{n} thread(s) {g:.0f} GFLOP/s" for n, g in peak.items()))
     top = max(peak.values())
+    nominal = nominal_peak()
+    if nominal:
+        print(
+            f"nominal peak of all cores at the listed clock: {nominal:.0f} GFLOP/s (the ceiling is {100 * top / nominal:.0f}% of it)"
+        )
     set_threads(max(args.threads))
     calls = update_gemms()
     print(
