@@ -1,6 +1,6 @@
 """The TD3 delayed update as a TorchRL optimisation stepper.
 
-One :class:`DelayedUpdateHook` owns the whole gradient step of TD3 (DESIGN §2):
+One :class:`DelayedUpdateHook` owns the whole gradient step of TD3 (docs/design.md, "The TD3 update, exactly"):
 
 * every call: critic loss → backward → critic optimizer step → zero grad;
 * every ``policy_delay``-th call, after the critic: actor loss → backward → actor
