@@ -214,6 +214,35 @@ for _op in ("threshold", "tanh"):
             lambda op=_op, into=_into: _activation_backward(op, into)
         )
 
+@guard(
+    "torch.ops.mkldnn._linear_pointwise",
+    "benchmarks/bench_cpu.py",
+    names=("torch.ops.mkldnn._linear_pointwise",),
+)
+def _onednn_linear():
+    x, w, b = torch.randn(4, 3), torch.randn(5, 3), torch.randn(5)
+    out = torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")
+    torch.testing.assert_close(out, torch.addmm(b, x, w.t()))
+
+
+@guard("gymnasium vector info '_final_obs'", "benchmarks/peer_runner.py", names=("_final_obs",))
+def _gym_final_obs():
+    import gymnasium as gym
+
+    envs = gym.vector.SyncVectorEnv(
+        [lambda: gym.wrappers.TimeLimit(gym.make("Pendulum-v1"), 2)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    try:
+        envs.reset(seed=0)
+        envs.step(np.zeros((1, 1), np.float32))
+        *_, infos = envs.step(np.zeros((1, 1), np.float32))
+        _expect("_final_obs" in infos and bool(infos["_final_obs"][0]), f"info keys are {sorted(infos)}")
+        _expect(infos["final_obs"][0].shape == (3,), "final_obs does not hold the last observation")
+    finally:
+        envs.close()
+
+
 _GLOBAL_HOOKS = {
     "_global_forward_hooks": ("register_module_forward_hook", lambda m, i, o: None),
     "_global_forward_pre_hooks": ("register_module_forward_pre_hook", lambda m, i: None),
@@ -736,6 +765,7 @@ _OP_LISTS = {
     "process_loss": "_process_loss_ops",
     "optimizer": "_optimizer_ops",
     "post_optim": "_post_optim_ops",
+    "post_steps": "_post_steps_ops",
 }
 
 
