@@ -96,6 +96,9 @@ def run_recipe(
     try:
         with _one_line_warnings(parser.prog):
             cfg = resolve_config(parser.parse_args(argv), config)
+            from td3_rl.trainers.resume import check_total_steps
+
+            check_total_steps(cfg)
             check_config(cfg)
             return _train_and_report(cfg)
     except TD3RLError as err:  # a CommandError or any other error td3_rl reports on purpose
@@ -204,6 +207,9 @@ def _run_train(args: argparse.Namespace) -> int:
             base = TD3Config.for_task(getattr(args, "task", TD3Config().task))
     config = resolve_config(args, base)
     config, options = _train_options(args, config)
+    from td3_rl.trainers.resume import check_total_steps
+
+    check_total_steps(config, options["checkpoint"])
     check_config(config)
     _train_and_report(config, **options)
     return 0

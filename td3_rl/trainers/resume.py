@@ -19,6 +19,7 @@ import torch
 from torchrl.trainers import Trainer
 
 from td3_rl._fast.collector import collector_carrier
+from td3_rl.envs.state import restore_env_state
 from td3_rl.errors import TD3RLError
 from td3_rl.run_folder.atomic import remove_temp_files
 from td3_rl.run_folder.lock import RunLock
@@ -34,6 +35,7 @@ __all__ = [
     "RunPlan",
     "prepare_run_dir",
     "check_env_builder",
+    "check_total_steps",
     "clean_run_dir",
     "restore",
 ]
@@ -121,6 +123,41 @@ def check_allow_changes(allow_changes: Collection[str]) -> tuple[str, ...]:
     return allowed
 
 
+def _named_step(run_dir: Path, checkpoint: str | Path | int | None) -> int | None:
+    """The step of the checkpoint a resume would start from, by its file name (``None``: none found)."""
+    try:
+        files = (
+            [ckpt.find_checkpoint(run_dir, checkpoint)] if checkpoint is not None else ckpt.list_checkpoints(run_dir)
+        )
+    except FileNotFoundError:  # reported where the checkpoint is loaded
+        return None
+    return ckpt.checkpoint_step_of(files[-1]) if files else None
+
+
+def check_total_steps(cfg: TD3Config, checkpoint: str | Path | int | None = None, step: int | None = None) -> None:
+    """Refuse a resume whose ``total_steps`` lies below the step it would resume from.
+
+    Training cannot go back, so such a resume could only end at once. Checked before
+    :meth:`TD3Config.validate`, whose own checks against ``total_steps`` (the random
+    start steps) would hide the real mistake.
+
+    Args:
+        cfg: the resume's config (nothing is checked without ``cfg.resume``).
+        checkpoint: the checkpoint named to resume from (``None``: the newest).
+        step: the step resumed from, when known (else read from the checkpoint's name).
+    """
+    if not cfg.resume or not isinstance(cfg.total_steps, int):  # a bad value is validate()'s to report
+        return
+    run_dir = cfg.resolved_run_dir
+    step = _named_step(run_dir, checkpoint) if step is None else step
+    if step is not None and cfg.total_steps < step:
+        raise RunSetupError(
+            f"run {run_dir} is already at step {step}; total_steps {cfg.total_steps} would end before it "
+            f"and training cannot go back: give total_steps >= {step} (--total-steps {step} stops where it is), "
+            "resume from an earlier checkpoint (--from) or start a new run (nothing was changed)"
+        )
+
+
 @dataclass
 class RunPlan:
     """What :func:`prepare_run_dir` decided: the checkpoint to resume and what to clear."""
@@ -192,6 +229,7 @@ def prepare_run_dir(
             payload = ckpt.load_checkpoint(path)
         else:
             payload = ckpt.load_latest(run_dir)
+        check_total_steps(cfg, step=int(payload["step"]))
         saved = TD3Config.from_dict(payload["config"], source=payload["path"])
         diffs = config_diff(saved, cfg, allowed)
         if diffs:
@@ -284,7 +322,7 @@ def restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any], changed: Col
     except (KeyError, RuntimeError, ValueError, TypeError) as err:
         raise ckpt.CheckpointError(f"checkpoint {payload.get('path')} does not fit this run: {err}") from err
     carrier = collector_carrier(run.collector)
-    run.exact_resume = ckpt.restore_env_state(run.env, payload.get("env"), carrier)
+    run.exact_resume = restore_env_state(run.env, payload.get("env"), carrier)
     if not run.exact_resume:
         run.collector.reset()  # a fresh episode, drawn from the restored env RNG
     evaluation = payload.get("evaluation") or {}

@@ -69,6 +69,7 @@ from td3_rl.trainers.resume import (
     RUNTIME_FIELDS,
     ConfigMismatchError,
     check_env_builder,
+    check_total_steps,
     prepare_run_dir,
 )
 from td3_rl.trainers.run import EVAL_SEED_OFFSET, EnvFactory, NetworkBuilder, RunSetupError, TD3Run
@@ -154,7 +155,7 @@ def build_trainer(
         ImportError: the logger's package is missing.
     """
     builders = Builders(create_env_fn, actor_fn, critic_fn)
-    _check_inputs(config, builders)
+    _check_inputs(config, builders, checkpoint)
     plan = prepare_run_dir(config, overwrite=overwrite, checkpoint=checkpoint, allow_changes=allow_changes)
     try:
         check_env_builder(plan, create_env_fn)
@@ -164,10 +165,11 @@ def build_trainer(
         raise
 
 
-def _check_inputs(cfg: TD3Config, builders: Builders) -> None:
+def _check_inputs(cfg: TD3Config, builders: Builders, checkpoint: str | Path | int | None) -> None:
     """Refuse a bad config, builders that are not callables and settings they cannot serve."""
     if not isinstance(cfg, TD3Config):
         raise TypeError(f"config must be a TD3Config, got {type(cfg).__name__}")
+    check_total_steps(cfg, checkpoint)
     cfg.validate()
     create_env_fn = builders.create_env_fn
     if create_env_fn is None:

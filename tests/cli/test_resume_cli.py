@@ -1,0 +1,57 @@
+"""Resumes the way a user meets them on the command line: ``td3-rl train --run-dir RUN --resume ...``
+on a finished run, with lower budgets, overrides, and a config.json that is incomplete or gone."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from tiny_runs import restore_threads_fixture
+
+import td3_rl.trainers.checkpoint as ck
+from td3_rl.cli import main
+
+TINY = ["--task", "Pendulum-v1", "--init-random-steps", "100", "--frames-per-batch", "50"]
+TINY += ["--hidden-sizes", "16", "16", "--batch-size", "16", "--buffer-size", "1000", "--eval-every", "100"]
+TINY += ["--eval-episodes", "1", "--checkpoint-every", "100", "--threads", "1", "--no-progress"]
+
+_restore_threads = restore_threads_fixture()
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    """A run that trained its whole budget: 300 steps, checkpoints at 200 and 300."""
+    run_dir = tmp_path_factory.mktemp("resume_cli") / "run"
+    assert main(["train", *TINY, "--total-steps", "300", "--run-dir", str(run_dir)]) == 0
+    return run_dir
+
+
+@pytest.fixture
+def run(finished, tmp_path) -> Path:
+    copy = tmp_path / "run"
+    shutil.copytree(finished, copy)
+    return copy
+
+
+def _resume(run_dir: Path, *extra: str) -> int:
+    return main(["train", "--run-dir", str(run_dir), "--resume", "--no-progress", *extra])
+
+
+def _error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+@pytest.mark.parametrize("total", ["250", "100", "50"])
+def test_a_resume_below_the_runs_step_is_refused_and_changes_nothing(run, total, capsys):
+    before = (run / "config.json").read_bytes()
+    capsys.readouterr()
+    assert _resume(run, "--total-steps", total) == 2
+    err = _error(capsys)
+    assert f"already at step 300; total_steps {total} would end before it" in err, err
+    assert "give total_steps >= 300" in err and "init_random_steps" not in err
+    assert (run / "config.json").read_bytes() == before
+
