@@ -9,6 +9,7 @@ restores a checkpoint into them when the run resumes.
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
 import random
 import sys
@@ -49,6 +50,7 @@ __all__ = [
     "build",
     "check_logger_package",
     "close_quietly",
+    "save_config_if_changed",
     "make_collector",
     "make_envs",
     "make_logger",
@@ -236,10 +238,25 @@ def assemble(
         lock=plan.lock,
     )
     _register_hooks(trainer, run, device, bar)
-    if payload is not None:
+    if payload is None:
+        cfg.save(run_dir / "config.json")
+    else:
         restore(trainer, run, payload, plan.changed)
-    cfg.save(run_dir / "config.json")
+        # config.json always says what the newest checkpoint holds: this resume's changes
+        # reach it with the resume's first checkpoint (Schedule.save), not before.
+        resumed = TD3Config.from_dict(payload["config"], source=payload["path"])
+        save_config_if_changed(resumed, run_dir / "config.json")
     return trainer
+
+
+def save_config_if_changed(cfg: TD3Config, path: Path) -> None:
+    """Write ``cfg`` to ``path`` unless the file already holds exactly it."""
+    try:
+        same = TD3Config.load(path) == cfg and set(json.loads(path.read_text())) == set(cfg.to_dict())
+    except (OSError, ValueError):  # missing, unreadable or damaged: rewrite it
+        same = False
+    if not same:
+        cfg.save(path)
 
 
 def _make_trainer(

@@ -21,6 +21,7 @@ from torchrl.trainers import Trainer
 from td3_rl._fast.collector import collector_carrier
 from td3_rl._fast.denormal import set_flush_denormal
 from td3_rl._fast.replay_reader import UniformBatchReader
+from td3_rl.envs.state import env_state
 from td3_rl.envs.tasks import make_env
 from td3_rl.run_folder.atomic import atomic_write
 from td3_rl.trainers import checkpoint as ckpt
@@ -97,6 +98,7 @@ class Schedule:
         self._new_eval = False  # an evaluation not yet logged
         self._batches = 0  # batches seen (the divergence check's cadence)
         self._flushing = False  # whether setup turned on flush-to-zero
+        self._config_saved = False  # config.json written with this run's first checkpoint
 
     @staticmethod
     def _due(now: int, last: int, every: int) -> bool:
@@ -174,6 +176,9 @@ class Schedule:
         run = self.run
         path = ckpt.save_checkpoint(run.run_dir, self._payload(now, with_buffer=run.config.save_buffer), now, kind=kind)
         run.last_checkpoint, run.last_checkpoint_step = str(path), now
+        if not self._config_saved:  # now a checkpoint holds this run's config (a resume's changes)
+            run.config.save(run.run_dir / "config.json")
+            self._config_saved = True
         return path
 
     def _payload(self, now: int, *, with_buffer: bool) -> dict[str, Any]:
@@ -190,7 +195,7 @@ class Schedule:
             collector=run.collector,
             trainer=self.trainer,
             replay_buffer=run.replay_buffer if with_buffer else None,
-            env=ckpt.env_state(run.env, collector_carrier(run.collector)),
+            env=env_state(run.env, collector_carrier(run.collector)),
         )
         payload["policy"]["actor_builder"] = run.actor_builder
         payload["policy"]["env_builder"] = run.env_builder

@@ -55,3 +55,14 @@ def test_a_resume_below_the_runs_step_is_refused_and_changes_nothing(run, total,
     assert "give total_steps >= 300" in err and "init_random_steps" not in err
     assert (run / "config.json").read_bytes() == before
 
+
+def test_an_override_on_a_finished_run_leaves_config_json_with_the_checkpoint(run, capsys):
+    """A resume that ends before a checkpoint holds the new value must not desynchronise the run."""
+    assert _resume(run, "--override", "lr_critic=3e-4") == 0
+    assert json.loads((run / "config.json").read_text())["lr_critic"] == 0.001
+    assert _resume(run) == 0, capsys.readouterr().err  # a plain resume: nothing given, nothing refused
+    assert _resume(run, "--override", "lr_critic=3e-4", "--total-steps", "400") == 0
+    assert json.loads((run / "config.json").read_text())["lr_critic"] == 3e-4
+    assert ck.load_latest(run)["config"]["lr_critic"] == 3e-4
+    assert _resume(run, "--total-steps", "450") == 0, capsys.readouterr().err
+    assert ck.load_latest(run)["step"] == 450
