@@ -747,7 +747,7 @@ def _pbar(trainer, built):
 
 @guard("Collector._carrier", "td3_rl/_fast/collector.py", names=("_carrier",), needs_run=True)
 def _carrier(trainer, built):
-    from td3_rl.trainers.checkpoint import env_state
+    from td3_rl.envs.state import env_state
 
     carriers = built["carriers"]
     _expect(len(carriers) == 3, f"post_steps ran {len(carriers)} times for 3 batches")
@@ -807,7 +807,7 @@ def _trainer_modules(trainer, built):
 @guard(
     "GymWrapper._env",
     "td3_rl/_fast/collector.py",
-    "td3_rl/trainers/checkpoint.py",
+    "td3_rl/envs/state.py",
     "td3_rl/envs/tasks.py",
     names=("_env",),
 )

@@ -15,6 +15,7 @@ from torchrl.data import Bounded
 
 import td3_rl.trainers.checkpoint as ck
 from td3_rl import TargetUpdater, TD3Loss, make_actor, make_critic
+from td3_rl.envs.state import env_state, restore_env_state
 from td3_rl.envs.tasks import make_env
 from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.hook import DelayedUpdateHook
@@ -107,7 +108,7 @@ def test_classic_control_env_continues_exactly():
     env = make_env("Pendulum-v1", seed=0)
     td = env.reset()
     _, td = _rollout_obs(env, td, 7)
-    state = ck.env_state(env, td)
+    state = env_state(env, td)
     assert state["exact"]
     buf = io.BytesIO()
     torch.save(state, buf)
@@ -116,7 +117,7 @@ def test_classic_control_env_continues_exactly():
 
     other = make_env("Pendulum-v1", seed=123)
     carrier = other.reset()
-    assert ck.restore_env_state(other, state, carrier)
+    assert restore_env_state(other, state, carrier)
     got, _ = _rollout_obs(other, carrier, 5)
     assert torch.equal(got, expected)
 
@@ -124,9 +125,9 @@ def test_classic_control_env_continues_exactly():
 def test_physics_env_is_not_claimed_exact():
     env = make_env("inverted_pendulum", seed=0)
     env.reset()
-    state = ck.env_state(env)
+    state = env_state(env)
     assert state is not None and not state["exact"]
-    assert not ck.restore_env_state(make_env("inverted_pendulum", seed=1), state)
+    assert not restore_env_state(make_env("inverted_pendulum", seed=1), state)
     env.close()
 
 
