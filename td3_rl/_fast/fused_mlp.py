@@ -36,7 +36,7 @@ from torch import nn
 
 from td3_rl.modules.networks import MLP, ActorNet, ScaleToBounds, ensemble_linear
 
-__all__ = ["MLPProgram"]
+__all__ = ["INPLACE_ACTIVATIONS", "MLPProgram"]
 
 
 def _activation(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor] | None:
@@ -57,7 +57,10 @@ def _activation(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor] | N
 
 
 # Activations with an in-place form, used on outputs nothing else reads.
-_INPLACE: dict[Callable, Callable[[torch.Tensor], torch.Tensor]] = {torch.relu: torch.relu_, torch.tanh: torch.tanh_}
+INPLACE_ACTIVATIONS: dict[Callable, Callable[[torch.Tensor], torch.Tensor]] = {
+    torch.relu: torch.relu_,
+    torch.tanh: torch.tanh_,
+}
 
 
 def cast_operands(
@@ -209,7 +212,7 @@ class MLPProgram:
             elif op.kind == "act":
                 # In place when nothing will read h again (e.g. the target networks under no_grad):
                 # saves a tensor and a pass over fresh memory per layer.
-                inplace = _INPLACE.get(op.fn) if fresh else None
+                inplace = INPLACE_ACTIVATIONS.get(op.fn) if fresh else None
                 h = inplace(h) if inplace is not None else op.fn(h)
                 fresh = False
             else:

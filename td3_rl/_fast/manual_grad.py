@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
-from td3_rl._fast.fused_mlp import _INPLACE, MLPProgram, cast_operands
+from td3_rl._fast.fused_mlp import INPLACE_ACTIVATIONS, MLPProgram, cast_operands
 from td3_rl.modules.networks import ensemble_linear
 
 __all__ = ["Tape", "supports", "forward_with_tape", "backward_from_tape", "small_loss_and_grad", "accumulate_grads"]
@@ -114,7 +114,7 @@ def forward_with_tape(
                 h = ensemble_linear(h, w, b) if ensemble else F.linear(h, w, b)
                 owned = True
             elif op.kind == "act":
-                h = _INPLACE[op.fn](h) if owned else op.fn(h)
+                h = INPLACE_ACTIVATIONS[op.fn](h) if owned else op.fn(h)
                 owned = False  # saved below: the backward reads this output
                 tape.saved.append((h,))
             else:  # squash: loc + tanh(h) * scale
