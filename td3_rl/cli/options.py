@@ -172,8 +172,13 @@ def resolve_config(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
     Raises:
         CommandError: the saved config cannot be read.
     """
+    from td3_rl.run_folder.state import check_writable_folder
+
     config = config_from_args(ns, base)
     saved = config.resolved_run_dir / "config.json"
+    if config.resume:
+        with user_errors(ValueError):  # a name the file system cannot look up
+            check_writable_folder(config.resolved_run_dir)
     if config.resume and saved.is_file():
         with user_errors(ValueError, OSError):
             config = config_from_args(ns, TD3Config.load(saved))

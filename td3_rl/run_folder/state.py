@@ -43,6 +43,8 @@ from td3_rl.trainers.checkpoint import list_checkpoints
 __all__ = ["OUTPUTS", "RunFolderError", "folder_state", "clear_outputs", "check_writable_folder"]
 
 # Everything a run writes into its folder (the lock file and a sweep's stdout.log stay).
+NAME_MAX = 255  # bytes in one file or folder name (Linux, macOS and Windows file systems)
+PATH_MAX = 4096  # bytes in a whole path (Linux)
 OUTPUTS = ("config.json", "evaluations.csv", "logs", "checkpoints", "final.mp4", "replay", "wandb")
 
 
@@ -82,19 +84,46 @@ def check_writable_folder(path: str | Path, what: str = "run_dir") -> None:
     write into; a missing one needs its nearest existing parent to be such a folder.
     """
     path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise RunFolderError(f"{what} {path} is a file, not a folder")
-    probe = path
-    while not probe.exists():
-        if probe == probe.parent:
-            break
-        probe = probe.parent
+    _check_name_lengths(path, what)
+    try:
+        if path.exists() and not path.is_dir():
+            raise RunFolderError(f"{what} {path} is a file, not a folder")
+        probe = path
+        while not probe.exists():
+            if probe == probe.parent:
+                break
+            probe = probe.parent
+    except OSError as err:  # a name the file system cannot look up
+        raise RunFolderError(f"{what} {_short(path)} cannot be used: {err.strerror or err}") from None
     if probe.exists() and not probe.is_dir():
         raise RunFolderError(f"{what} {path} cannot be created: {probe} is a file, not a folder")
     if not os.access(probe, os.W_OK | os.X_OK):
         reason = "is read-only" if _read_only_fs(probe) else "is not writable by this user"
         where = "" if probe == path else f" (its parent {probe} {reason})"
         raise RunFolderError(f"{what} {path} cannot be written{where}" + ("" if where else f": the folder {reason}"))
+
+
+def _short(path: Path, limit: int = 80) -> str:
+    """``path`` for a message: cut in the middle when longer than ``limit`` characters."""
+    text = str(path)
+    return text if len(text) <= limit else f"{text[: limit // 2]}...{text[-limit // 4 :]}"
+
+
+def _check_name_lengths(path: Path, what: str) -> None:
+    """Refuse a path whose name (or one of its folders') is longer than file systems allow."""
+    for part in path.parts:
+        size = len(os.fsencode(part))
+        if size > NAME_MAX:
+            raise RunFolderError(
+                f"{what} {_short(path)} cannot be created: the name {_short(Path(part), 40)} is {size} bytes "
+                f"long and file systems allow {NAME_MAX}; choose a shorter name"
+            )
+    size = len(os.fsencode(str(path.absolute())))
+    if size > PATH_MAX:
+        raise RunFolderError(
+            f"{what} {_short(path)} cannot be created: its path is {size} bytes long and file systems allow "
+            f"{PATH_MAX}; choose a shorter path"
+        )
 
 
 def _read_only_fs(path: Path) -> bool:

@@ -34,8 +34,6 @@ import functools
 import inspect
 import json
 import math
-import os
-import shutil
 import textwrap
 import typing
 from dataclasses import dataclass, field
@@ -43,12 +41,22 @@ from pathlib import Path
 from typing import Any
 
 from td3_rl.errors import TD3RLError
+from td3_rl.trainers.resources import check_memory, device_problem
 
-__all__ = ["TD3Config", "ConfigFileError", "device_problem", "MAX_SEED", "MAX_COUNT", "MAX_THREADS"]
+__all__ = [
+    "TD3Config",
+    "ConfigFileError",
+    "device_problem",
+    "MAX_SEED",
+    "MAX_COUNT",
+    "MAX_THREADS",
+    "MAX_UPDATES_PER_STEP",
+]
 
 MAX_SEED = 2**32 - 1  # seeds are 32-bit: numpy's legacy RNG takes no more
 MAX_COUNT = 10**15  # any step count, size or interval beyond this is a typo, not a plan
 MAX_THREADS = 1024
+MAX_UPDATES_PER_STEP = 1000  # gradient updates per env step; high-UTD methods use 20, at most a few hundred
 
 
 class ConfigFileError(TD3RLError, ValueError):
@@ -98,56 +106,6 @@ def _from_json(name: str, kind: str, value: Any) -> Any:
     if kind == "float":
         return float(value)
     return tuple(value) if kind == "ints" else value
-
-
-def _size(n: float) -> str:
-    for unit in ("B", "KB", "MB", "GB", "TB", "PB"):
-        if n < 1000 or unit == "PB":
-            return f"{n:.3g} {unit}"
-        n /= 1000
-    return f"{n:.3g} PB"  # pragma: no cover
-
-
-def _physical_memory() -> int | None:
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (AttributeError, OSError, ValueError):  # pragma: no cover (not POSIX)
-        return None
-
-
-def _free_disk(path: Path) -> int | None:
-    path = path.absolute()
-    while not path.exists() and path != path.parent:
-        path = path.parent
-    try:
-        return shutil.disk_usage(path).free
-    except OSError:
-        return None
-
-
-def device_problem(device: str) -> str | None:
-    """Why ``device`` cannot hold the networks here (``None``: it can)."""
-    import torch
-
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError, ValueError):
-        return f"device must be cpu, cuda, cuda:N or mps, got {device!r}"
-    if dev.type == "cpu":
-        return None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            return f"device {device!r} was asked for, but this machine has no usable CUDA GPU (use --device cpu)"
-        count = torch.cuda.device_count()
-        if dev.index is not None and dev.index >= count:
-            return (
-                f"device {device!r} does not exist: this machine has {count} CUDA GPU(s) (cuda:0 to cuda:{count - 1})"
-            )
-        return None
-    if dev.type == "mps":
-        ok = getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
-        return None if ok else f"device {device!r} was asked for, but MPS is not available here (use --device cpu)"
-    return f"device must be cpu, cuda, cuda:N or mps, got {device!r}"
 
 
 def _f(default: Any, help: str, **kwargs: Any) -> Any:
@@ -313,8 +271,9 @@ class TD3Config:
             f"batched_env must be 'serial' or 'parallel', got {self.batched_env!r}",
         )
         need(
-            self.updates_per_step > 0 and math.isfinite(self.updates_per_step),
-            f"updates_per_step must be > 0, got {self.updates_per_step}",
+            0 < self.updates_per_step <= MAX_UPDATES_PER_STEP,
+            f"updates_per_step must lie in (0, {MAX_UPDATES_PER_STEP}], got {self.updates_per_step:g}: "
+            "it is the number of gradient updates per env step (the paper uses 1)",
         )
         need(
             round(self.frames_per_batch * self.updates_per_step) >= 1,
@@ -363,40 +322,8 @@ class TD3Config:
         self._check_memory()
 
     def _check_memory(self) -> None:
-        """Refuse sizes that cannot fit at the least they would take (input/output layers aside)."""
-        widths = [int(h) for h in self.hidden_sizes]
-        nets = 1 + self.num_critics  # the actor and the critics
-        # Each network: weights, targets, gradients and two Adam moments, in float32.
-        weights = sum(a * b for a, b in zip(widths, widths[1:])) + sum(widths)
-        network_bytes = 4 * nets * (5 * weights + self.batch_size * sum(widths))
-        # A transition holds at least an observation, the next one, an action and a reward.
-        buffer_bytes = 16 * (self.buffer_size + self.frames_per_batch)
-        memory = _physical_memory()
-        if self.device.startswith("cuda"):
-            import torch
-
-            index = torch.device(self.device).index or 0
-            device_memory, where = torch.cuda.get_device_properties(index).total_memory, f"GPU {self.device}"
-        else:
-            device_memory, where = memory, "this machine"
-        if device_memory is not None and network_bytes > device_memory:
-            raise ValueError(
-                f"hidden_sizes {tuple(widths)} with {self.num_critics} critic(s) and batch_size {self.batch_size} "
-                f"need at least {_size(network_bytes)} for the networks, their targets, gradients and Adam "
-                f"moments; {where} has {_size(device_memory)}"
-            )
-        if self.buffer_storage == "memmap":
-            disk = _free_disk(self.resolved_run_dir)
-            if disk is not None and buffer_bytes > disk:
-                raise ValueError(
-                    f"buffer_size {self.buffer_size} needs at least {_size(buffer_bytes)} on disk "
-                    f"(16 bytes or more per transition); {self.resolved_run_dir} has {_size(disk)} free"
-                )
-        elif memory is not None and buffer_bytes > memory:
-            raise ValueError(
-                f"buffer_size {self.buffer_size} (with frames_per_batch {self.frames_per_batch}) needs at least "
-                f"{_size(buffer_bytes)} of memory (16 bytes or more per transition); this machine has {_size(memory)}"
-            )
+        """Refuse sizes that cannot fit at the least they would take (:func:`~td3_rl.trainers.resources.check_memory`)."""
+        check_memory(self)
 
     @classmethod
     def for_task(cls, task: str, **changes: Any) -> TD3Config:
