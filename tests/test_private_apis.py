@@ -846,7 +846,7 @@ def _gomp_parallel():
         torch.set_num_threads(threads)
 
 
-@guard("argparse.ArgumentParser._actions", "td3_rl/cli/sweep.py", names=("_actions",))
+@guard("argparse.ArgumentParser._actions", "td3_rl/cli/sweep_command.py", names=("_actions",))
 def _argparse_actions():
     p = argparse.ArgumentParser()
     action = p.add_argument("--x", help="h")

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from td3_rl.cli import sweep
+from td3_rl.cli import sweep_command
 from td3_rl.cli.options import (
     CommandError,
     add_config_arguments,
@@ -370,7 +370,7 @@ def _run_plot(args: argparse.Namespace) -> int:
     from td3_rl.cli.results import plot_runs
 
     with user_errors(FileNotFoundError, ValueError):
-        key = sweep.group_key(args.by)
+        key = sweep_command.group_key(args.by)
         out = plot_runs(args.run_dirs, args.output, key=key, title=args.title)
     print(f"wrote {out}")
     return 0
@@ -457,14 +457,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 # --------------------------------------------------------------------------
-# Sweeps and tables (td3_rl.cli.sweep)
+# Sweeps and tables (td3_rl.cli.sweep_command)
 # --------------------------------------------------------------------------
 def _configure_sweep(p: argparse.ArgumentParser) -> None:
-    sweep.add_sweep_arguments(p)
+    sweep_command.add_sweep_arguments(p)
 
 
 def _run_sweep(args: argparse.Namespace) -> int:
-    return sweep.run_sweep_command(args)
+    return sweep_command.run_sweep_command(args)
 
 
 def _configure_table(p: argparse.ArgumentParser) -> None:
@@ -519,8 +519,8 @@ def _run_table(args: argparse.Namespace) -> int:
             rows = per_seed_rows(args.paths, last=args.last, reach=args.reach)
             columns = per_seed_columns(args.last, args.reach)
         else:
-            rows = summarize(args.paths, key=sweep.group_key(args.group_by), last=args.last)
-            columns = sweep.table_columns(args.last, args.group_by)
+            rows = summarize(args.paths, key=sweep_command.group_key(args.group_by), last=args.last)
+            columns = sweep_command.table_columns(args.last, args.group_by)
     print(markdown_table(rows, columns, digits=args.digits))
     return 0
 

@@ -2,7 +2,8 @@
 
 ``td3-rl sweep ... --backend ray [--address auto|HOST:PORT|ray://HOST:PORT]
 [--cpus-per-run N] [--gpus-per-run F] [--max-failures N]`` runs every seed of a
-sweep as a Ray Tune trial (:mod:`td3_rl.cli.ray_trial`). A trial runs the command the local pool runs
+sweep as a Ray Tune trial (:mod:`td3_rl.cli.ray_trial`): :class:`RayTune` is the
+:class:`~td3_rl.cli.sweep.Scheduler` beside the local pool. A trial runs the command the local pool runs
 (``python -m td3_rl.cli train``, from :meth:`Sweep.jobs
 <td3_rl.cli.sweep.Sweep.jobs>`) in the sweep's run folder and reports each
 evaluation to Tune as ``step``, ``eval_return`` and ``eval_return_std``. The
@@ -33,7 +34,6 @@ sweep folder under the search folder.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import logging
@@ -45,74 +45,14 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from td3_rl.cli.pool import checkpoint_step
 from td3_rl.cli.ray_trial import SearchTrials, trial_class, wait_for_runs
-from td3_rl.cli.sweep import Sweep, SweepError, sweep_lock
+from td3_rl.cli.run_dirs import checkpoint_step
+from td3_rl.cli.sweep import Job, Sweep, SweepError
 
-__all__ = [
-    "add_ray_arguments",
-    "refuse_ray_options",
-    "import_ray",
-    "connect",
-    "run_ray_sweep",
-    "run_sweeps",
-    "search_trainable",
-]
+__all__ = ["RayTune", "connect", "import_ray", "run_sweeps", "search_trainable"]
 
 TUNE_DIR = "tune"
 INSTALL_HINT = "pip install 'td3_rl[ray]'"
-_RAY_OPTIONS = ("address", "cpus_per_run", "gpus_per_run", "max_failures")
-
-
-# --------------------------------------------------------------------------- options
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise ValueError(text)
-    return value
-
-
-_positive_float.__name__ = "positive number"  # argparse names the type in its error
-
-
-def add_ray_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``td3-rl sweep --backend ray`` (all default to ``None``: not given)."""
-    from td3_rl.cli.options import parse_int
-
-    group = parser.add_argument_group("Ray backend (--backend ray)")
-    group.add_argument(
-        "--address",
-        metavar="ADDRESS",
-        help="Ray cluster to run on: auto (the one `ray start` started on this machine), HOST:PORT of its "
-        "head node, or ray://HOST:PORT (Ray Client). Default: $RAY_ADDRESS if set, else a local Ray "
-        "instance for this sweep.",
-    )
-    group.add_argument(
-        "--cpus-per-run",
-        type=_positive_float,
-        metavar="N",
-        help="CPUs Ray reserves for each run; also its torch threads (default: 1).",
-    )
-    group.add_argument(
-        "--gpus-per-run",
-        type=float,
-        metavar="F",
-        help="GPUs Ray reserves for each run, fractions allowed (default: 0); use with --device cuda.",
-    )
-    group.add_argument(
-        "--max-failures",
-        type=parse_int,
-        metavar="N",
-        help="Retries of a failed run, each from its last checkpoint (default: 3).",
-    )
-
-
-def refuse_ray_options(args: argparse.Namespace) -> None:
-    """Raise :class:`SweepError` if a Ray option was given without ``--backend ray``."""
-    given = [name for name in _RAY_OPTIONS if getattr(args, name, None) is not None]
-    if given:
-        flags = ", ".join("--" + name.replace("_", "-") for name in given)
-        raise SweepError(f"{flags} {'needs' if len(given) == 1 else 'need'} --backend ray")
 
 
 def import_ray() -> Any:
@@ -219,6 +159,33 @@ def _run_name(sweep: Sweep, seed: int, many: bool) -> str:
     return f"{sweep.sweep_dir.name}-seed{seed}" if many else f"seed {seed}"
 
 
+def _plan(
+    planned: Sequence[tuple[Sweep, Sequence[Job]]], threads: int, out: Callable[[str], None]
+) -> tuple[dict[str, tuple[Sweep, int, int]], dict[str, int | None], dict[str, int], dict[str, Path]]:
+    """Name each run, print its status; the runs to start, the codes of those finished before,
+    each run's budget and folder."""
+    many = len(planned) > 1
+    runs: dict[str, tuple[Sweep, int, int]] = {}
+    codes: dict[str, int | None] = {}
+    total: dict[str, int] = {}
+    run_dirs: dict[str, Path] = {}
+    for sweep, jobs in planned:
+        for seed, job in zip(sweep.seeds, jobs):
+            name = _run_name(sweep, seed, many)
+            out(f"{name}: {job.status}")
+            total[name], run_dirs[name] = job.total_steps, sweep.run_dir(seed)
+            if job.argv is None:
+                codes[name] = None
+            else:
+                runs[name] = (sweep, seed, threads)
+    return runs, codes, total, run_dirs
+
+
+def _resolved(sweep: Sweep) -> Sweep:
+    """The sweep with an absolute folder: Ray's workers run elsewhere than this process."""
+    return dataclasses.replace(sweep, sweep_dir=Path(sweep.sweep_dir).resolve())
+
+
 def run_sweeps(
     sweeps: Sequence[Sweep],
     *,
@@ -247,38 +214,36 @@ def run_sweeps(
     Raises:
         KeyboardInterrupt: Ctrl-C or SIGTERM; every training wrote a checkpoint and exited.
     """
+    scheduler = RayTune(
+        cpus_per_run=cpus_per_run,
+        gpus_per_run=gpus_per_run,
+        max_failures=max_failures,
+        max_concurrent=max_concurrent,
+        storage_path=storage_path,
+        out=out,
+    )
+    return scheduler.run_all([(s, s.jobs(scheduler.threads)) for s in map(_resolved, sweeps)])
+
+
+def _tuner(
+    scheduler: RayTune,
+    runs: Mapping[str, tuple[Sweep, int, int]],
+    storage: Path,
+    name: str,
+    callback: Any,
+) -> Any:
+    """The Tune ``Tuner`` of one invocation: a grid over the run names."""
     from ray import tune
 
-    threads = max(1, int(cpus_per_run))
-    many = len(sweeps) > 1
-    runs: dict[str, tuple[Sweep, int, int]] = {}
-    codes: dict[str, int | None] = {}
-    total: dict[str, int] = {}
-    run_dirs: dict[str, Path] = {}
-    for sweep in sweeps:
-        sweep = dataclasses.replace(sweep, sweep_dir=Path(sweep.sweep_dir).resolve())
-        for seed, job in zip(sweep.seeds, sweep.jobs(threads)):
-            name = _run_name(sweep, seed, many)
-            out(f"{name}: {job.status}")
-            total[name], run_dirs[name] = job.total_steps, sweep.run_dir(seed)
-            if job.argv is None:
-                codes[name] = None
-            else:
-                runs[name] = (sweep, seed, threads)
-    if not runs:
-        return codes
-    storage = Path(storage_path or Path(sweeps[0].sweep_dir).resolve() / TUNE_DIR).resolve()
-    name = time.strftime("%Y%m%d-%H%M%S")
-    stop_file = storage / f"{name}.stop"
     trainable = tune.with_resources(
-        tune.with_parameters(trial_class(), runs=runs, stop_file=stop_file),
-        {"cpu": cpus_per_run, "gpu": gpus_per_run},
+        tune.with_parameters(trial_class(), runs=runs, stop_file=storage / f"{name}.stop"),
+        {"cpu": scheduler.cpus_per_run, "gpu": scheduler.gpus_per_run},
     )
-    tuner = tune.Tuner(
+    return tune.Tuner(
         trainable,
         param_space={"run": tune.grid_search(list(runs))},
         tune_config=tune.TuneConfig(
-            max_concurrent_trials=max_concurrent,
+            max_concurrent_trials=scheduler.max_concurrent,
             reuse_actors=False,
             trial_name_creator=lambda trial: trial.config["run"].replace(" ", ""),
             trial_dirname_creator=lambda trial: trial.config["run"].replace(" ", ""),
@@ -286,21 +251,20 @@ def run_sweeps(
         run_config=tune.RunConfig(
             name=name,
             storage_path=str(storage),
-            failure_config=tune.FailureConfig(max_failures=max_failures),
+            failure_config=tune.FailureConfig(max_failures=scheduler.max_failures),
             checkpoint_config=tune.CheckpointConfig(checkpoint_at_end=False),
-            callbacks=[_progress_callback(total, run_dirs, out)],
+            callbacks=[callback],
             verbose=0,
         ),
     )
-    storage.mkdir(parents=True, exist_ok=True)
-    out(f"Tune's records: {storage / name}")
-    try:
-        with _stop_on_signals(stop_file, out), _quiet_tune():
-            grid = tuner.fit()
-        interrupted = stop_file.exists()
-    finally:
-        stop_file.unlink(missing_ok=True)
+
+
+def _final_codes(
+    grid: Any, runs: Mapping[str, Any], total: Mapping[str, int], run_dirs: Mapping[str, Path]
+) -> tuple[dict[str, int], list[str]]:
+    """``0`` for each run that reached its budget, ``1`` for each that failed; the ones stopped."""
     errors = {result.config["run"]: result.error for result in grid if result.config}
+    codes: dict[str, int] = {}
     stopped = []
     for name in runs:
         if (checkpoint_step(run_dirs[name]) or 0) >= total[name]:
@@ -309,13 +273,7 @@ def run_sweeps(
             codes[name] = 1
         else:  # stopped by Ctrl-C
             stopped.append(name)
-    if interrupted and stopped:
-        out(f"interrupted: waiting for {len(stopped)} run(s) to write a checkpoint")
-        held = wait_for_runs([run_dirs[name] for name in stopped])
-        if held:
-            out(f"still training after the wait: {', '.join(map(str, held))}")
-        raise KeyboardInterrupt("interrupted; run the same command again to resume")
-    return codes
+    return codes, stopped
 
 
 class _DropTrialFailures(logging.Filter):
@@ -383,60 +341,119 @@ def _stop_on_signals(stop_file: Path, out: Callable[[str], None]) -> Iterator[No
         _restore_env("TUNE_DISABLE_SIGINT_HANDLER", old_env)
 
 
-def _check_resources(sweep: Sweep, cpus: float, gpus: float) -> None:
-    if gpus < 0:
-        raise SweepError(f"--gpus-per-run must be >= 0, got {gpus}")
-    device = sweep.template.device
-    if gpus > 0 and device == "cpu":
-        raise SweepError("--gpus-per-run reserves GPUs, but the runs train on the CPU: add --device cuda")
-    if gpus == 0 and device.startswith("cuda"):
-        raise SweepError(f"--device {device} needs --gpus-per-run (Ray hides GPUs from runs that reserve none)")
+# --------------------------------------------------------------------------- the scheduler
+@dataclasses.dataclass
+class RayTune:
+    """The Ray scheduler of ``td3-rl sweep --backend ray``: one Tune trial per run.
 
-
-def run_ray_sweep(sweep: Sweep, args: argparse.Namespace) -> dict[str, int | None]:
-    """``td3-rl sweep --backend ray``: connect, lock and record the sweep, run it on Tune.
-
-    Raises:
-        SweepError: Ray is missing, the address does not answer, or the options are wrong
-            (nothing was written).
+    Attributes:
+        address: the Ray cluster (:func:`connect`); ``None``: ``$RAY_ADDRESS``, else a local Ray.
+        cpus_per_run: CPUs reserved per trial (also the training's torch threads).
+        gpus_per_run: GPUs reserved per trial.
+        max_failures: retries of a failed trial, each resuming from its last checkpoint.
+        max_concurrent: trials at a time (default: as many as the resources allow).
+        storage_path: Tune's records (default: ``<first sweep folder>/tune``).
+        out: where progress lines go.
     """
-    cpus = args.cpus_per_run or 1.0
-    gpus = args.gpus_per_run or 0.0
-    max_failures = 3 if args.max_failures is None else args.max_failures
-    if max_failures < 0:
-        raise SweepError(f"--max-failures must be >= 0, got {max_failures}")
-    if args.workers is not None and args.workers < 1:
-        raise SweepError(f"--workers must be >= 1, got {args.workers}")
-    _check_resources(sweep, cpus, gpus)
-    ray = import_ray()
-    sigterm = signal.getsignal(signal.SIGTERM)  # ray.init sets its own and leaves it behind
-    started = connect(ray, args.address)
-    try:
-        available = ray.cluster_resources()
-        if started and (cpus > available.get("CPU", 0) or gpus > available.get("GPU", 0)):
-            raise SweepError(
-                f"a run needs {cpus:g} CPU(s) and {gpus:g} GPU(s), but this machine has "
-                f"{available.get('CPU', 0):g} and {available.get('GPU', 0):g}"
-            )
-        with sweep_lock(sweep.sweep_dir):
-            sweep.record()
-            print(
-                f"sweep {sweep.sweep_dir}: {sweep.task}, ablation {sweep.ablation}, seeds {sweep.seeds}, on Ray "
-                f"({available.get('CPU', 0):g} CPUs, {available.get('GPU', 0):g} GPUs), "
-                f"{cpus:g} CPU(s) and {gpus:g} GPU(s) per run"
-            )
-            return run_sweeps(
-                [sweep],
-                cpus_per_run=cpus,
-                gpus_per_run=gpus,
-                max_failures=max_failures,
-                max_concurrent=args.workers,
-            )
-    finally:
-        if started:
-            ray.shutdown()
-            with contextlib.suppress(ValueError, TypeError):  # not the main thread
-                signal.signal(signal.SIGTERM, sigterm)
+
+    address: str | None = None
+    cpus_per_run: float = 1.0
+    gpus_per_run: float = 0.0
+    max_failures: int = 3
+    max_concurrent: int | None = None
+    storage_path: str | Path | None = None
+    out: Callable[[str], None] = print
+    available: dict[str, float] = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def for_sweep(cls, sweep: Sweep, **options: Any) -> RayTune:
+        """A scheduler for ``sweep`` with checked options (``None`` values take the defaults).
+
+        Raises:
+            SweepError: an option is out of range or does not fit the sweep's device.
+        """
+        scheduler = cls(**{k: v for k, v in options.items() if v is not None})
+        if scheduler.max_failures < 0:
+            raise SweepError(f"--max-failures must be >= 0, got {scheduler.max_failures}")
+        if scheduler.max_concurrent is not None and scheduler.max_concurrent < 1:
+            raise SweepError(f"--workers must be >= 1, got {scheduler.max_concurrent}")
+        gpus, device = scheduler.gpus_per_run, sweep.template.device
+        if gpus < 0:
+            raise SweepError(f"--gpus-per-run must be >= 0, got {gpus}")
+        if gpus > 0 and device == "cpu":
+            raise SweepError("--gpus-per-run reserves GPUs, but the runs train on the CPU: add --device cuda")
+        if gpus == 0 and device.startswith("cuda"):
+            raise SweepError(f"--device {device} needs --gpus-per-run (Ray hides GPUs from runs that reserve none)")
+        return scheduler
+
+    @property
+    def threads(self) -> int:
+        """Torch threads of each run: its CPUs."""
+        return max(1, int(self.cpus_per_run))
+
+    @contextlib.contextmanager
+    def session(self) -> Iterator[None]:
+        """Connected to Ray while the sweep runs (a Ray this call started is shut down after).
+
+        Raises:
+            SweepError: Ray is missing, the address does not answer, or a run needs more
+                than this machine has (nothing was written).
+        """
+        ray = import_ray()
+        sigterm = signal.getsignal(signal.SIGTERM)  # ray.init sets its own and leaves it behind
+        started = connect(ray, self.address)
+        try:
+            self.available = dict(ray.cluster_resources())
+            cpus, gpus = self.available.get("CPU", 0), self.available.get("GPU", 0)
+            if started and (self.cpus_per_run > cpus or self.gpus_per_run > gpus):
+                raise SweepError(
+                    f"a run needs {self.cpus_per_run:g} CPU(s) and {self.gpus_per_run:g} GPU(s), "
+                    f"but this machine has {cpus:g} and {gpus:g}"
+                )
+            yield
+        finally:
+            if started:
+                ray.shutdown()
+                with contextlib.suppress(ValueError, TypeError):  # not the main thread
+                    signal.signal(signal.SIGTERM, sigterm)
+
+    def describe(self, jobs: Sequence[Job]) -> str:
+        """The cluster's resources and each run's share, for the sweep's header."""
+        cpus, gpus = self.available.get("CPU", 0), self.available.get("GPU", 0)
+        return (
+            f"on Ray ({cpus:g} CPUs, {gpus:g} GPUs), "
+            f"{self.cpus_per_run:g} CPU(s) and {self.gpus_per_run:g} GPU(s) per run"
+        )
+
+    def run(self, sweep: Sweep, jobs: Sequence[Job]) -> dict[str, int | None]:
+        """Run one sweep's jobs as Tune trials (see :meth:`run_all`)."""
+        return self.run_all([(_resolved(sweep), jobs)])
+
+    def run_all(self, planned: Sequence[tuple[Sweep, Sequence[Job]]]) -> dict[str, int | None]:
+        """Run the jobs of several sweeps (absolute folders) in one Tune experiment."""
+        runs, codes, total, run_dirs = _plan(planned, self.threads, self.out)
+        if not runs:
+            return codes
+        storage = Path(self.storage_path or planned[0][0].sweep_dir / TUNE_DIR).resolve()
+        name = time.strftime("%Y%m%d-%H%M%S")
+        stop_file = storage / f"{name}.stop"
+        tuner = _tuner(self, runs, storage, name, _progress_callback(total, run_dirs, self.out))
+        storage.mkdir(parents=True, exist_ok=True)
+        self.out(f"Tune's records: {storage / name}")
+        try:
+            with _stop_on_signals(stop_file, self.out), _quiet_tune():
+                grid = tuner.fit()
+            interrupted = stop_file.exists()
+        finally:
+            stop_file.unlink(missing_ok=True)
+        done, stopped = _final_codes(grid, runs, total, run_dirs)
+        if interrupted and stopped:
+            self.out(f"interrupted: waiting for {len(stopped)} run(s) to write a checkpoint")
+            held = wait_for_runs([run_dirs[name] for name in stopped])
+            if held:
+                self.out(f"still training after the wait: {', '.join(map(str, held))}")
+            raise KeyboardInterrupt("interrupted; run the same command again to resume")
+        return {**codes, **done}
 
 
 # --------------------------------------------------------------------------- searches

@@ -1,6 +1,6 @@
 """One Ray Tune trial of td3_rl: a run folder trained by a child ``td3-rl train``.
 
-The worker side of :mod:`td3_rl.cli.ray_sweep`. A trial (:func:`trial_class`)
+The worker side of the Ray scheduler, :mod:`td3_rl.cli.ray_sweep`. A trial (:func:`trial_class`)
 waits for its run folder's lock, works out the command from the folder as
 :meth:`Sweep.jobs <td3_rl.cli.sweep.Sweep.jobs>` does (start, resume, skip),
 starts it, and returns each new row of ``evaluations.csv`` to Tune as a result.
@@ -38,14 +38,21 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from td3_rl.cli.pool import LOG_FILE, Job, checkpoint_step, child_setup
-from td3_rl.cli.sweep import Sweep, clear_run_dir
-from td3_rl.run_folder.atomic import write_text_atomic
+from td3_rl.cli.run_dirs import (
+    LOG_FILE,
+    TRIAL_LOCK_FILE,
+    checkpoint_step,
+    drop_rows_after,
+    log_tail,
+    read_evaluations,
+    start_training,
+)
+from td3_rl.cli.sweep import Job, Sweep
 from td3_rl.run_folder.lock import RunLock, RunLockedError
 
 __all__ = ["LOCK_FILE", "ChildRun", "SearchTrials", "trial_class", "trial_lock", "wait_for_runs"]
 
-LOCK_FILE = ".trial.lock"
+LOCK_FILE = TRIAL_LOCK_FILE
 
 
 def trial_lock(run_dir: Path) -> RunLock:
@@ -67,42 +74,8 @@ def wait_for_runs(run_dirs: Sequence[Path], timeout_s: float = 120.0) -> list[Pa
     return held
 
 
-def _read_evaluations(path: Path) -> list[tuple[int, float, float]]:
-    """``(step, mean_return, std_return)`` of the complete lines of ``evaluations.csv``."""
-    try:
-        text = path.read_text()
-    except OSError:
-        return []
-    rows = []
-    for line in text.splitlines(keepends=True):
-        cells = line.rstrip("\n").split(",")
-        if not line.endswith("\n") or len(cells) < 3 or cells[0] == "step":
-            continue
-        with contextlib.suppress(ValueError):
-            rows.append((int(float(cells[0])), float(cells[1]), float(cells[2])))
-    return rows
-
-
-def _drop_rows_after(path: Path, step: int) -> None:
-    """Drop evaluation rows past ``step`` (a dead training's rows after its last checkpoint),
-    so that the resumed training's rows are the only ones reported."""
-    try:
-        lines = path.read_text().splitlines(keepends=True)
-    except OSError:
-        return
-    keep = [line for line in lines if not line[:1].isdigit() or int(float(line.split(",")[0])) <= step]
-    if len(keep) != len(lines):
-        write_text_atomic(path, "".join(keep))
-
-
 def _metrics(row: tuple[int, float, float]) -> dict[str, Any]:
     return {"step": row[0], "eval_return": row[1], "eval_return_std": row[2]}
-
-
-def _log_tail(path: Path, lines: int = 3) -> str:
-    with contextlib.suppress(OSError):
-        return " | ".join(path.read_text(errors="replace").strip().splitlines()[-lines:])
-    return ""
 
 
 class ChildRun:
@@ -130,13 +103,13 @@ class ChildRun:
         try:
             self.job: Job = self.sweep.jobs(threads)[0]
             self.status = self.job.status
-            if self.job.before is not None:  # a stale folder: clear it, keeping the lock
-                clear_run_dir(self.run_dir, keep=(LOG_FILE, LOCK_FILE))
+            if self.job.before is not None:  # a stale folder: clear it, keeping the locks
+                self.job.before()
             resumed = checkpoint_step(self.run_dir)
             self._reported = -1 if resumed is None else resumed
             evaluations = self.run_dir / "evaluations.csv"
             if resumed is not None and self.job.argv is not None:
-                _drop_rows_after(evaluations, resumed)
+                drop_rows_after(evaluations, resumed)
             self._evaluations = evaluations
             self._last: dict[str, Any] | None = None
             if self.job.argv is not None:
@@ -146,22 +119,10 @@ class ChildRun:
             raise
 
     def _start(self, lock_fd: int) -> None:
-        with open(self.run_dir / LOG_FILE, "a") as log:
-            log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(self.job.argv or [])}\n")
-            log.flush()
-            self.proc = subprocess.Popen(
-                self.job.argv,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                env={**os.environ, "PYTHONUNBUFFERED": "1", **self.job.env},
-                start_new_session=True,  # signals reach it from this object only (or on this process's death)
-                preexec_fn=child_setup,
-                pass_fds=(lock_fd,),
-            )
+        self.proc = start_training(self.job.argv or [], self.run_dir, self.job.env, pass_fds=(lock_fd,))
 
     def _new_rows(self) -> list[tuple[int, float, float]]:
-        return [row for row in _read_evaluations(self._evaluations) if row[0] > self._reported]
+        return [row for row in read_evaluations(self._evaluations) if row[0] > self._reported]
 
     def next_result(self, poll_s: float = 1.0, should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
         """Block until the next evaluation (or the end) and return it as Tune metrics.
@@ -192,10 +153,10 @@ class ChildRun:
         if (code or 0) != 0 or not self.job.finished():
             why = f"exit {code}" if code else f"exited before step {self.total}"
             raise RuntimeError(
-                f"training in {self.run_dir} failed ({why}); {self.run_dir / LOG_FILE}: {_log_tail(self.run_dir / LOG_FILE)}"
+                f"training in {self.run_dir} failed ({why}); {self.run_dir / LOG_FILE}: {' | '.join(log_tail(self.run_dir / LOG_FILE))}"
             )
         if self._last is None:  # nothing new this attempt: report the newest evaluation
-            rows = _read_evaluations(self._evaluations)
+            rows = read_evaluations(self._evaluations)
             self._last = _metrics(rows[-1]) if rows else {"step": self.total}
         return {**self._last, "done": True}
 

@@ -14,9 +14,15 @@ newest checkpoint reached ``total_steps`` is skipped, a run with an older
 checkpoint is resumed (``train --resume``), a run that never wrote a checkpoint
 starts again in a cleared folder. Another task, ablation or setting in the same
 sweep folder is refused; a larger ``--total-steps`` extends every run, and more
-seeds join the sweep. The process pool is :mod:`td3_rl.cli.pool`; ``--backend ray``
-runs the same commands into the same folders as Ray Tune trials, on this machine
-or a cluster (:mod:`td3_rl.cli.ray_sweep`).
+seeds join the sweep. A run folder that a live process holds (a training started
+by hand into it) is never cleared: that run is refused with one line naming the
+process.
+
+This module is the sweep itself: its config, folder and lock, and its runs as
+:class:`Job` s. Two :class:`Scheduler` s run the jobs, the same commands into the
+same folders: the local process pool (:class:`td3_rl.cli.pool.LocalPool`) and Ray
+Tune, on this machine or a cluster (:class:`td3_rl.cli.ray_sweep.RayTune`);
+:func:`run_sweep` drives either. The command line is :mod:`td3_rl.cli.sweep_command`.
 
 Example:
     >>> sweep = Sweep("hopper", [0, 1], ablation="no_cdq", overrides={"total_steps": 2000})
@@ -31,36 +37,36 @@ Example:
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import functools
 import json
 import os
-import shutil
 import sys
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
-from td3_rl.cli.pool import LOG_FILE, Job, checkpoint_step, run_jobs
+from td3_rl.cli.run_dirs import LOG_FILE, TRIAL_LOCK_FILE, checkpoint_step, clear_run_dir, clear_stale_run
 from td3_rl.errors import TD3RLError
 from td3_rl.run_folder.atomic import write_json_atomic
-from td3_rl.run_folder.lock import RunLock, RunLockedError
+from td3_rl.run_folder.lock import LOCK_FILE, RunLock, RunLockedError
 from td3_rl.trainers.config import TD3Config
 
 __all__ = [
     "ABLATIONS",
-    "SweepError",
+    "SWEEP_OWNED",
+    "Job",
+    "Scheduler",
     "Sweep",
+    "SweepError",
+    "clear_run_dir",
     "config_to_args",
     "cpu_count",
-    "clear_run_dir",
+    "run_sweep",
     "sweep_lock",
-    "group_key",
-    "table_columns",
-    "add_sweep_arguments",
-    "run_sweep_command",
+    "threads_each",
 ]
 
 # The paper's ablations (Fujimoto et al., 2018, Table 2) as plain config values.
@@ -74,8 +80,10 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 SWEEP_FILE = "sweep.json"
 # Fields that do not make runs different experiments: per seed, per machine, or the budget.
 NOT_IDENTITY = ("seed", "run_dir", "resume", "progress", "threads", "total_steps")
+# What a run folder holds besides the run's outputs: the child's output and the locks.
+_NOT_OUTPUTS = (LOG_FILE, LOCK_FILE, TRIAL_LOCK_FILE)
 # Options of `td3-rl train` that a sweep sets itself.
-_SWEEP_OWNED = ("seed", "run_dir", "resume")
+SWEEP_OWNED = ("seed", "run_dir", "resume")
 
 
 class SweepError(TD3RLError):
@@ -125,21 +133,7 @@ def cpu_count() -> int:
         return os.cpu_count() or 1
 
 
-# --------------------------------------------------------------------------- run folders
-def clear_run_dir(run_dir: str | Path, keep: Sequence[str] = (LOG_FILE,)) -> None:
-    """Empty a run folder except ``keep`` (a run restarted from scratch needs an empty folder)."""
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        return
-    for p in run_dir.iterdir():
-        if p.name in keep:
-            continue
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        else:
-            p.unlink()
-
-
+# --------------------------------------------------------------------------- the folder
 @contextlib.contextmanager
 def sweep_lock(folder: str | Path) -> Iterator[None]:
     """Hold ``<folder>/.lock`` so that two sweeps never run in one folder at once
@@ -149,7 +143,10 @@ def sweep_lock(folder: str | Path) -> Iterator[None]:
         SweepError: another process holds the lock (the message names its PID).
     """
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:  # it, or a folder above it, is a file
+        raise SweepError(f"cannot create sweep folder {folder}: {err.strerror or err}") from None
     lock = RunLock(folder, what="sweep folder")
     try:
         lock.acquire()
@@ -159,6 +156,33 @@ def sweep_lock(folder: str | Path) -> Iterator[None]:
         yield
     finally:
         lock.release()
+
+
+# --------------------------------------------------------------------------- jobs
+@dataclass
+class Job:
+    """One run of a sweep: a command writing into a run folder.
+
+    Attributes:
+        name: how progress lines name it (``"seed 1"``).
+        run_dir: its run folder; the command's output goes to ``run_dir/stdout.log``.
+        total_steps: the budget, for progress lines.
+        argv: the command; ``None`` when there is nothing to do (finished).
+        status: what a scheduler prints when it starts (``"starting"``, ``"resuming from step 300"``).
+        finished: whether the run is complete (checked after the command exits).
+        before: run just before the command starts (clear a stale folder, write settings);
+            a :class:`~td3_rl.run_folder.lock.RunLockedError` from it refuses the run.
+        env: extra environment variables of the command.
+    """
+
+    name: str
+    run_dir: Path
+    total_steps: int
+    argv: list[str] | None
+    status: str
+    finished: Callable[[], bool]
+    before: Callable[[], None] | None = None
+    env: dict[str, str] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------- sweeps
@@ -189,7 +213,7 @@ class Sweep:
             raise SweepError("give at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
             raise SweepError(f"seeds repeat: {self.seeds}")
-        owned = sorted(set(self.overrides) & set(_SWEEP_OWNED))
+        owned = sorted(set(self.overrides) & set(SWEEP_OWNED))
         if owned:
             raise SweepError(
                 f"a sweep sets {', '.join(owned)} itself (use --seeds and --sweep-dir; re-running a sweep resumes it)"
@@ -201,6 +225,8 @@ class Sweep:
                 )
         name = self.task if self.ablation == "none" else f"{self.task}-{self.ablation}"
         self.sweep_dir = Path(self.sweep_dir) if self.sweep_dir else Path("runs") / "sweeps" / name
+        if self.sweep_dir.exists() and not self.sweep_dir.is_dir():
+            raise SweepError(f"sweep folder {self.sweep_dir} is a file, not a folder; use another --sweep-dir")
         try:
             self.template.validate()
             for seed in self.seeds:
@@ -293,9 +319,9 @@ class Sweep:
             else:
                 cfg = self.config(seed, threads)
                 argv, job_threads = train + config_to_args(cfg), cfg.threads or threads
-                stale = run_dir.is_dir() and any(p.name != LOG_FILE for p in run_dir.iterdir())
+                stale = run_dir.is_dir() and any(p.name not in _NOT_OUTPUTS for p in run_dir.iterdir())
                 status = "restarting (it stopped before its first checkpoint)" if stale else "starting"
-                before = (lambda d=run_dir: clear_run_dir(d)) if stale else None
+                before = functools.partial(clear_stale_run, run_dir) if stale else None
             n = str(job_threads)
             jobs.append(
                 Job(
@@ -312,12 +338,12 @@ class Sweep:
         return jobs
 
 
-def _threads_each(jobs: list[Job], default: int) -> str:
+def threads_each(jobs: list[Job], default: int) -> str:
     """The threads the jobs that run will use (``--threads``, a resumed run's own), for the header.
 
     Example:
         >>> job = lambda n: Job("seed 0", Path("r"), 1, ["train"], "starting", bool, env={"OMP_NUM_THREADS": str(n)})
-        >>> _threads_each([job(1), job(1)], 2), _threads_each([job(1), job(2)], 2), _threads_each([], 2)
+        >>> threads_each([job(1), job(1)], 2), threads_each([job(1), job(2)], 2), threads_each([], 2)
         ('1', '1-2', '2')
     """
     counts = sorted({int(j.env.get("OMP_NUM_THREADS", default)) for j in jobs if j.argv is not None}) or [default]
@@ -335,147 +361,42 @@ def _saved_threads(run_dir: Path) -> int | None:
     return None
 
 
-# --------------------------------------------------------------------------- tables
-def _sweep_label(curve: Any) -> str:
-    """The sweep folder's name for runs inside a sweep, else the task."""
-    for folder in (curve.run_dir.parent, curve.run_dir):
-        if (folder / SWEEP_FILE).is_file():
-            return folder.name
-    return curve.task
+# --------------------------------------------------------------------------- schedulers
+class Scheduler(Protocol):
+    """What runs a sweep's jobs: the local process pool or Ray Tune.
 
-
-def group_key(name: str) -> str | Callable[[Any], str]:
-    """A ``results.summarize`` key: ``"sweep"`` groups by sweep folder, anything else is a config field.
-
-    Example:
-        >>> group_key("task"), callable(group_key("sweep"))
-        ('task', True)
+    A scheduler starts each job's command (after its ``before``), reports progress
+    and stops every command with SIGINT (a checkpoint) on Ctrl-C or SIGTERM,
+    raising ``KeyboardInterrupt`` once they have stopped.
     """
-    return _sweep_label if name == "sweep" else name
+
+    threads: int  # torch threads of a run whose options do not set them
+
+    def session(self) -> AbstractContextManager[None]:
+        """Hold what the jobs run on (a Ray connection) while the sweep runs; refuse early."""
+        ...
+
+    def describe(self, jobs: Sequence[Job]) -> str:
+        """Where and how the jobs run, for the sweep's header line."""
+        ...
+
+    def run(self, sweep: Sweep, jobs: Sequence[Job]) -> dict[str, int | None]:
+        """Run the jobs; job name -> ``None`` (finished before), ``0`` (finished now) or a failure code."""
+        ...
 
 
-def table_columns(last: int = 10, group: str = "task") -> list[tuple[str, str | tuple[str, str]]]:
-    """``results.markdown_table`` columns of ``td3-rl table``.
-
-    Example:
-        >>> [h for h, _ in table_columns(5, "sweep")]
-        ['sweep', 'seeds', 'steps', 'max avg return (Table 1)', 'step of max', 'last-5 avg return']
-    """
-    return [
-        (group, "task"),
-        ("seeds", "runs"),
-        ("steps", "steps"),
-        ("max avg return (Table 1)", ("max_mean", "max_std")),
-        ("step of max", "max_step"),
-        (f"last-{last} avg return", ("last_mean", "last_std")),
-    ]
-
-
-# --------------------------------------------------------------------------- command
-def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``td3-rl sweep``: its own, then every train option."""
-    from td3_rl.cli.options import add_config_arguments, parse_int
-
-    parser.description = (
-        "Run several seeds of one task as parallel processes into one sweep folder; "
-        "re-run the same command to resume. Defaults are the task's recipe settings "
-        "(init_random_steps 1e4 for halfcheetah, ant, humanoid, 1e3 otherwise)."
-    )
-    parser.add_argument("--seeds", type=parse_int, nargs="+", required=True, metavar="N", help="Seeds to run.")
-    parser.add_argument(
-        "--workers", type=parse_int, metavar="N", help="Runs at a time (default: min(number of seeds, CPUs))."
-    )
-    parser.add_argument(
-        "--sweep-dir",
-        type=Path,
-        metavar="DIR",
-        help="Sweep folder (default: runs/sweeps/<task>, or runs/sweeps/<task>-<ablation>).",
-    )
-    parser.add_argument(
-        "--ablation",
-        choices=tuple(ABLATIONS),
-        default="none",
-        help="The paper's ablations: no_cdq (num_critics=1), no_delay (policy_delay=1), "
-        "no_smoothing (policy_noise=0), ddpg_style (all three). Default: none.",
-    )
-    parser.add_argument(
-        "--progress-every",
-        type=float,
-        default=30.0,
-        metavar="SECONDS",
-        help="Seconds between progress lines (default: 30).",
-    )
-    parser.add_argument(
-        "--backend",
-        choices=("local", "ray"),
-        default="local",
-        help="local: a process pool on this machine (the default); ray: one Ray Tune trial per run, "
-        "on this machine or a Ray cluster (pip install 'td3_rl[ray]'; docs/ray.md).",
-    )
-    from td3_rl.cli.ray_sweep import add_ray_arguments  # imports no Ray
-
-    add_ray_arguments(parser)
-    add_config_arguments(parser, TD3Config())
-    for action in parser._actions:
-        if action.dest in _SWEEP_OWNED + ("progress",):  # set by the sweep: hidden, refused
-            action.help = argparse.SUPPRESS
-        elif action.dest == "task":
-            action.required = True
-            action.help = action.help.split(" (default:")[0] + " (required)"
-
-
-def run_sweep_command(args: argparse.Namespace) -> int:
-    """Run ``td3-rl sweep``: check and record the sweep, run its jobs, print its table.
-
-    Returns:
-        0 when every run finished, 1 otherwise.
+def run_sweep(sweep: Sweep, scheduler: Scheduler, out: Callable[[str], None] = print) -> dict[str, int | None]:
+    """Run ``sweep`` on ``scheduler``: lock and record the sweep folder, work out the jobs
+    from the run folders, print the header line and run them.
 
     Raises:
-        SweepError: a user mistake (nothing was started).
+        SweepError: another sweep holds the folder, or it holds another experiment.
     """
-    from td3_rl.cli.options import config_from_args
-    from td3_rl.envs.tasks import resolve_env_id
-
-    given = config_from_args(args, TD3Config())
-    names = {f.name for f in fields(TD3Config)}
-    overrides = {k: getattr(given, k) for k in names - {"task", "progress"} if hasattr(args, k)}
-    try:
-        resolve_env_id(args.task)
-    except (ValueError, ImportError) as err:  # unknown, or its package (MuJoCo, pybullet) missing
-        raise SweepError(str(err)) from err
-    if not 0 < args.progress_every < float("inf"):  # also refuses NaN
-        raise SweepError(f"--progress-every must be a positive number of seconds, got {args.progress_every}")
-    sweep = Sweep(args.task, list(args.seeds), ablation=args.ablation, overrides=overrides, sweep_dir=args.sweep_dir)
-    from td3_rl.cli import ray_sweep  # imports Ray only for --backend ray
-
-    if getattr(args, "backend", "local") == "ray":
-        codes = ray_sweep.run_ray_sweep(sweep, args)
-    else:
-        ray_sweep.refuse_ray_options(args)
-        workers = args.workers if args.workers is not None else min(len(sweep.seeds), cpu_count())
-        if workers < 1:
-            raise SweepError(f"--workers must be >= 1, got {workers}")
-        threads = max(1, cpu_count() // workers)
-        with sweep_lock(sweep.sweep_dir):
-            sweep.record()
-            jobs = sweep.jobs(threads)
-            print(
-                f"sweep {sweep.sweep_dir}: {args.task}, ablation {sweep.ablation}, seeds {sweep.seeds}, "
-                f"{workers} at a time, {_threads_each(jobs, threads)} thread(s) each"
-            )
-            codes = run_jobs(jobs, workers, progress_every=args.progress_every)
-    _print_table(sweep.sweep_dir)
-    failed = [name for name, code in codes.items() if code not in (None, 0)]
-    if failed:
-        print(f"{len(failed)} run(s) failed: {', '.join(failed)}; fix and re-run the same command to resume")
-    return 1 if failed else 0
-
-
-def _print_table(folder: Path, last: int = 10) -> None:
-    from td3_rl.cli.results import markdown_table, summarize
-
-    try:
-        rows = summarize([folder], key=_sweep_label, last=last)
-    except (FileNotFoundError, ValueError):
-        return  # nothing evaluated yet
-    print(markdown_table(rows, table_columns(last, "sweep")))
+    with scheduler.session(), sweep_lock(sweep.sweep_dir):
+        sweep.record()
+        jobs = sweep.jobs(scheduler.threads)
+        out(
+            f"sweep {sweep.sweep_dir}: {sweep.task}, ablation {sweep.ablation}, seeds {sweep.seeds}, "
+            f"{scheduler.describe(jobs)}"
+        )
+        return scheduler.run(sweep, jobs)

@@ -202,6 +202,8 @@ for argv, message in [
     ([*SWEEP, "--tau", "inf"], "tau must be a finite number"),
     (["sweep", "--seeds", "0"], "the following arguments are required: --task"),
     (["sweep", "--task", "NoSuchTask-v0", "--seeds", "0"], "unknown task"),
+    ([*SWEEP[:-1], "{file}"], "is a file, not a folder"),
+    ([*SWEEP[:-1], "{file}/sweep"], "cannot create sweep folder"),
     (["table", "{saved}", "--last", "0"], "--last must lie in"),
     (["table", "{saved}", "--digits", "-1"], "--digits must lie in"),
     (["table", "{saved}", "--reach", "100"], "--reach needs --per-seed"),
@@ -291,13 +293,13 @@ def _tripwire(what: str):
 @pytest.fixture
 def tripwires(monkeypatch):
     """Training envs, networks, evaluation and the sweep pool must never be reached."""
-    from td3_rl.cli import sweep
+    from td3_rl.cli import pool
     from td3_rl.trainers import assembly, evaluate
 
     monkeypatch.setattr(assembly, "make_env", _tripwire("building the training env"))
     monkeypatch.setattr(assembly, "make_actor", _tripwire("building the networks"))
     monkeypatch.setattr(evaluate, "evaluate_policy", _tripwire("evaluating"))
-    monkeypatch.setattr(sweep, "run_jobs", _tripwire("starting the sweep's runs"))
+    monkeypatch.setattr(pool, "run_jobs", _tripwire("starting the sweep's runs"))
 
 
 def test_there_are_at_least_100_cases():

@@ -22,8 +22,8 @@ from pathlib import Path
 import pytest
 
 from td3_rl.cli import main
-from td3_rl.cli.pool import checkpoint_step
 from td3_rl.cli.ray_trial import LOCK_FILE, ChildRun, wait_for_runs
+from td3_rl.cli.run_dirs import checkpoint_step
 from td3_rl.cli.sweep import Sweep
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -17,8 +17,8 @@ import pytest
 
 import td3_rl
 from td3_rl.cli import add_config_arguments, config_from_args, main
-from td3_rl.cli.pool import Job, run_jobs
-from td3_rl.cli.sweep import ABLATIONS, Sweep, config_to_args
+from td3_rl.cli.pool import run_jobs
+from td3_rl.cli.sweep import ABLATIONS, Job, Sweep, config_to_args
 from td3_rl.trainers.config import TD3Config
 
 # 600 steps of Pendulum: 200 random, 400 updates; checkpoints and evaluations at 300 and 600.
@@ -210,12 +210,51 @@ def test_pool_reports_failures_and_stops_children_on_ctrl_c(tmp_path):
 
 @pytest.mark.parametrize(("given", "expected"), [(["--threads", "1"], "1 thread(s) each"), ([], "2 thread(s) each")])
 def test_sweep_header_says_the_threads_each_run_gets(given, expected, tmp_path, monkeypatch):
-    import td3_rl.cli.sweep as sweep_module
+    from td3_rl.cli import pool, sweep_command
 
     started: list[Job] = []
-    monkeypatch.setattr(sweep_module, "cpu_count", lambda: 2)
-    monkeypatch.setattr(sweep_module, "run_jobs", lambda jobs, workers, **kw: started.extend(jobs) or {})
+    monkeypatch.setattr(sweep_command, "cpu_count", lambda: 2)
+    monkeypatch.setattr(pool, "run_jobs", lambda jobs, workers, **kw: started.extend(jobs) or {})
     code, out, err = _run(["sweep", *TINY, "--seeds", "0", "--sweep-dir", str(tmp_path / "s"), *given])
     assert code == 0, err
     assert f"1 at a time, {expected}" in out.splitlines()[0]
     assert started[0].env["OMP_NUM_THREADS"] == expected.split()[0]  # what the run really gets
+
+
+@pytest.mark.slow
+def test_sweep_never_clears_a_live_run_it_did_not_start(tmp_path):
+    """A training started by hand into a sweep's run folder, before its first checkpoint,
+    looks like a stale run to the sweep: the sweep must see its lock and leave it be."""
+    import signal
+    import subprocess
+    import time
+
+    sweep_dir = tmp_path / "SW"
+    run_dir = sweep_dir / "seed0"
+    small = ["--hidden-sizes", "32", "32", "--batch-size", "32", "--buffer-size", "10000", "--threads", "1"]
+    train = [sys.executable, "-m", "td3_rl.cli", "train", "--task", "Pendulum-v1", "--seed", "0"]
+    train += ["--total-steps", "1000000", "--checkpoint-every", "0", "--no-progress", *small]
+    live = subprocess.Popen([*train, "--run-dir", str(run_dir)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not (run_dir / "config.json").is_file():
+            assert live.poll() is None and time.monotonic() < deadline, "the training did not start"
+            time.sleep(0.2)
+        before = sorted(p.name for p in run_dir.iterdir())
+        code, out, err = _run(
+            ["sweep", "--task", "Pendulum-v1", "--seeds", "0", "--workers", "1", "--sweep-dir", str(sweep_dir), *small]
+        )
+        assert code == 1, out + err
+        refusal = [line for line in out.splitlines() if line.startswith("seed 0: not started: ")]
+        assert len(refusal) == 1 and f"is in use by process {live.pid}" in refusal[0], out
+        assert live.poll() is None  # still training
+        assert set(before) <= {p.name for p in run_dir.iterdir()}  # its files are all there
+        assert (run_dir / ".lock").read_text().strip() == str(live.pid)
+        assert not (run_dir / "stdout.log").exists()  # the sweep started nothing there
+    finally:
+        live.send_signal(signal.SIGINT)
+        try:
+            live.wait(60)
+        except subprocess.TimeoutExpired:
+            live.kill()
+            live.wait()
