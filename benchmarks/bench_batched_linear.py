@@ -2,14 +2,14 @@
 
 Times, in one process, alternating, at tiny sizes (where the per-call overhead shows):
 
-1. ``_BatchedLinear`` (``forward(ctx, ...)`` form, what ``ensemble_linear`` uses);
-2. ``_BatchedLinearVmap`` (the ``setup_context`` form, used only under ``torch.vmap``:
+1. ``BatchedLinear`` (``forward(ctx, ...)`` form, what ``ensemble_linear`` uses);
+2. ``BatchedLinearVmap`` (the ``setup_context`` form, used only under ``torch.vmap``:
    ``Function.apply`` binds its arguments through ``inspect.signature`` each call);
-3. autograd's own ``baddbmm`` (``_batched_linear``).
+3. autograd's own ``baddbmm`` (``batched_linear``).
 
 Run::
 
-    .venv/bin/python benchmarks/bench_batched_linear.py
+    .venv/bin/python benchmarks/benchbatched_linear.py
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import time
 
 import torch
 
-from td3_rl.modules.networks import _batched_linear, _BatchedLinear, _BatchedLinearVmap
+from td3_rl._fast.batched_linear import BatchedLinear, BatchedLinearVmap, batched_linear
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -34,9 +34,9 @@ def main(argv: list[str] | None = None) -> None:
     w = torch.randn(2, 8, 8, requires_grad=True)
     b = torch.randn(2, 8, requires_grad=True)
     impls = {
-        "_BatchedLinear (forward(ctx) form)": _BatchedLinear.apply,
-        "_BatchedLinearVmap (setup_context form)": _BatchedLinearVmap.apply,
-        "autograd baddbmm": _batched_linear,
+        "BatchedLinear (forward(ctx) form)": BatchedLinear.apply,
+        "BatchedLinearVmap (setup_context form)": BatchedLinearVmap.apply,
+        "autograd baddbmm": batched_linear,
     }
     times: dict[str, list[float]] = {k: [] for k in impls}
 
@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> None:
     for _ in range(args.repeats):
         for name, fn in impls.items():
             times[name].append(block(fn))
-    ref = statistics.median(times["_BatchedLinear (forward(ctx) form)"])
+    ref = statistics.median(times["BatchedLinear (forward(ctx) form)"])
     print(
         f"one stacked layer [2, 4, 8] x [2, 8, 8], forward + backward, 1 thread, {args.repeats} repeats x {args.calls} calls"
     )

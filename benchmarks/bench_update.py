@@ -113,18 +113,18 @@ def td3_rl_bf16_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDi
 
 
 def td3_rl_autograd_bmm_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
-    """Probe: td3_rl's autograd path with autograd's own bmm backward instead of ``networks._BatchedLinear``.
+    """Probe: td3_rl's autograd path with autograd's own bmm backward instead of ``batched_linear.BatchedLinear``.
 
     Autograd makes each stacked weight gradient as ``(hᵀ g)ᵀ``, a transposed layout
-    that costs a strided copy when it is accumulated; ``_BatchedLinear`` makes it as ``gᵀ h``.
+    that costs a strided copy when it is accumulated; ``BatchedLinear`` makes it as ``gᵀ h``.
     """
-    import td3_rl.modules.networks as nets
+    import td3_rl._fast.batched_linear as bl
 
     class AutogradBmm:
-        apply = staticmethod(nets._batched_linear)
+        apply = staticmethod(bl.batched_linear)
 
-    step = td3_rl_update(hidden, lr, manual_grads=False)  # _BatchedLinear serves only autograd
-    return _patched_during(step, (nets, "_BatchedLinear", AutogradBmm))
+    step = td3_rl_update(hidden, lr, manual_grads=False)  # BatchedLinear serves only autograd
+    return _patched_during(step, (bl, "BatchedLinear", AutogradBmm))
 
 
 def td3_rl_stock_plumbing_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:

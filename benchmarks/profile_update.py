@@ -23,7 +23,7 @@ GROUPS = {
     "ReLU forward and backward": ("aten::clamp_min", "aten::threshold_backward", "aten::relu"),
     "Adam": ("aten::_fused_adam_", "Optimizer.step#LeanAdam.step", "Optimizer.zero_grad#LeanAdam.zero_grad"),
     "copies": ("aten::copy_",),
-    "_BatchedLinear Python": ("_BatchedLinear", "_BatchedLinearBackward"),
+    "BatchedLinear Python": ("BatchedLinear", "BatchedLinearBackward"),
 }
 
 

@@ -167,7 +167,7 @@ def _optimizer_patches_subclass_step():
 
 @guard(
     "torch._C._are_functorch_transforms_active",
-    "td3_rl/modules/networks.py",
+    "td3_rl/_fast/batched_linear.py",
     names=("_C", "_are_functorch_transforms_active"),
 )
 def _functorch_active():
@@ -213,6 +213,7 @@ for _op in ("threshold", "tanh"):
         guard(_name, "td3_rl/_fast/manual_grad.py", names=(_name,))(
             lambda op=_op, into=_into: _activation_backward(op, into)
         )
+
 
 @guard(
     "torch.ops.mkldnn._linear_pointwise",
@@ -872,7 +873,6 @@ _IDENT = re.compile(r"_[A-Za-z][A-Za-z0-9_]*")
 # Underscore names the scan finds that are not another library's.
 _NOT_LIBRARY = {
     "_params": "a suffix: objectives/target_update.py finds target_<name>_params by name",
-    "_BatchedLinearBackward": "the autograd node torch names after td3_rl's own _BatchedLinear (profile_update.py)",
 }
 
 

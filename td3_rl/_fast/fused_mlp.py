@@ -34,7 +34,8 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictParams
 from torch import nn
 
-from td3_rl.modules.networks import MLP, ActorNet, ScaleToBounds, ensemble_linear
+from td3_rl._fast.batched_linear import ensemble_linear
+from td3_rl.modules.networks import MLP, ActorNet, ScaleToBounds
 
 __all__ = ["INPLACE_ACTIVATIONS", "MLPProgram"]
 

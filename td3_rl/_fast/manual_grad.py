@@ -42,8 +42,8 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
+from td3_rl._fast.batched_linear import ensemble_linear
 from td3_rl._fast.fused_mlp import INPLACE_ACTIVATIONS, MLPProgram, cast_operands
-from td3_rl.modules.networks import ensemble_linear
 
 __all__ = ["Tape", "supports", "forward_with_tape", "backward_from_tape", "small_loss_and_grad", "accumulate_grads"]
 

@@ -84,7 +84,7 @@ def test_out_of_place_backward_probe_runs_the_same_update_and_restores_the_kerne
 
 def test_batched_linear_matches_autograd_bmm_with_contiguous_weight_grads():
     """What the autograd-bmm probe swaps out: the same gradients, in the weights' own layout."""
-    from td3_rl.modules.networks import _batched_linear, ensemble_linear
+    from td3_rl._fast.batched_linear import batched_linear, ensemble_linear
 
     torch.manual_seed(0)
     h = torch.randn(3, 8, 5, dtype=torch.float64, requires_grad=True)
@@ -92,11 +92,11 @@ def test_batched_linear_matches_autograd_bmm_with_contiguous_weight_grads():
     b = torch.randn(3, 4, dtype=torch.float64, requires_grad=True)
     g = torch.randn(3, 8, 4, dtype=torch.float64)
     grads = []
-    for fn in (ensemble_linear, _batched_linear):
+    for fn in (ensemble_linear, batched_linear):
         out = fn(h, w, b)
         grads.append(torch.autograd.grad(out, (h, w, b), g))
         if fn is ensemble_linear:
-            assert out.grad_fn.name().endswith("_BatchedLinearBackward")
+            assert out.grad_fn.name().endswith("BatchedLinearBackward")
     for mine, ref in zip(*grads):
         torch.testing.assert_close(mine, ref)
     assert grads[0][1].is_contiguous()
@@ -106,14 +106,14 @@ def test_batched_linear_matches_autograd_bmm_with_contiguous_weight_grads():
 
 def test_batched_linear_under_vmap_uses_the_vmap_capable_function():
     """``torch.vmap`` needs the ``setup_context`` form; outside vmap the cheaper form runs."""
-    from td3_rl.modules.networks import _batched_linear, ensemble_linear
+    from td3_rl._fast.batched_linear import batched_linear, ensemble_linear
 
     torch.manual_seed(0)
     h = torch.randn(2, 3, 8, 5, dtype=torch.float64)
     w = torch.randn(3, 4, 5, dtype=torch.float64, requires_grad=True)
     b = torch.randn(3, 4, dtype=torch.float64, requires_grad=True)
     out = torch.vmap(ensemble_linear, (0, None, None))(h, w, b)
-    ref = torch.stack([_batched_linear(h[i], w, b) for i in range(2)])
+    ref = torch.stack([batched_linear(h[i], w, b) for i in range(2)])
     torch.testing.assert_close(out, ref)
     g = torch.randn_like(out)
     torch.testing.assert_close(torch.autograd.grad(out, (w, b), g), torch.autograd.grad(ref, (w, b), g))
