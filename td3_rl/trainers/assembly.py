@@ -8,7 +8,6 @@ restores a checkpoint into them when the run resumes.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import random
@@ -24,7 +23,6 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.objectives import ValueEstimators
-from torchrl.record.loggers import Logger
 from torchrl.trainers import Trainer
 
 from td3_rl._fast.collector import TransitionCollector, lean_collector_fits
@@ -40,6 +38,7 @@ from td3_rl.objectives.td3 import TD3Loss
 from td3_rl.trainers import checkpoint as ckpt
 from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.hook import DelayedUpdateHook
+from td3_rl.trainers.loggers import make_logger
 from td3_rl.trainers.progress import ProgressLog, is_terminal
 from td3_rl.trainers.resume import RunPlan, clean_run_dir, restore
 from td3_rl.trainers.run import EVAL_SEED_OFFSET, EnvFactory, NetworkBuilder, RunSetupError, TD3Run
@@ -48,33 +47,13 @@ from td3_rl.trainers.schedule import ExtendBuffer, SampleBatch, Schedule, TrainR
 __all__ = [
     "Builders",
     "build",
-    "check_logger_package",
     "close_quietly",
     "save_config_if_changed",
     "make_collector",
-    "make_envs",
     "make_logger",
+    "make_envs",
     "seed_everything",
 ]
-
-
-def make_logger(cfg: TD3Config, run_dir: Path) -> Logger:
-    from torchrl.record import loggers
-
-    if cfg.logger == "csv":
-        return loggers.CSVLogger(exp_name="logs", log_dir=str(run_dir))
-    if cfg.logger == "tensorboard":
-        return loggers.TensorboardLogger(exp_name="logs", log_dir=str(run_dir))
-    return loggers.WandbLogger(exp_name=run_dir.name, save_dir=str(run_dir), project="td3_rl", config=cfg.to_dict())
-
-
-def check_logger_package(cfg: TD3Config) -> None:
-    package = {"tensorboard": "tensorboard", "wandb": "wandb"}.get(cfg.logger)
-    if package and importlib.util.find_spec(package) is None:
-        raise ImportError(
-            f"logger={cfg.logger!r} needs the {package!r} package, which is not installed: "
-            f"pip install 'td3_rl[{package}]' (or use logger='csv')"
-        )
 
 
 def seed_everything(seed: int) -> None:

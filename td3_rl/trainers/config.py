@@ -108,6 +108,16 @@ def _from_json(name: str, kind: str, value: Any) -> Any:
     return tuple(value) if kind == "ints" else value
 
 
+def _name_problem(name: str) -> str | None:
+    """Why ``name`` cannot name a logger's project or run (``None``: it can; empty takes the default)."""
+    if len(name) > 128:
+        return f"must be at most 128 characters, got {len(name)}"
+    bad = sorted({ch for ch in name if ch in "/\\#?%:" or not ch.isprintable()})
+    if bad or name.startswith("."):
+        return f"must be a plain name (no {' '.join(map(repr, bad)) or 'leading .'}), got {name!r}"
+    return None
+
+
 def _f(default: Any, help: str, **kwargs: Any) -> Any:
     """A dataclass field with its help text attached."""
     if isinstance(default, (list, tuple, dict)):
@@ -188,6 +198,11 @@ class TD3Config:
     eval_every: int = _f(5_000, "Evaluate every this many env steps (0 = only at the end).")
     eval_episodes: int = _f(10, "Deterministic episodes per evaluation (paper: 10).")
     logger: str = _f("csv", "Logger backend: csv, tensorboard or wandb.", choices=("csv", "tensorboard", "wandb"))
+    logger_project: str = _f("", "W&B project the run logs to (logger wandb). Empty = td3_rl.")
+    logger_name: str = _f(
+        "",
+        "Name of the run in the logger: the W&B run, the TensorBoard run folder under logs/. Empty = <task>-seed<seed>, e.g. hopper-seed0.",
+    )
     run_dir: str = _f("", "Run folder (config, metrics, evaluations, checkpoints). Empty = runs/<task>/seed<seed>.")
     checkpoint_every: int = _f(50_000, "Write a checkpoint every this many env steps (0 = only at the end).")
     save_buffer: bool = _f(
@@ -310,6 +325,9 @@ class TD3Config:
             self.logger in ("csv", "tensorboard", "wandb"),
             f"logger must be csv, tensorboard or wandb, got {self.logger!r}",
         )
+        for name in ("logger_project", "logger_name"):
+            problem = _name_problem(getattr(self, name))
+            need(problem is None, f"{name} {problem}")
         need(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         need(self.collector in ("lean", "torchrl"), f"collector must be 'lean' or 'torchrl', got {self.collector!r}")
         need(

@@ -8,6 +8,7 @@ config is refused with :class:`ConfigMismatchError`.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from collections.abc import Collection
@@ -33,6 +34,7 @@ __all__ = [
     "OVERRIDABLE_FIELDS",
     "ConfigMismatchError",
     "RunPlan",
+    "abandon",
     "prepare_run_dir",
     "check_env_builder",
     "check_total_steps",
@@ -56,6 +58,8 @@ RUNTIME_FIELDS = (
     "eval_every",
     "eval_episodes",
     "logger",
+    "logger_project",
+    "logger_name",
     "checkpoint_every",
     "save_buffer",
     "video",
@@ -168,6 +172,7 @@ class RunPlan:
     clear: str | None = None  # why the folder's outputs are cleared before starting, if they are
     changed: tuple[str, ...] = ()  # overridden fields whose value differs from the checkpoint's
     chosen: bool = False  # the checkpoint was named (`checkpoint=`), not the newest good one
+    created: bool = False  # this start created the folder (a failed start removes it again)
 
 
 def _check_arguments(
@@ -200,10 +205,11 @@ def prepare_run_dir(
     check_writable_folder(run_dir)
     if cfg.resume and folder_state(run_dir) in ("absent", "empty"):
         raise FileNotFoundError(f"cannot resume: {run_dir / 'config.json'} does not exist (no run in {run_dir})")
+    created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
     lock = RunLock(run_dir).acquire()
     try:
-        plan = RunPlan(run_dir, lock)
+        plan = RunPlan(run_dir, lock, created=created)
         state = folder_state(run_dir)  # again, now that no one else writes here
         if not cfg.resume:
             if state == "saved" and not overwrite:
@@ -240,6 +246,22 @@ def prepare_run_dir(
     except BaseException:
         lock.release()
         raise
+
+
+def abandon(plan: RunPlan) -> None:
+    """Let go of a run that failed to start; a folder this start created is removed again.
+
+    Its outputs and lock file are deleted while the lock is still held, so no
+    other writer can have started in it.
+    """
+    if plan.created:
+        with contextlib.suppress(OSError):
+            clear_outputs(plan.run_dir)
+            plan.lock.path.unlink()
+    plan.lock.release()
+    if plan.created:
+        with contextlib.suppress(OSError):  # not empty: someone else's files, kept
+            plan.run_dir.rmdir()
 
 
 def check_env_builder(plan: RunPlan, create_env_fn: EnvFactory | None) -> None:

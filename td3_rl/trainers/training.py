@@ -60,14 +60,16 @@ from torchrl.trainers import Trainer
 from td3_rl.envs.tasks import resolve_env_id
 from td3_rl.run_folder.signals import GracefulStop, exit_code
 from td3_rl.trainers import checkpoint as ckpt
-from td3_rl.trainers.assembly import Builders, build, check_logger_package
+from td3_rl.trainers.assembly import Builders, build
 from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.health import DivergenceError
 from td3_rl.trainers.hook import NonFiniteLossError
+from td3_rl.trainers.loggers import check_logger
 from td3_rl.trainers.resume import (
     OVERRIDABLE_FIELDS,
     RUNTIME_FIELDS,
     ConfigMismatchError,
+    abandon,
     check_env_builder,
     check_total_steps,
     prepare_run_dir,
@@ -161,7 +163,7 @@ def build_trainer(
         check_env_builder(plan, create_env_fn)
         return build(config, plan, builders)
     except BaseException:
-        plan.lock.release()
+        abandon(plan)
         raise
 
 
@@ -188,7 +190,7 @@ def _check_inputs(cfg: TD3Config, builders: Builders, checkpoint: str | Path | i
     for name, fn in (("actor_fn", builders.actor_fn), ("critic_fn", builders.critic_fn)):
         if fn is not None and not callable(fn):
             raise TypeError(f"{name} must be a callable (env, config) -> TensorDictModule, got {fn!r}")
-    check_logger_package(cfg)
+    check_logger(cfg)
 
 
 def _newest_checkpoint(run_dir: Path) -> str:
