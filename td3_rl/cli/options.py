@@ -167,7 +167,9 @@ def config_from_args(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
 def resolve_config(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
     """:func:`config_from_args`, except that ``--resume`` of an existing run starts
     from the run's saved ``config.json``, so only what changes (``--total-steps``)
-    needs giving again.
+    needs giving again. Fields ``config.json`` lacks, or all of them where it was
+    deleted, come from the checkpoint resumed from
+    (:func:`~td3_rl.trainers.resume.run_config`).
 
     Raises:
         CommandError: the saved config cannot be read.
@@ -179,9 +181,13 @@ def resolve_config(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
     if config.resume:
         with user_errors(ValueError):  # a name the file system cannot look up
             check_writable_folder(config.resolved_run_dir)
-    if config.resume and saved.is_file():
+    if config.resume and saved.parent.is_dir():
+        from td3_rl.trainers.resume import run_config
+
         with user_errors(ValueError, OSError):
-            config = config_from_args(ns, TD3Config.load(saved))
+            found = run_config(saved.parent, getattr(ns, "from_checkpoint", None))
+        if found is not None:
+            config = config_from_args(ns, found)
     return config
 
 

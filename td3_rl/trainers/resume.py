@@ -9,6 +9,7 @@ config is refused with :class:`ConfigMismatchError`.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import warnings
 from collections.abc import Collection
@@ -40,6 +41,7 @@ __all__ = [
     "check_total_steps",
     "clean_run_dir",
     "restore",
+    "run_config",
 ]
 
 # Fields a resumed run may change freely: they move no number of the training itself.
@@ -162,6 +164,54 @@ def check_total_steps(cfg: TD3Config, checkpoint: str | Path | int | None = None
         )
 
 
+def _checkpoint_config(run_dir: Path, checkpoint: str | Path | int | None) -> tuple[dict[str, Any], Path] | None:
+    """The config dict saved in the checkpoint a resume would start from, and that checkpoint.
+
+    Read memory-mapped, so the networks and a saved replay buffer are not read; a
+    damaged newest checkpoint gives way to the one before, as in a resume.
+    """
+    try:
+        files = (
+            [ckpt.find_checkpoint(run_dir, checkpoint)] if checkpoint is not None else ckpt.list_checkpoints(run_dir)
+        )
+    except FileNotFoundError:  # reported where the checkpoint is loaded
+        return None
+    for path in reversed(files):
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        except Exception:  # noqa: BLE001 - damaged: the resume itself reports it and falls back
+            continue
+        if isinstance(payload, dict) and isinstance(payload.get("config"), dict):
+            return payload["config"], path
+    return None
+
+
+def run_config(run_dir: str | Path, checkpoint: str | Path | int | None = None) -> TD3Config | None:
+    """The saved config a resume of ``run_dir`` starts from (``None``: the folder holds none).
+
+    That is ``config.json``; where it lacks fields the checkpoint's config has (or is
+    gone), they come from the checkpoint resumed from, with a warning, never from the
+    defaults. Fields neither has predate them, and take their defaults.
+
+    Raises:
+        ConfigFileError: config.json is not a valid config.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / "config.json"
+    have = TD3Config.load(path).to_dict() if path.is_file() else None
+    if have is not None:  # the fields the file itself holds, not those load() filled in
+        have = {k: v for k, v in have.items() if k in json.loads(path.read_text())}
+    found = _checkpoint_config(run_dir, checkpoint) if ckpt.list_checkpoints(run_dir) else None
+    if found is None:
+        return None if have is None else TD3Config.from_dict(have, source=path)
+    saved, source = found
+    missing = sorted(set(saved) - set(have or {}))
+    if missing:
+        what = "is missing" if have is None else f"lacks {', '.join(missing)}"
+        warnings.warn(f"{path} {what}: taken from the config saved in {source}", stacklevel=2)
+    return TD3Config.from_dict({**saved, **(have or {})}, source=path)
+
+
 @dataclass
 class RunPlan:
     """What :func:`prepare_run_dir` decided: the checkpoint to resume and what to clear."""
@@ -223,8 +273,10 @@ def prepare_run_dir(
                 plan.clear = "its earlier run stopped before writing a checkpoint: starting afresh"
             return plan
         config_file = run_dir / "config.json"
-        if config_file.is_file():
-            diffs = config_diff(TD3Config.load(config_file), cfg, allowed)
+        if config_file.is_file():  # only the fields it holds: a missing one is the checkpoint's to say
+            on_file = TD3Config.load(config_file)
+            present = set(json.loads(config_file.read_text()))
+            diffs = [d for d in config_diff(on_file, cfg, allowed) if d.split(":")[0] in present]
             if diffs and state == "saved":
                 raise mismatch_error(str(run_dir), diffs)
         if state == "unsaved":

@@ -66,3 +66,25 @@ def test_an_override_on_a_finished_run_leaves_config_json_with_the_checkpoint(ru
     assert ck.load_latest(run)["config"]["lr_critic"] == 3e-4
     assert _resume(run, "--total-steps", "450") == 0, capsys.readouterr().err
     assert ck.load_latest(run)["step"] == 450
+
+
+def test_a_config_json_without_total_steps_resumes_with_the_checkpoints_budget(run, capsys):
+    data = json.loads((run / "config.json").read_text())
+    del data["total_steps"], data["hidden_sizes"]
+    (run / "config.json").write_text(json.dumps(data))
+    capsys.readouterr()
+    assert _resume(run) == 0
+    err = capsys.readouterr().err
+    assert "config.json lacks hidden_sizes, total_steps: taken from the config saved in" in err, err
+    assert ck.load_latest(run)["step"] == 300  # not trained on toward the default 1,000,000
+    assert json.loads((run / "config.json").read_text())["total_steps"] == 300  # completed again
+
+
+def test_a_deleted_config_json_resumes_from_the_checkpoints_config(run, capsys):
+    (run / "config.json").unlink()
+    capsys.readouterr()
+    assert _resume(run, "--total-steps", "350") == 0
+    assert "config.json is missing: taken from the config saved in" in capsys.readouterr().err
+    assert ck.load_latest(run)["step"] == 350
+    saved = json.loads((run / "config.json").read_text())
+    assert (saved["task"], saved["hidden_sizes"], saved["total_steps"]) == ("Pendulum-v1", [16, 16], 350)
