@@ -104,7 +104,7 @@ def run_recipe(
     except TD3RLError as err:  # a CommandError or any other error td3_rl reports on purpose
         parser.exit(2, f"{parser.prog}: error: {err}\n")
     except KeyboardInterrupt as err:  # td3_rl.trainers.training.TrainingInterrupted says where it saved
-        parser.exit(getattr(err, "exit_code", 130), f"{parser.prog}: {err or 'interrupted'}\n")
+        parser.exit(getattr(err, "exit_code", 130), f"{parser.prog}: {_interrupted(err, 'train')}\n")
 
 
 # --------------------------------------------------------------------------
@@ -432,6 +432,13 @@ def _one_line_warnings(prefix: str) -> Iterator[None]:
         warnings.showwarning = previous
 
 
+def _interrupted(err: KeyboardInterrupt, command: str) -> str:
+    """What an interrupt stopped: training says so itself; a bare Ctrl-C came before it began."""
+    if str(err):
+        return str(err)
+    return "interrupted before training started; nothing was written" if command == "train" else "interrupted"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``td3-rl``; returns the exit code.
 
@@ -452,7 +459,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{prog}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as err:  # training saved a checkpoint first (TrainingInterrupted)
-        print(f"{prog}: {err or 'interrupted'}", file=sys.stderr)
+        print(f"{prog}: {_interrupted(err, args.command)}", file=sys.stderr)
         return getattr(err, "exit_code", 130)
 
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import csv
 import json
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -134,16 +135,34 @@ def load_curve(run_dir: str | Path) -> Curve:
             raise FileNotFoundError(f"no {EVALUATIONS_FILE} in {run_dir}")
         cfg_path = run_dir / "config.json"
         config = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
-    with path.open(newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r.get("step")]
-    rows.sort(key=lambda r: int(float(r["step"])))
+    rows = _read_rows(path)
+    rows.sort(key=lambda r: r[0])
     return Curve(
         run_dir=run_dir,
         config=config,
-        steps=np.array([int(float(r["step"])) for r in rows], dtype=np.int64),
-        returns=np.array([float(r["mean_return"]) for r in rows], dtype=np.float64),
-        stds=np.array([float(r.get("std_return") or "nan") for r in rows], dtype=np.float64),
+        steps=np.array([int(r[0]) for r in rows], dtype=np.int64),
+        returns=np.array([r[1] for r in rows], dtype=np.float64),
+        stds=np.array([r[2] for r in rows], dtype=np.float64),
     )
+
+
+def _read_rows(path: Path) -> list[tuple[float, float, float]]:
+    """``(step, mean_return, std_return)`` of each whole row; a damaged one (a byte that is
+    not UTF-8, a torn row, a value that is not a number) is skipped with a warning."""
+    with path.open(newline="", encoding="utf-8", errors="replace") as f:
+        reader = csv.DictReader(f)
+        rows, bad = [], 0
+        for r in reader:
+            try:
+                if None in r or any(v is None for v in r.values()):  # too many or too few fields
+                    raise ValueError
+                std = float(r["std_return"]) if "std_return" in r else float("nan")
+                rows.append((float(r["step"]), float(r["mean_return"]), std))
+            except (KeyError, ValueError):
+                bad += 1
+    if bad:
+        warnings.warn(f"{path}: skipped {bad} damaged row(s) (not whole rows of numbers)", stacklevel=3)
+    return rows
 
 
 def load_curves(run_dirs: Iterable[str | Path], key: str | Callable[[Curve], str] = "task") -> dict[str, list[Curve]]:

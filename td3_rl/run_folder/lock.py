@@ -53,13 +53,28 @@ class RunLockedError(TD3RLError, RuntimeError):
     """Another process (or another object of this one) holds the folder's lock."""
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # no signal sent: only whether the process exists
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return pid > 0  # another user's process; or a number no process has
+    return True
+
+
 def lock_holder(folder: str | Path, name: str = LOCK_FILE) -> int | None:
-    """The PID written in ``folder``'s lock file (``None``: none written or unreadable)."""
+    """The PID of the live process written in ``folder``'s lock file.
+
+    ``None``: none written, unreadable, or stale (a process killed with ``kill -9``
+    leaves its PID in the file; the next holder overwrites it).
+    """
     try:
         text = (Path(folder) / name).read_text().strip()
-        return int(text) if text else None
+        pid = int(text) if text else None
     except (OSError, ValueError):
         return None
+    return pid if pid is not None and _alive(pid) else None
 
 
 class RunLock:

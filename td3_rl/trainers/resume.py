@@ -117,6 +117,8 @@ def mismatch_error(what: str, diffs: list[str]) -> ConfigMismatchError:
 
 def check_allow_changes(allow_changes: Collection[str]) -> tuple[str, ...]:
     names = {f for f in TD3Config.__dataclass_fields__}
+    if isinstance(allow_changes, str):  # one name, not its letters
+        allow_changes = (allow_changes,)
     allowed = tuple(dict.fromkeys(str(a).replace("-", "_") for a in allow_changes))
     for name in allowed:
         if name not in names:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import io
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -245,27 +246,42 @@ def append_eval_row(path: Path, row: dict[str, float]) -> None:
         f.write(text.getvalue())
 
 
+def _row_step(line: bytes, fields: int | None) -> int | None:
+    """The step of a whole CSV row of numbers (``None``: undecodable, torn or not numbers)."""
+    try:
+        values = [float(v) for v in line.decode("utf-8").strip().split(",")]
+    except (UnicodeDecodeError, ValueError):
+        return None
+    if not values or (fields is not None and len(values) != fields):
+        return None
+    return int(values[0])
+
+
 def truncate_csv(path: Path, max_step: int, has_header: bool) -> None:
     """Drop rows logged after ``max_step`` (a resumed run logs them again), atomically.
 
-    A last line without its newline was cut short by a kill: it is dropped too.
+    A last line without its newline was cut short by a kill: it is dropped too, and
+    so is, with a warning, any row that does not read as a whole row of numbers
+    (a byte that is not UTF-8, a torn row).
     """
     if not path.is_file():
         return
-    with open(path, newline="") as f:  # keep the csv module's \r\n line ends as they are
-        original = f.read()
+    original = path.read_bytes()  # as bytes: one bad byte must not block the resume
     lines = original.splitlines(keepends=True)
-    if lines and not lines[-1].endswith("\n"):
+    if lines and not lines[-1].endswith(b"\n"):
         lines.pop()
     head, body = (lines[:1], lines[1:]) if has_header else ([], lines)
-    keep = []
+    fields = len(head[0].split(b",")) if head else None
+    keep, bad = [], 0
     for line in body:
-        try:
-            if int(float(line.split(",", 1)[0])) <= max_step:
-                keep.append(line)
-        except ValueError:
+        step = _row_step(line, fields)
+        if step is None:
+            bad += 1
+        elif step <= max_step:
             keep.append(line)
-    text = "".join(head + keep)
-    if text != original:
-        with atomic_write(path, "w", newline="") as f:
-            f.write(text)
+    if bad:
+        warnings.warn(f"{path}: dropped {bad} row(s) that are not whole rows of numbers (damaged)", stacklevel=2)
+    data = b"".join(head + keep)
+    if data != original:
+        with atomic_write(path, "wb") as f:
+            f.write(data)

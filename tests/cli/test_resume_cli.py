@@ -88,3 +88,25 @@ def test_a_deleted_config_json_resumes_from_the_checkpoints_config(run, capsys):
     assert ck.load_latest(run)["step"] == 350
     saved = json.loads((run / "config.json").read_text())
     assert (saved["task"], saved["hidden_sizes"], saved["total_steps"]) == ("Pendulum-v1", [16, 16], 350)
+
+
+def test_a_byte_that_is_not_utf8_in_evaluations_csv_does_not_block_the_resume(run, capsys):
+    with open(run / "evaluations.csv", "ab") as f:
+        f.write(b"250,\xff-1.0,0.0\n")
+    capsys.readouterr()
+    assert _resume(run, "--total-steps", "350") == 0
+    assert "dropped 1 row(s) that are not whole rows of numbers" in capsys.readouterr().err
+    steps = [line.split(",")[0] for line in (run / "evaluations.csv").read_text().splitlines()[1:]]
+    assert steps == ["100", "200", "300", "350"]
+
+
+def test_a_torn_row_is_skipped_by_the_resume_and_by_the_table(run, capsys):
+    lines = (run / "evaluations.csv").read_text().splitlines(keepends=True)
+    lines.insert(2, "150,-1\n")  # a row torn in the middle of the file
+    (run / "evaluations.csv").write_text("".join(lines))
+    capsys.readouterr()
+    assert main(["table", str(run), "--per-seed"]) == 0
+    out = capsys.readouterr()
+    assert "skipped 1 damaged row(s)" in out.err and "-1.0" not in out.out
+    assert _resume(run, "--total-steps", "350") == 0
+    assert "150,-1" not in (run / "evaluations.csv").read_text()

@@ -40,3 +40,49 @@ def test_a_path_too_long_for_the_file_system_is_refused(tmp_path, capsys):
     assert main([*TRAIN, "--run-dir", str(run_dir)]) == 2
     assert "its path is" in _one_line(capsys)
     assert not (tmp_path / ("b" * 200)).exists()
+
+
+def test_a_ctrl_c_before_training_starts_says_so(monkeypatch, tmp_path, capsys):
+    from td3_rl.cli import app
+
+    def interrupted(config):  # Ctrl-C while the task's env is checked, before train() runs
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(app, "check_config", interrupted)
+    run_dir = tmp_path / "run"
+    assert main([*TRAIN, "--run-dir", str(run_dir)]) == 130
+    assert _one_line(capsys) == "td3-rl train: interrupted before training started; nothing was written"
+    assert not run_dir.exists()
+
+
+def test_allow_changes_takes_one_name_as_a_string():
+    from td3_rl.trainers.resume import check_allow_changes
+
+    assert check_allow_changes("lr_critic") == ("lr_critic",)
+
+
+def test_after_kill_9_the_lock_names_no_dead_process(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from td3_rl.run_folder.lock import RunLock, RunLockedError, lock_holder
+
+    run_dir = tmp_path / "run"
+    argv = [sys.executable, "-m", "td3_rl.cli", *TRAIN, "--total-steps", "100000", "--threads", "1"]
+    proc = subprocess.Popen([*argv, "--run-dir", str(run_dir)], stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while lock_holder(run_dir) != proc.pid:
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (run_dir / ".lock").read_text().strip() == str(proc.pid)  # the dead PID stays in the file...
+    assert lock_holder(run_dir) is None  # ...but is no holder
+    with RunLock(run_dir):  # the kernel let go: the next writer takes the lock and writes its own PID
+        (run_dir / ".lock").write_text(f"{proc.pid}\n")  # as if the holder's PID were stale
+        with pytest.raises(RunLockedError) as err:
+            RunLock(run_dir).acquire()
+    assert str(proc.pid) not in str(err.value) and "another process" in str(err.value)
