@@ -8,8 +8,8 @@ times slower than one. Which count is faster therefore depends on the CPU, the
 sizes and on what else the machine runs, and it changes during a run.
 
 :class:`ThreadGovernor` times the updates of each collected batch (the Trainer's
-``pre_optim_steps`` to ``post_steps``), runs one batch in every ``probe_every`` at
-the other candidate count (and at once when the current count's batches get
+``pre_optim_steps`` to ``post_steps``), runs one batch in every ``probe_every`` (more
+rarely while the other count keeps losing by far) at the other candidate count (and at once when the current count's batches get
 much slower: the machine got busier), and keeps whichever count has the lower
 recent time per batch. It only chooses when :func:`kernels_thread_invariant` holds: the
 update's products and reductions give the same bits at every candidate count, so
@@ -77,16 +77,17 @@ class ThreadGovernor:
 
     Args:
         choices: candidate thread counts; the first is the starting one.
-        probe_every: every this many batches, one batch runs at the next other candidate.
+        probe_every: every this many batches, one batch runs at the next other candidate;
+            after a probe that lost by more than 20% the wait doubles, up to 8x.
         margin: a candidate replaces the current count only when its recent time per
             batch is at least this fraction lower (hysteresis against noise).
-        skip: first batches not measured (their updates allocate workspaces).
+        skip: first batches not measured (the first updates allocate their workspaces).
 
     Register :meth:`start` at the Trainer's ``"pre_optim_steps"`` and :meth:`stop`
     at ``"post_steps"`` (:meth:`register` does both).
     """
 
-    def __init__(self, choices: Sequence[int], *, probe_every: int = 50, margin: float = 0.05, skip: int = 2) -> None:
+    def __init__(self, choices: Sequence[int], *, probe_every: int = 50, margin: float = 0.05, skip: int = 1) -> None:
         if not choices or any(int(n) < 1 for n in choices):
             raise ValueError(f"choices must be thread counts >= 1, got {list(choices)}")
         self.choices = tuple(dict.fromkeys(int(n) for n in choices))
@@ -96,6 +97,7 @@ class ThreadGovernor:
         self.batches = 0
         self._probes = 0
         self._probe_at = skip + 1  # the first measured batch tries the other count
+        self._interval = self.probe_every  # batches to the next probe
         self._running: int | None = None
         self._t0 = 0.0
         torch.set_num_threads(self.current)
@@ -122,7 +124,7 @@ class ThreadGovernor:
             others = [c for c in self.choices if c != self.current]
             n = others[self._probes % len(others)]
             self._probes += 1
-            self._probe_at = self.batches + self.probe_every
+            self._probe_at = self.batches + self._interval
         if n != torch.get_num_threads():
             torch.set_num_threads(n)
         self._running, self._t0 = n, time.perf_counter()
@@ -135,12 +137,17 @@ class ThreadGovernor:
         if self.batches <= self.skip:
             return
         old = self.seconds.get(n)
-        if n == self.current and old is not None:
-            if dt > 1.5 * old:  # the machine got busier: try the other count at the next batch
-                self._probe_at = self.batches + 1
-            self.seconds[n] = 0.8 * old + 0.2 * dt
+        if n == self.current:
+            if old is not None and dt > 1.5 * old:  # the machine got busier: try the other count next
+                self._probe_at, self._interval = self.batches + 1, self.probe_every
+            self.seconds[n] = dt if old is None else 0.8 * old + 0.2 * dt
         else:  # a probe: the fresh figure replaces one from long ago
             self.seconds[n] = dt
+            mine = self.seconds.get(self.current)
+            # A probe that lost by far makes the next one wait longer (up to 8x): probes cost.
+            far = mine is not None and dt > 1.2 * mine
+            self._interval = min(2 * self._interval, 8 * self.probe_every) if far else self.probe_every
+            self._probe_at = self.batches + self._interval
         best = min(self.seconds, key=self.seconds.__getitem__)
         if best != self.current and self.seconds[best] < (1 - self.margin) * self.seconds.get(self.current, 0.0):
             self.current = best

@@ -39,7 +39,16 @@ def test_keeps_the_faster_count_and_probes_the_other(monkeypatch):
     gov = ThreadGovernor((2, 1), probe_every=10)
     used = [clock.run_batch(gov) for _ in range(100)]
     assert gov.current == 2
-    assert used.count(1) == 10  # one probe every 10 batches after the 2 skipped ones
+    # Probes at batches 2 and 12, then, each losing by 3x, after 20 and 40 more batches.
+    assert [i + 1 for i, n in enumerate(used) if n == 1] == [2, 12, 32, 72]
+
+
+def test_a_close_race_is_probed_every_probe_every_batches(monkeypatch):
+    clock = FakeClock({2: 0.010, 1: 0.0109})
+    monkeypatch.setattr(threads_mod.time, "perf_counter", clock)
+    gov = ThreadGovernor((2, 1), probe_every=10)
+    used = [clock.run_batch(gov) for _ in range(100)]
+    assert gov.current == 2 and used.count(1) == 10
 
 
 def test_switches_when_a_core_gets_busy_and_back_when_it_frees(monkeypatch):
