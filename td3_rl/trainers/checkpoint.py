@@ -46,7 +46,9 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import errno
 import random
 import re
 import shutil
@@ -183,9 +185,8 @@ def save_checkpoint(
         with atomic_write(path) as f:
             torch.save(payload, f)
     except (OSError, RuntimeError) as err:  # a full disk is a RuntimeError inside torch's zip writer
-        detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointWriteError(
-            f"could not write checkpoint {path} ({detail}); the earlier checkpoints are untouched"
+            f"could not write checkpoint {path} ({write_failure(err, folder)}); the earlier checkpoints are untouched"
         ) from err
     # Rotate only once the new file is in place: a failure above keeps the old ones.
     for old in list_checkpoints(run_dir, kind)[:-keep]:
@@ -568,6 +569,23 @@ def actor_from_payload(payload: dict[str, Any], actor: TensorDictModule | None =
 BEST = "best.pt"  # checkpoints/best.pt: not a step_*.pt name, so rotation never deletes it
 
 
+def write_failure(err: BaseException, folder: Path) -> str:
+    """Why a checkpoint write failed, in words: torch's zip writer reports a full disk as a bare
+    ``RuntimeError`` ("[enforce fail at inline_container.cc] ... unexpected pos"), so the free
+    space of ``folder`` decides whether to say "no space left on device".
+    """
+    text = str(err).strip()
+    if isinstance(err, OSError) and err.errno == errno.ENOSPC:
+        return f"no space left on device in {folder}"
+    if isinstance(err, RuntimeError) and ("unexpected pos" in text or "failed writing" in text):
+        with contextlib.suppress(OSError):
+            free = shutil.disk_usage(folder).free
+            if free < 64 * 2**20:
+                return f"no space left on device in {folder}: {free // 2**10} KiB free"
+        return "the write stopped part-way (a full disk or quota is the usual cause)"
+    return text.splitlines()[0] if text else type(err).__name__
+
+
 def save_best(run_dir: str | Path, payload: dict[str, Any]) -> Path:
     """Atomically write ``payload`` as the run's best-by-evaluation checkpoint (``checkpoints/best.pt``).
 
@@ -582,5 +600,7 @@ def save_best(run_dir: str | Path, payload: dict[str, Any]) -> Path:
         with atomic_write(path) as f:
             torch.save(payload, f)
     except (OSError, RuntimeError) as err:
-        raise CheckpointWriteError(f"could not write the best checkpoint {path} ({err})") from err
+        raise CheckpointWriteError(
+            f"could not write the best checkpoint {path} ({write_failure(err, path.parent)})"
+        ) from err
     return path

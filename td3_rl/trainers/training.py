@@ -264,12 +264,19 @@ def _where_it_stopped(trainer: Trainer, run: TD3Run, stop: GracefulStop) -> Iter
     try:
         yield
     except (NonFiniteLossError, DivergenceError) as err:
-        resume = (
-            f"td3-rl train --run-dir {run.run_dir} --resume --from {Path(run.last_checkpoint).stem} "
-            "--override lr_critic=... (or another setting)"
-            if run.last_checkpoint
-            else "a new start in the same folder begins at step 0"
-        )
+        if not run.last_checkpoint:
+            resume = "a new start in the same folder begins at step 0"
+        elif run.env_builder != ckpt.DEFAULT_ENV_BUILDER:  # the CLI cannot rebuild the user's env
+            resume = (
+                f"train(config.replace(resume=True, lr_critic=...), create_env_fn=..., "
+                f"checkpoint={str(run.last_checkpoint)!r}, allow_changes=['lr_critic']) from Python, "
+                "with the same env factory and networks as this run"
+            )
+        else:
+            resume = (
+                f"td3-rl train --run-dir {run.run_dir} --resume --from {Path(run.last_checkpoint).stem} "
+                "--override lr_critic=... (or another setting)"
+            )
         raise type(err)(
             f"{err}. Training stopped at env step {trainer.collected_frames}; the last good checkpoint is "
             f"{run.last_checkpoint or 'none (no checkpoint was written yet)'}; continue with changed settings: "

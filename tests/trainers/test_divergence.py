@@ -12,7 +12,7 @@ import td3_rl.trainers.checkpoint as ck
 from td3_rl.cli import main
 from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.health import DivergenceError, find_divergence
-from td3_rl.trainers.hook import DelayedUpdateHook
+from td3_rl.trainers.hook import DelayedUpdateHook, NonFiniteLossError
 from td3_rl.trainers.training import ConfigMismatchError, train
 
 ARGS = ["--task", "Pendulum-v1", "--init-random-steps", "100", "--frames-per-batch", "50"]
@@ -64,12 +64,10 @@ def test_a_huge_learning_rate_stops_naming_the_last_good_checkpoint_then_resumes
     names = [p.name for p in ck.list_checkpoints(run_dir)]
     assert names == ["step_000000100.pt", "step_000000200.pt"]  # nothing after the divergence, nothing rotated
     assert all(_all_finite_and_sane(ck.load_checkpoint(p)) for p in ck.list_checkpoints(run_dir))
-    # config.json now says lr 1e6: a plain resume is refused rather than silently diverging again.
-    assert main(["train", "--run-dir", str(run_dir), "--resume", "--total-steps", "400"]) == 2
-    assert "--override lr_critic=VALUE" in capsys.readouterr().err
-    # Back to the checkpoint's own setting: the continuation is the uninterrupted run, bit for bit.
-    argv = ["train", "--run-dir", str(run_dir), "--resume", "--from", "step_000000200", "--total-steps", "400"]
-    assert main([*argv, "--override", "lr_critic=1e-3"]) == 0
+    # No checkpoint holds lr 1e6, so config.json still has the checkpoint's lr: a plain resume
+    # continues with the run's own settings, and the continuation is the uninterrupted run, bit for bit.
+    assert TD3Config.load(run_dir / "config.json").lr_critic == 1e-3
+    assert main(["train", "--run-dir", str(run_dir), "--resume", "--total-steps", "400"]) == 0
     mine, ref = ck.load_latest(run_dir), ck.load_latest(runs["reference"])
     assert all(torch.equal(mine["loss"][k], ref["loss"][k]) for k in ref["loss"])
     assert (run_dir / "evaluations.csv").read_bytes() == (runs["reference"] / "evaluations.csv").read_bytes()
@@ -117,3 +115,22 @@ def test_find_divergence_names_the_tensor():
         net[1].bias.fill_(float("nan"))
     assert find_divergence(net) == "1.bias holds nan (limit 1e+06)"
     assert find_divergence(torch.nn.Linear(2, 2), limit=1e-6).startswith("weight holds a value of magnitude")
+
+
+def test_a_python_run_with_its_own_env_is_told_the_python_call_that_resumes_it(tmp_path):
+    """The CLI cannot rebuild a create_env_fn run's env, so the hint names the Python call."""
+    from td3_rl.envs.tasks import make_env
+
+    def env_fn():
+        return make_env("Pendulum-v1")
+
+    fields = dict(task="Pendulum-v1", init_random_steps=100, frames_per_batch=50, hidden_sizes=(16, 16))
+    fields.update(batch_size=16, buffer_size=1000, eval_every=100, eval_episodes=1, checkpoint_every=100)
+    cfg = TD3Config(**fields, total_steps=200, threads=1, progress=False, run_dir=str(tmp_path / "run"))
+    train(cfg, create_env_fn=env_fn)
+    again = cfg.replace(resume=True, total_steps=400, lr_critic=1e6)
+    with pytest.raises((DivergenceError, NonFiniteLossError)) as err:
+        train(again, create_env_fn=env_fn, allow_changes=["lr_critic"])
+    text = str(err.value)
+    assert "train(config.replace(resume=True" in text and "create_env_fn=" in text, text
+    assert "td3-rl train" not in text
