@@ -161,7 +161,10 @@ def test_a_full_disk_stops_the_run_keeping_its_checkpoints(tmp_path):
     """A checkpoint that does not fit: one error naming the last checkpoint, nothing half-written."""
     point = _mount(tmp_path, "size=256k")
     try:
-        with pytest.raises(ck.CheckpointWriteError, match=r"could not write checkpoint .*no space left on device.*the last checkpoint is"):
+        with pytest.raises(
+            ck.CheckpointWriteError,
+            match=r"could not write checkpoint .*no space left on device.*the last checkpoint is",
+        ):
             # The buffer makes the later checkpoints too big for the file system.
             train(_cfg(point / "run", total_steps=1000, buffer_size=2000, checkpoint_every=50))
         files = ck.list_checkpoints(point / "run")
