@@ -149,7 +149,7 @@ def test_config_errors_touch_nothing(tmp_path):
 
 
 def test_logger_package_missing(tmp_path, monkeypatch):
-    import td3_rl.trainers.assembly as tr
+    import td3_rl.trainers.loggers as tr
 
     real = tr.importlib.util.find_spec
     monkeypatch.setattr(tr.importlib.util, "find_spec", lambda name: None if name == "wandb" else real(name))
