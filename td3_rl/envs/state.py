@@ -89,11 +89,7 @@ def env_state(env: EnvBase, carrier: TensorDict | None = None) -> dict[str, Any]
         for layer in _layers(gym_env):
             attrs = {k: _plain(v) for k, v in vars(layer).items() if k != "env"}
             layers.append({"class": type(layer).__name__, "attrs": {k: v for k, v in attrs.items() if v is not ...}})
-        return {
-            "exact": True,
-            "layers": layers,
-            "carrier": None if carrier is None else carrier.to_dict(),
-        }
+        return {"exact": True, "layers": layers, "carrier": None if carrier is None else carrier.to_dict()}
     rng = getattr(unwrapped, "np_random", None)
     return {"exact": False, "np_random": None if rng is None else rng.bit_generator.state}
 

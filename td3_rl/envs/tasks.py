@@ -1,22 +1,14 @@
 """The task table (PyBullet and MuJoCo) and :func:`make_env`.
 
-:data:`TASKS` maps a short task name (``"halfcheetah"``) to its gymnasium id,
-its observation and action sizes and a few notes; :func:`make_env` turns a task
-name, or any registered gymnasium id with a continuous action space, into a
-TorchRL env with the transforms every part of td3_rl expects::
+:data:`TASKS` maps a short task name to its gymnasium id, sizes and notes;
+:func:`make_env` turns a task name, or any registered gymnasium id with a
+continuous action space, into ``TransformedEnv(GymWrapper(env), Compose([DoubleToFloat]
+(float64 specs only), StepCounter, RewardSum, InitTracker))``. Time limits arrive as
+``truncated``, never ``terminated``, so the TD3 target bootstraps through them.
 
-    TransformedEnv(GymWrapper(gymnasium env),
-                   Compose([DoubleToFloat]  (only if some spec is float64),
-                           StepCounter, RewardSum, InitTracker))
-
-Time limits come from gymnasium's ``TimeLimit`` and arrive as ``truncated``,
-never as ``terminated``, so the TD3 target bootstraps through them.
-
-Two suites (:data:`SUITES`) share the table: the eight PyBullet tasks (``"hopper"``,
-...; pybullet is a dependency on Python < 3.12) and the TD3 paper's own MuJoCo
-benchmark as gymnasium's v5 tasks (``"mujoco_hopper"``, ...; ``pip install
-'td3_rl[mujoco]'``). MuJoCo is also the route on Python >= 3.12, for which pybullet
-ships no wheel.
+Two suites (:data:`SUITES`): the eight PyBullet tasks (``"hopper"``, ...; pybullet has
+no wheel for Python >= 3.12) and the TD3 paper's MuJoCo benchmark as gymnasium's v5
+tasks (``"mujoco_hopper"``, ...; ``pip install 'td3_rl[mujoco]'``).
 
 Example:
     >>> from td3_rl.envs.tasks import TASKS, make_env
@@ -80,13 +72,12 @@ class TaskSpec:
     Attributes:
         name: short name used on the command line and in run folders.
         env_id: the gymnasium id (PyBullet's are registered by ``pybullet_envs_gymnasium``).
-        obs_dim: size of the flat observation vector.
-        act_dim: size of the action vector.
+        obs_dim, act_dim: sizes of the observation and action vectors.
         max_episode_steps: the registered time limit (reported as truncation).
-        init_random_steps: suggested steps of uniform random actions before the
-            policy acts (TD3 paper: 1e4 for HalfCheetah and Ant, 1e3 otherwise).
+        init_random_steps: suggested uniform random steps before the policy acts
+            (TD3 paper: 1e4 for HalfCheetah and Ant, 1e3 otherwise).
         notes: anything a user should know about the task.
-        suite: ``"pybullet"`` or ``"mujoco"`` (needs ``pip install 'td3_rl[mujoco]'``).
+        suite: ``"pybullet"`` or ``"mujoco"``.
         action_bound: every action lies in ``[-action_bound, action_bound]``.
     """
 
@@ -101,17 +92,12 @@ class TaskSpec:
     action_bound: float = 1.0
 
 
+_NEVER_TERMINATES = "Never terminates; every episode ends by the 1000-step time limit."
+_BALANCED = "Reward 1 per balanced step: the maximum return is 1000."
 TASKS: dict[str, TaskSpec] = {
     t.name: t
     for t in (
-        TaskSpec(
-            "halfcheetah",
-            "HalfCheetahBulletEnv-v0",
-            26,
-            6,
-            init_random_steps=10_000,
-            notes="Never terminates; every episode ends by the 1000-step time limit.",
-        ),
+        TaskSpec("halfcheetah", "HalfCheetahBulletEnv-v0", 26, 6, init_random_steps=10_000, notes=_NEVER_TERMINATES),
         TaskSpec("ant", "AntBulletEnv-v0", 28, 8, init_random_steps=10_000, notes="Terminates when the torso falls."),
         TaskSpec("walker2d", "Walker2DBulletEnv-v0", 22, 6, notes="Terminates when the walker falls."),
         TaskSpec(
@@ -126,13 +112,7 @@ TASKS: dict[str, TaskSpec] = {
             init_random_steps=10_000,
             notes="Hardest task; needs long runs (several million steps).",
         ),
-        TaskSpec(
-            "inverted_pendulum",
-            "InvertedPendulumBulletEnv-v0",
-            5,
-            1,
-            notes="Reward 1 per balanced step: the maximum return is 1000.",
-        ),
+        TaskSpec("inverted_pendulum", "InvertedPendulumBulletEnv-v0", 5, 1, notes=_BALANCED),
         TaskSpec(
             "inverted_double_pendulum",
             "InvertedDoublePendulumBulletEnv-v0",
@@ -155,7 +135,7 @@ TASKS: dict[str, TaskSpec] = {
             17,
             6,
             init_random_steps=10_000,
-            notes="Never terminates; every episode ends by the 1000-step time limit.",
+            notes=_NEVER_TERMINATES,
             suite="mujoco",
         ),
         TaskSpec(
@@ -164,8 +144,8 @@ TASKS: dict[str, TaskSpec] = {
             105,
             8,
             init_random_steps=10_000,
-            notes="Terminates when the torso leaves its healthy height; the observation includes contact forces.",
             suite="mujoco",
+            notes="Terminates when the torso leaves its healthy height; the observation includes contact forces.",
         ),
         TaskSpec("mujoco_walker2d", "Walker2d-v5", 17, 6, notes="Terminates when the walker falls.", suite="mujoco"),
         TaskSpec("mujoco_hopper", "Hopper-v5", 11, 3, notes="Terminates when the hopper falls.", suite="mujoco"),
@@ -176,26 +156,26 @@ TASKS: dict[str, TaskSpec] = {
             348,
             17,
             init_random_steps=10_000,
-            notes="Hardest task; needs long runs. Actions lie in [-0.4, 0.4].",
             suite="mujoco",
             action_bound=0.4,
+            notes="Hardest task; needs long runs. Actions lie in [-0.4, 0.4].",
         ),
         TaskSpec(
             "mujoco_inverted_pendulum",
             "InvertedPendulum-v5",
             4,
             1,
-            notes="Reward 1 per balanced step: the maximum return is 1000. Actions lie in [-3, 3].",
             suite="mujoco",
             action_bound=3.0,
+            notes=f"{_BALANCED} Actions lie in [-3, 3].",
         ),
         TaskSpec(
             "mujoco_inverted_double_pendulum",
             "InvertedDoublePendulum-v5",
             9,
             1,
-            notes="Terminates when the tip of the second pole falls below 1 m.",
             suite="mujoco",
+            notes="Terminates when the tip of the second pole falls below 1 m.",
         ),
         TaskSpec(
             "mujoco_reacher",
@@ -203,8 +183,8 @@ TASKS: dict[str, TaskSpec] = {
             10,
             2,
             max_episode_steps=50,
-            notes="50-step time limit; never terminates.",
             suite="mujoco",
+            notes="50-step time limit; never terminates.",
         ),
     )
 }
@@ -222,10 +202,8 @@ def find_task(task: str) -> TaskSpec | None:
     return next((t for t in TASKS.values() if t.env_id == task), None)
 
 
-# --------------------------------------------------------------------------
 # Quiet pybullet: its C library writes "pybullet build time: ..." to fd 2 when
 # imported and "argv[0]=" (twice) to fd 1 when an env connects to its server.
-# --------------------------------------------------------------------------
 def _libc_fflush() -> None:
     """Flush C stdio buffers so buffered pybullet text lands while the fds point at /dev/null."""
     try:
@@ -236,13 +214,11 @@ def _libc_fflush() -> None:
 
 @contextlib.contextmanager
 def _quiet_fds(*fds: int) -> Iterator[None]:
-    """Point the given file descriptors (1 = stdout, 2 = stderr) at /dev/null in the block.
+    """Point file descriptors (1 = stdout, 2 = stderr) at /dev/null in the block.
 
-    C code writes to fd 1 and 2 whatever ``sys.stdout`` is (pytest swaps
-    ``sys.stdout`` for an object whose ``fileno()`` raises), so the redirect targets
-    the descriptors themselves. A descriptor that cannot be duplicated (closed,
-    sandboxed) is left alone. Other threads' output is lost while the block runs,
-    so keep blocks short.
+    The descriptors themselves, since C code writes to them whatever ``sys.stdout``
+    is; one that cannot be duplicated is left alone. Other threads' output is lost
+    meanwhile, so keep blocks short.
     """
     for stream in (sys.stdout, sys.stderr):
         try:
@@ -270,11 +246,7 @@ def _quiet_fds(*fds: int) -> Iterator[None]:
 
 
 class _QuietConnect(gym.Wrapper):
-    """Silence the reset that makes a pybullet env connect to its physics server.
-
-    pybullet envs connect lazily, on their first ``reset``, which may happen far
-    from :func:`make_env` (in a collector, in a worker process).
-    """
+    """Silence the first ``reset``, where a pybullet env connects to its physics server."""
 
     def reset(self, **kwargs):  # type: ignore[override]
         if getattr(self.env.unwrapped, "physicsClientId", 0) < 0:
@@ -284,12 +256,10 @@ class _QuietConnect(gym.Wrapper):
 
 
 def register_pybullet() -> None:
-    """Register the PyBullet tasks with gymnasium (idempotent, quiet).
+    """Register the PyBullet tasks with gymnasium (idempotent, quiet; a no-op without pybullet).
 
-    ``pybullet_envs_gymnasium`` registers its ids as an import side effect; every
-    process that builds an env (ParallelEnv workers included) must run this, which
-    :func:`make_env` does. The old gym-based ``pybullet_envs`` is never imported.
-    Without pybullet (Python >= 3.12, where it has no wheel) there is nothing to register.
+    Every process that builds an env (ParallelEnv workers included) must run this,
+    which :func:`make_env` does.
     """
     if "pybullet_envs_gymnasium" in sys.modules or not pybullet_available():
         return
@@ -334,8 +304,7 @@ def resolve_env_id(task: str) -> str:
 
 
 def _did_you_mean(task: str) -> str:
-    """``" (did you mean 'hopper'?)"`` for a name close to a task name or, failing that, to a
-    registered gymnasium id (in any case); ``""`` when nothing is close.
+    """``" (did you mean 'hopper'?)"`` for a name close to a task name or else a gymnasium id.
 
     Example:
         >>> _did_you_mean("Hoper"), _did_you_mean("pendulum-v1"), _did_you_mean("xyz")
@@ -349,11 +318,8 @@ def _did_you_mean(task: str) -> str:
     return ""
 
 
-# --------------------------------------------------------------------------
-# MuJoCo: a missing package is a one-line error; its C warnings become Python
-# warnings (it would write them to stderr and to MUJOCO_LOG.TXT in the working
-# folder); headless Linux renders through EGL.
-# --------------------------------------------------------------------------
+# MuJoCo: its C warnings become Python warnings (not stderr and MUJOCO_LOG.TXT);
+# headless Linux renders through EGL.
 # A deprecation inside gymnasium's own model files (HalfCheetah): nothing a user can act on.
 _IGNORED_MUJOCO_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
 
@@ -402,26 +368,17 @@ def make_env(
     """Build the TorchRL env of a task, with td3_rl's standard transforms.
 
     Args:
-        task: a name from :data:`TASKS` (``"hopper"``, ``"mujoco_hopper"``) or any
-            registered gymnasium id with a continuous ``Box`` action space (``"Pendulum-v1"``).
+        task: a name from :data:`TASKS` or a registered gymnasium id with a continuous ``Box`` action space.
         seed: seed of the env (``None`` leaves it unseeded).
         device: device of the env's output tensors.
-        from_pixels: add the rendered RGB frame as ``"pixels"`` to every observation.
-        pixels_only: with ``from_pixels``, drop the state observation.
+        from_pixels: add the rendered RGB frame as ``"pixels"``; ``pixels_only`` drops the state.
         max_episode_steps: override the registered time limit (still a truncation).
-        render: create the env with ``render_mode="rgb_array"`` so that
-            :func:`render_frame` can grab frames (for videos) without putting them
-            in the observation.
-
-    Returns:
-        ``TransformedEnv(GymWrapper(...), Compose(...))`` with ``step_count``,
-        ``episode_reward`` and ``is_init`` entries; float64 specs cast to float32.
+        render: ``render_mode="rgb_array"``, for :func:`render_frame` (videos).
 
     Raises:
-        ValueError: unknown task, an action space that is not continuous, or a negative seed.
+        ValueError: unknown task, a non-continuous action space, or a negative seed.
         TypeError: a seed that is not an integer.
-        ImportError: the task needs a package that is not installed (MuJoCo, or
-            pygame to render a classic-control task).
+        ImportError: a package the task needs is not installed.
 
     Example:
         >>> from torchrl.envs.utils import check_env_specs
@@ -479,15 +436,11 @@ def _check_seed(seed: object) -> None:
 
 
 def render_frame(env: EnvBase) -> np.ndarray:
-    """An RGB frame (``H x W x 3`` uint8) of the current state of an env from :func:`make_env`.
-
-    The env must have been made with ``render=True`` or ``from_pixels=True``.
-    PyBullet renders in software when headless (no display needed), MuJoCo through
-    EGL, gymnasium's classic-control tasks through pygame (``pip install pygame-ce``).
+    """An RGB frame (``H x W x 3`` uint8) of an env made with ``render=True`` or ``from_pixels=True``.
 
     Raises:
         ValueError: the env was not made to render.
-        ImportError: the renderer's package is not installed (pygame for classic control).
+        ImportError: the renderer's package is not installed (pygame-ce for classic control).
 
     Example:
         >>> env = make_env("reacher", render=True)
