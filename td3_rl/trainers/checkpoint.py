@@ -1,29 +1,12 @@
-"""Checkpoints of a TD3 run: atomic writes, rotation, verification, resume and policy loading.
+"""Checkpoints of a TD3 run: atomic writes, rotation, verification and loading.
 
-A checkpoint is one ``torch.save`` file in ``<run_dir>/checkpoints/`` holding a
-dict (see :func:`make_payload`): the loss module's state (online *and* target
-networks), the hook's state (delay counter and both optimizers), the collector's
-and trainer's frame counters, the config, the RNG states of torch, numpy and
-``random``, what is needed to rebuild the actor on its own, and optionally the
-replay buffer. Three kinds share the folder:
-
-* ``step_<N>.pt``, written on the checkpoint schedule and at the end; the newest
-  ``keep`` stay (rotation);
-* ``interrupt_step_<N>.pt``, written when SIGINT/SIGTERM stopped the run at a
-  batch boundary. Rotation of the periodic ones never counts or deletes them;
-  they are deleted once a newer periodic checkpoint supersedes them;
-* ``best.pt``, the state at the best evaluation so far (:func:`save_best`), never
-  rotated; :func:`td3_rl.trainers.policy.load_policy` loads it with ``which="best"``.
-
-Writes go to a temporary file in the same folder, are flushed to disk, then
-``os.replace``-d into place (:mod:`td3_rl.run_folder.atomic`), so a crash never
-leaves a half-written checkpoint under a checkpoint's name; older checkpoints are
-deleted only after the new one is in place. On load, every entry of the file is
-checked against the CRC-32 its zip container records (``torch.load`` alone does
-not), so a flipped byte is caught; :func:`load_latest` then says so in one
-warning and falls back on the previous good checkpoint. Files are read with
-``weights_only=True``: a foreign or tampered file cannot run code, it raises
-:class:`CheckpointError`.
+A checkpoint is one ``torch.save`` dict (:func:`make_payload`) in ``<run_dir>/checkpoints/``:
+``step_<N>.pt`` on the schedule and at the end (the newest ``keep`` stay),
+``interrupt_step_<N>.pt`` when a signal stopped the run (deleted once a newer periodic
+one supersedes it), and ``best.pt``, the state at the best evaluation (never rotated).
+Writes are atomic (:mod:`td3_rl.run_folder.atomic`); loads check every zip entry's
+CRC-32 and use ``weights_only=True``; :func:`load_latest` falls back past a damaged
+file with one warning (docs/reliability.md).
 
 Example:
     >>> import tempfile, warnings
@@ -68,6 +51,7 @@ __all__ = [
     "FORMAT",
     "VERSION",
     "KINDS",
+    "BEST",
     "CheckpointError",
     "CheckpointWriteError",
     "CheckpointWarning",
@@ -76,16 +60,14 @@ __all__ = [
     "checkpoint_step_of",
     "list_checkpoints",
     "save_checkpoint",
+    "save_best",
     "verify_checkpoint",
     "load_checkpoint",
     "load_latest",
     "find_checkpoint",
     "set_aside_newer",
     "load_policy",
-    "actor_from_payload",
     "env_builder_of",
-    "BEST",
-    "save_best",
     "make_payload",
     "rng_state",
     "set_rng_state",
@@ -93,14 +75,16 @@ __all__ = [
     "load_buffer_state",
 ]
 
-# The payload tag of every checkpoint: a file-format constant, kept as the first release wrote
-# it so that runs saved before the package was laid out by tier still load.
+# The payload tag of every checkpoint, as the first release wrote it: older runs still load.
 FORMAT = "td3_rl.checkpoint"
 VERSION = 1
 KINDS = ("periodic", "interrupt")
+BEST = "best.pt"  # not a step_*.pt name, so rotation never deletes it
+ABANDONED = "abandoned"  # checkpoints/abandoned/: newer checkpoints set aside by a resume from an older one
+DEFAULT_ACTOR_BUILDER = "td3_rl.make_actor"  # the payload's "actor_builder" when td3_rl built the actor
+DEFAULT_ENV_BUILDER = "td3_rl.make_env"  # its "env_builder" when the run trained on make_env(config.task)
 _PREFIX = {"periodic": "step_", "interrupt": "interrupt_step_"}
 _NAME = re.compile(r"^(interrupt_)?step_(\d+)\.pt$")
-ABANDONED = "abandoned"  # checkpoints/abandoned/: newer checkpoints set aside by a resume from an older one
 
 
 class CheckpointError(TD3RLError, RuntimeError):
@@ -135,25 +119,43 @@ def checkpoint_step_of(path: str | Path) -> int | None:
 
 
 def list_checkpoints(run_dir: str | Path, kind: str | None = None) -> list[Path]:
-    """The run's checkpoint files, oldest (lowest step) first; temp files are ignored.
-
-    Args:
-        run_dir: the run folder.
-        kind: ``"periodic"`` or ``"interrupt"`` for one kind; ``None`` for both (at one
-            step a periodic checkpoint sorts before an interrupt one).
-    """
+    """The run's checkpoints of ``kind`` (``None``: both), lowest step first; at one step a
+    periodic checkpoint sorts before an interrupt one. Temp files are ignored."""
     folder = checkpoint_dir(run_dir)
     if not folder.is_dir():
         return []
     found = []
     for p in folder.iterdir():
         m = _NAME.match(p.name)
-        if not m or not p.is_file():
-            continue
-        this = "interrupt" if m.group(1) else "periodic"
-        if kind is None or kind == this:
+        this = "interrupt" if m and m.group(1) else "periodic"
+        if m and p.is_file() and kind in (None, this):
             found.append((int(m.group(2)), this == "interrupt", p))
     return [p for *_, p in sorted(found)]
+
+
+def _write(path: Path, payload: dict[str, Any], what: str, kept: str) -> None:
+    """``torch.save`` to ``path`` atomically, or raise :class:`CheckpointWriteError` saying why."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_write(path) as f:
+            torch.save(payload, f)
+    except (OSError, RuntimeError) as err:  # a full disk is a RuntimeError inside torch's zip writer
+        raise CheckpointWriteError(f"could not write {what} {path} ({_write_failure(err, path.parent)}){kept}") from err
+
+
+def _write_failure(err: BaseException, folder: Path) -> str:
+    """Why a write failed, in words. Torch's zip writer reports a full disk as a bare
+    ``RuntimeError`` ("... unexpected pos"), so the free space of ``folder`` decides."""
+    text = str(err).strip()
+    if isinstance(err, OSError) and err.errno == errno.ENOSPC:
+        return f"no space left on device in {folder}"
+    if isinstance(err, RuntimeError) and ("unexpected pos" in text or "failed writing" in text):
+        with contextlib.suppress(OSError):
+            free = shutil.disk_usage(folder).free
+            if free < 64 * 2**20:
+                return f"no space left on device in {folder}: {free // 2**10} KiB free"
+        return "the write stopped part-way (a full disk or quota is the usual cause)"
+    return text.splitlines()[0] if text else type(err).__name__
 
 
 def save_checkpoint(
@@ -162,32 +164,17 @@ def save_checkpoint(
     """Atomically write ``payload`` as the checkpoint of ``step``, then rotate.
 
     Args:
-        run_dir: the run folder; ``checkpoints/`` is created inside.
-        payload: the dict to save (see :func:`make_payload`).
-        step: env steps so far; names the file.
-        keep: how many of the newest checkpoints of this kind to keep (>= 1).
-        kind: ``"periodic"`` (the schedule, the end) or ``"interrupt"`` (a signal).
-            Writing a periodic one also deletes the interrupt checkpoints it supersedes.
-
-    Returns:
-        The path written.
+        keep: how many of the newest checkpoints of this kind stay (>= 1).
+        kind: ``"periodic"`` or ``"interrupt"``; a periodic one also deletes the
+            interrupt checkpoints it supersedes.
 
     Raises:
-        CheckpointWriteError: the file could not be written; the existing
-            checkpoints are untouched.
+        CheckpointWriteError: the file could not be written; the existing checkpoints are untouched.
     """
     if keep < 1:
         raise ValueError(f"keep must be >= 1, got {keep}")
-    folder = checkpoint_dir(run_dir)
-    path = folder / checkpoint_name(step, kind)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with atomic_write(path) as f:
-            torch.save(payload, f)
-    except (OSError, RuntimeError) as err:  # a full disk is a RuntimeError inside torch's zip writer
-        raise CheckpointWriteError(
-            f"could not write checkpoint {path} ({write_failure(err, folder)}); the earlier checkpoints are untouched"
-        ) from err
+    path = checkpoint_dir(run_dir) / checkpoint_name(step, kind)
+    _write(path, payload, "checkpoint", "; the earlier checkpoints are untouched")
     # Rotate only once the new file is in place: a failure above keeps the old ones.
     for old in list_checkpoints(run_dir, kind)[:-keep]:
         if old != path:
@@ -199,13 +186,23 @@ def save_checkpoint(
     return path
 
 
+def save_best(run_dir: str | Path, payload: dict[str, Any]) -> Path:
+    """Atomically replace ``checkpoints/best.pt`` (the best evaluation's state) with ``payload``.
+
+    Raises:
+        CheckpointWriteError: the file could not be written; the previous best is untouched.
+    """
+    path = checkpoint_dir(run_dir) / BEST
+    _write(path, payload, "the best checkpoint", "")
+    return path
+
+
 def verify_checkpoint(path: str | Path) -> None:
     """Check every entry of a checkpoint file against the CRC-32 its zip records.
 
     Raises:
         CheckpointError: the file is not a zip (truncated, garbage) or an entry is damaged.
     """
-    path = Path(path)
     try:
         with zipfile.ZipFile(path) as z:
             bad = z.testzip()
@@ -216,7 +213,7 @@ def verify_checkpoint(path: str | Path) -> None:
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read, verify and validate one checkpoint file.
+    """Read, verify and validate one checkpoint file (``payload["path"]`` is set to it).
 
     Raises:
         FileNotFoundError: no such file.
@@ -248,13 +245,8 @@ def load_latest(
 ) -> dict[str, Any]:
     """The newest good checkpoint of a run folder (``payload["path"]`` says which).
 
-    A damaged newest checkpoint is reported in one :class:`CheckpointWarning` and
-    the previous one is tried, down to the oldest.
-
-    Args:
-        run_dir: the run folder.
-        map_location: where tensors are loaded.
-        fallback: ``False``: raise on a damaged newest checkpoint instead.
+    A damaged newest checkpoint is reported in one :class:`CheckpointWarning` and the
+    one before is tried, down to the oldest; ``fallback=False`` raises instead.
 
     Raises:
         FileNotFoundError: the folder does not exist or holds no checkpoint.
@@ -288,10 +280,8 @@ def load_latest(
 
 
 def find_checkpoint(run_dir: str | Path, which: str | int) -> Path:
-    """The checkpoint file of ``run_dir`` that ``which`` names.
-
-    ``which`` is a step (``300``), a name with or without zero padding and suffix
-    (``step_300``, ``interrupt_step_000000350.pt``) or a path to the file.
+    """The checkpoint of ``run_dir`` that ``which`` names: a step (``300``, either kind), a name
+    with or without padding and suffix (``step_300``, ``interrupt_step_000000350.pt``) or a path.
 
     Example:
         >>> import tempfile
@@ -321,19 +311,15 @@ def find_checkpoint(run_dir: str | Path, which: str | int) -> Path:
 
 
 def set_aside_newer(run_dir: str | Path, step: int) -> list[Path]:
-    """Move the checkpoints newer than ``step`` to ``checkpoints/abandoned/`` (a resume from an
-    older checkpoint starts a new branch: rotation must not keep the old branch's newer files)."""
+    """Move the checkpoints newer than ``step`` to ``checkpoints/abandoned/``: a resume from an
+    older checkpoint starts a new branch, which rotation must not mix with the old one."""
     moved = []
-    newer = [p for p in list_checkpoints(run_dir) if checkpoint_step_of(p) > step]
-    if newer:
-        folder = checkpoint_dir(run_dir) / ABANDONED
-        folder.mkdir(exist_ok=True)
-        for p in newer:
-            target = folder / p.name
-            if target.exists():
-                target.unlink()
-            shutil.move(str(p), str(target))
-            moved.append(target)
+    for p in [p for p in list_checkpoints(run_dir) if checkpoint_step_of(p) > step]:
+        target = checkpoint_dir(run_dir) / ABANDONED / p.name
+        target.parent.mkdir(exist_ok=True)
+        target.unlink(missing_ok=True)
+        shutil.move(str(p), str(target))
+        moved.append(target)
     return moved
 
 
@@ -342,16 +328,11 @@ def rng_state() -> dict[str, Any]:
     """The global RNG states of torch (CPU, and CUDA when in use), numpy and ``random``."""
     kind, keys, pos, has_gauss, cached = np.random.get_state()
     version, internal, gauss = random.getstate()
+    # Plain ints and lists: loadable with weights_only=True.
+    numpy_state = {"kind": kind, "keys": keys.tolist(), "pos": int(pos), "has_gauss": int(has_gauss)}
     state: dict[str, Any] = {
         "torch": torch.get_rng_state(),
-        # Plain ints and lists: loadable with weights_only=True.
-        "numpy": {
-            "kind": kind,
-            "keys": keys.tolist(),
-            "pos": int(pos),
-            "has_gauss": int(has_gauss),
-            "cached": float(cached),
-        },
+        "numpy": {**numpy_state, "cached": float(cached)},
         "python": {"version": version, "internal": list(internal), "gauss": gauss},
     }
     if torch.cuda.is_available() and torch.cuda.is_initialized():
@@ -372,8 +353,6 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 # --------------------------------------------------------------------------- replay buffer
 _TREES = ("_sum_tree", "_min_tree")
-
-
 _ROWS = "__rows__"  # marks a storage saved without its unwritten rows; holds the capacity
 
 
@@ -391,17 +370,14 @@ def _map_tensors(tree: Any, fn: Any) -> Any:
 def buffer_state(buffer: Any) -> dict[str, Any]:
     """``buffer.state_dict()`` in a form ``weights_only`` loading accepts, without unwritten rows.
 
-    A PrioritizedSampler's segment trees are C++ objects holding numpy arrays;
-    they are stored as a tensor of their leaf values instead. A storage that is not
-    full yet is stored as its written rows only (a 1M buffer after 100k steps
-    takes a tenth of the space); :func:`load_buffer_state` restores the capacity.
+    A PrioritizedSampler's segment trees (C++ objects) are stored as tensors of their
+    leaf values; a storage not full yet as its written rows only.
     """
     state = buffer.state_dict()
     sampler = state.get("_sampler")
     if isinstance(sampler, dict) and any(k in sampler for k in _TREES):
         sampler = dict(sampler)
-        capacity = int(buffer.sampler._max_capacity)
-        index = torch.arange(capacity)
+        index = torch.arange(int(buffer.sampler._max_capacity))
         for key in _TREES:
             if key in sampler and not isinstance(sampler[key], torch.Tensor):
                 sampler[key] = {"__leaf_values__": torch.as_tensor(sampler[key][index]).clone()}
@@ -432,14 +408,12 @@ def load_buffer_state(buffer: Any, state: dict[str, Any]) -> None:
     sampler = state.get("_sampler")
     if isinstance(sampler, dict) and any(isinstance(sampler.get(k), dict) for k in _TREES):
         sampler = dict(sampler)
-        index = None
         for key in _TREES:
             saved = sampler.get(key)
             if isinstance(saved, dict) and "__leaf_values__" in saved:
                 values = saved["__leaf_values__"]
                 tree = copy.deepcopy(getattr(buffer.sampler, key))  # a fresh tree of the right kind
-                index = torch.arange(values.numel())
-                tree[index] = values
+                tree[torch.arange(values.numel())] = values
                 sampler[key] = tree
         state = {**state, "_sampler": sampler}
     buffer.load_state_dict(state)
@@ -461,19 +435,15 @@ def make_payload(
     replay_buffer: Any | None = None,
     env: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Assemble the checkpoint dict of a run (RNG states are taken now).
+    """The checkpoint dict of a run; RNG states are taken now.
 
     Args:
-        step: env steps collected so far.
-        config: the run's :class:`~td3_rl.trainers.config.TD3Config`.
-        loss_module: the TD3 loss (online and target parameters).
-        hook: the :class:`~td3_rl.trainers.hook.DelayedUpdateHook` (counter, optimizers).
-        actor: the actor network alone (for :func:`load_policy`).
-        action_low, action_high, obs_dim: what rebuilds the actor without an env.
-        collector: a torchrl collector (frame counters, traj ids).
-        trainer: a torchrl Trainer (its frame and optimisation counters).
+        loss_module, hook: the TD3 loss (online and target networks) and its
+            :class:`~td3_rl.trainers.hook.DelayedUpdateHook` (counters, optimizers).
+        actor, action_low, action_high, obs_dim: what rebuilds the actor without an env.
+        collector, trainer: their frame counters, when given.
         replay_buffer: included when given (exact resume; large).
-        env: :func:`env_state` output.
+        env: :func:`td3_rl.envs.state.env_state` output.
     """
     return {
         "format": FORMAT,
@@ -499,24 +469,12 @@ def make_payload(
 
 
 def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> tuple[TensorDictModule, Any]:
-    """The trained actor of a run folder's newest checkpoint, and the run's config.
+    """``(actor, config)`` of a run folder's newest checkpoint, the actor in eval mode on ``device``
+    (:func:`td3_rl.trainers.policy.load_policy` gives a :class:`~td3_rl.trainers.policy.Policy`)."""
+    from td3_rl.trainers.policy import actor_from_payload
 
-    The actor is rebuilt from the config's ``hidden_sizes`` and the saved action
-    bounds and observation size, so no env is created. It is in eval mode; wrap it
-    in ``set_exploration_type(ExplorationType.DETERMINISTIC)`` or use it as is (it
-    has no noise module).
-
-    Raises:
-        FileNotFoundError: the folder does not exist or holds no checkpoint.
-        CheckpointError: the newest checkpoint is damaged, foreign, or its actor
-            does not fit the config.
-    """
     actor, config = actor_from_payload(load_latest(run_dir))
     return actor.to(device).eval(), config
-
-
-DEFAULT_ACTOR_BUILDER = "td3_rl.make_actor"  # checkpoints' "actor_builder" when td3_rl built the actor
-DEFAULT_ENV_BUILDER = "td3_rl.make_env"  # checkpoints' "env_builder" when the run trained on make_env(config.task)
 
 
 def env_builder_of(payload: dict[str, Any]) -> str:
@@ -527,80 +485,3 @@ def env_builder_of(payload: dict[str, Any]) -> str:
     ('my_envs.make', 'td3_rl.make_env')
     """
     return str((payload.get("policy") or {}).get("env_builder", DEFAULT_ENV_BUILDER))
-
-
-def actor_from_payload(payload: dict[str, Any], actor: TensorDictModule | None = None) -> tuple[TensorDictModule, Any]:
-    """The actor (on the CPU, in eval mode) and the config of a loaded checkpoint.
-
-    Args:
-        payload: a loaded checkpoint.
-        actor: a module to load the saved weights into; needed when the run built
-            its actor with its own ``actor_fn`` (otherwise it is rebuilt from the config).
-
-    Raises:
-        CheckpointError: the payload's actor does not fit its config (or ``actor``), or
-            the run's own actor builder is needed and no ``actor`` was given.
-    """
-    from torchrl.data import Bounded
-
-    from td3_rl.modules.networks import make_actor
-    from td3_rl.trainers.config import TD3Config
-
-    meta = payload.get("policy") or {}
-    builder = meta.get("actor_builder", DEFAULT_ACTOR_BUILDER)
-    if actor is None and builder != DEFAULT_ACTOR_BUILDER:
-        raise CheckpointError(
-            f"the actor of {payload.get('path')} was built by {builder} (actor_fn): build one the same way "
-            "and pass it, load_policy(run, actor=actor_fn(env, config))"
-        )
-    try:
-        config = TD3Config.from_dict(payload["config"])
-        if actor is None:
-            low, high = meta["action_low"], meta["action_high"]
-            spec = Bounded(low=low, high=high, shape=low.shape)
-            actor = make_actor(spec, int(meta["obs_dim"]), hidden_sizes=config.hidden_sizes)
-        actor.load_state_dict(meta["state_dict"])
-    except (KeyError, ValueError, RuntimeError, TypeError) as err:
-        raise CheckpointError(f"cannot rebuild the actor from {payload.get('path')}: {err}") from err
-    return actor.eval(), config
-
-
-# --------------------------------------------------------------------------- best
-BEST = "best.pt"  # checkpoints/best.pt: not a step_*.pt name, so rotation never deletes it
-
-
-def write_failure(err: BaseException, folder: Path) -> str:
-    """Why a checkpoint write failed, in words: torch's zip writer reports a full disk as a bare
-    ``RuntimeError`` ("[enforce fail at inline_container.cc] ... unexpected pos"), so the free
-    space of ``folder`` decides whether to say "no space left on device".
-    """
-    text = str(err).strip()
-    if isinstance(err, OSError) and err.errno == errno.ENOSPC:
-        return f"no space left on device in {folder}"
-    if isinstance(err, RuntimeError) and ("unexpected pos" in text or "failed writing" in text):
-        with contextlib.suppress(OSError):
-            free = shutil.disk_usage(folder).free
-            if free < 64 * 2**20:
-                return f"no space left on device in {folder}: {free // 2**10} KiB free"
-        return "the write stopped part-way (a full disk or quota is the usual cause)"
-    return text.splitlines()[0] if text else type(err).__name__
-
-
-def save_best(run_dir: str | Path, payload: dict[str, Any]) -> Path:
-    """Atomically write ``payload`` as the run's best-by-evaluation checkpoint (``checkpoints/best.pt``).
-
-    It replaces the previous best; the rotated ``step_*.pt`` checkpoints are untouched.
-
-    Raises:
-        CheckpointWriteError: the file could not be written; the previous best is untouched.
-    """
-    path = checkpoint_dir(run_dir) / BEST
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_write(path) as f:
-            torch.save(payload, f)
-    except (OSError, RuntimeError) as err:
-        raise CheckpointWriteError(
-            f"could not write the best checkpoint {path} ({write_failure(err, path.parent)})"
-        ) from err
-    return path

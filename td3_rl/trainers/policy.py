@@ -1,27 +1,10 @@
 """A trained policy in two lines: load a run's actor, act on numpy observations.
 
-:func:`load_policy` rebuilds the actor of one checkpoint of a run folder (the
-newest, the best by evaluation, or one you name) without creating an env, and
-wraps it in a :class:`Policy`::
-
-    policy = td3_rl.load_policy("runs/hopper/seed0")           # newest checkpoint
-    policy = td3_rl.load_policy("runs/hopper/seed0", "best")   # best evaluation so far
-    action = policy.predict(obs)                               # numpy in, numpy out
-
-``policy.module`` is the actor as a TensorDict module (for TorchRL code: rollouts,
-:func:`~td3_rl.trainers.evaluate.evaluate_policy`), ``policy.config`` the run's
-:class:`~td3_rl.trainers.config.TD3Config`. A policy unpacks as ``(module, config)``,
-what ``load_policy`` returned before it returned a :class:`Policy`.
-
-**The env's transforms.** The actor acts on observations as the run's env gave them,
-after its transforms. A run on ``make_env(task)`` has none that change values (its
-``DoubleToFloat`` is the float32 cast ``predict`` does), so raw observations are right.
-A run on a ``create_env_fn`` may have some (an ``ObservationNorm``): give that env,
-``load_policy(run, env=create_env_fn())``, and ``predict`` (and the program
-:func:`~td3_rl.trainers.export.export_policy` writes) applies its observation
-transforms to raw observations (:class:`ObservationTransform`; a transform it cannot
-carry is refused). Without it, such a policy takes transformed observations, and says
-so (``policy.input``, a warning when it is loaded).
+:func:`load_policy` rebuilds the actor of one checkpoint of a run folder (the newest,
+``"best"`` by evaluation, or one you name) without creating an env. The actor acts on
+observations after the env's transforms; for a ``create_env_fn`` run, pass one env of it
+(``env=create_env_fn()``) to apply its observation transforms to raw observations
+(:class:`ObservationTransform`; docs/trainer.md, "Your own env and networks").
 
 Example:
     >>> import tempfile
@@ -60,26 +43,15 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from td3_rl.trainers import checkpoint as ckpt
 from td3_rl.trainers.config import TD3Config
 
-__all__ = ["Policy", "ObservationTransform", "load_policy", "resolve_checkpoint", "CHECKPOINT_CHOICES"]
-
-CHECKPOINT_CHOICES = "latest, best, a step (300000) or a checkpoint file"
+__all__ = ["Policy", "ObservationTransform", "load_policy", "resolve_checkpoint", "actor_from_payload"]
 
 
 class ObservationTransform(torch.nn.Module):
     """An env's observation transforms as plain torch ops: raw observations in, the actor's input out.
 
-    Built by :meth:`from_env` from the ``TransformedEnv`` chain of an env, innermost
-    transform first. It carries what can be written as tensor arithmetic on the
-    actor's input key: ``ObservationNorm`` (its ``loc`` and ``scale`` as they are now,
-    the same float operations as TorchRL's) and dtype casts (``DoubleToFloat``; the input
-    is float32 anyway). Transforms that do not touch that key (``StepCounter``,
-    ``RewardSum``, ``InitTracker``, reward transforms) are irrelevant to the actor and
-    skipped; any other transform of it is refused, since the actor would silently get
-    other inputs.
-
-    Attributes:
-        descriptions: one line per carried transform, in order (``"ObservationNorm(loc=0.0,
-            scale=0.5, standard_normal=False)"``, ``"DoubleToFloat"``).
+    It carries ``ObservationNorm`` (its ``loc`` and ``scale`` as they are now, with TorchRL's
+    float operations) and dtype casts; transforms that leave the actor's input key alone are
+    skipped, any other transform of it is refused. ``descriptions`` names each carried one.
 
     Example:
         >>> from torchrl.envs import ObservationNorm
@@ -98,9 +70,9 @@ class ObservationTransform(torch.nn.Module):
         self._affine: list[int] = []  # which steps are affine, by buffer index
         for kind, value in steps:
             if kind == "affine":
-                mul, sub, div, add, text = value
+                *coefficients, text = value
                 i = len(self._affine)
-                for name, t in zip(("mul", "sub", "div", "add"), (mul, sub, div, add)):
+                for name, t in zip(("mul", "sub", "div", "add"), coefficients):
                     self.register_buffer(f"_{name}{i}", t.detach().to(torch.float32).clone())
                 self._affine.append(i)
                 self.descriptions.append(text)
@@ -118,11 +90,7 @@ class ObservationTransform(torch.nn.Module):
 
     @classmethod
     def from_env(cls, env: EnvBase, in_key: Any = "observation") -> ObservationTransform:
-        """The observation transforms ``env`` applies to ``in_key`` (what the actor reads).
-
-        Args:
-            env: one env as the run's ``create_env_fn`` builds it (not a batched env).
-            in_key: the actor's input key.
+        """The observation transforms ``env`` (one env as ``create_env_fn`` builds it) applies to ``in_key``.
 
         Raises:
             TypeError: ``env`` is not a TorchRL env.
@@ -170,38 +138,33 @@ def _maps_in_place(t: ObservationNorm, key: Any) -> bool:
     return (key, key) in pairs and sum(out == key for _, out in pairs) == 1
 
 
-def _affine_of(t: ObservationNorm) -> tuple[torch.Tensor, ...]:
+def _affine_of(t: ObservationNorm) -> tuple[Any, ...]:
     """ObservationNorm's map as ``(value * mul - sub) / div + add`` coefficients, and its description."""
     if not t.initialized:
         raise ValueError("the env's ObservationNorm has no loc and scale yet: call its init_stats() first")
     loc, scale, normalize = t.loc.detach(), t.scale.detach(), t.standard_normal.detach()
     one, zero = torch.ones_like(scale), torch.zeros_like(loc)
-    coefficients = (
+    text = f"ObservationNorm(loc={loc.tolist()}, scale={scale.tolist()}, standard_normal={bool(normalize)})"
+    return (
         torch.where(normalize, one, scale),
         torch.where(normalize, loc, zero),
         torch.where(normalize, scale, one),
         torch.where(normalize, zero, loc),
+        text,
     )
-    text = f"ObservationNorm(loc={loc.tolist()}, scale={scale.tolist()}, standard_normal={bool(normalize)})"
-    return (*coefficients, text)
 
 
 class Policy:
-    """A trained TD3 actor with a numpy interface.
+    """A trained TD3 actor with a numpy interface; unpacks as ``(module, config)``.
 
     Attributes:
         module: the actor, a TensorDict module (``observation -> action``) in eval mode.
         config: the run's config.
-        path: the checkpoint file it was loaded from (``None`` if built by hand).
-        step: env steps of training behind it.
-        evaluation: the checkpoint's latest evaluation (``{"mean", "std", ...}``), if any.
-        env_builder: what built the run's envs: ``"td3_rl.make_env"`` (``make_env(config.task)``)
-            or the name of the run's ``create_env_fn``, whose env ``config.task`` does not describe.
-        obs_dim, act_dim: observation and action sizes.
-        action_low, action_high: the action bounds (float32 numpy arrays).
+        path, step, evaluation: the checkpoint file, its env steps and its latest evaluation.
+        env_builder: ``"td3_rl.make_env"`` or the name of the run's ``create_env_fn``.
+        obs_dim, act_dim, action_low, action_high: sizes and bounds (float32 numpy arrays).
         observation_transform: the env's observation transforms that :meth:`predict` and
-            an exported program apply before the actor (:class:`ObservationTransform`), or
-            ``None``: they take the actor's input as it is.
+            an exported program apply before the actor, or ``None``.
     """
 
     def __init__(
@@ -232,8 +195,7 @@ class Policy:
 
     @property
     def transforms_known(self) -> bool:
-        """Whether the observations :meth:`predict` takes are the env's raw ones: a ``make_env``
-        run (no transform that changes values), or the env's transforms are carried."""
+        """Whether :meth:`predict` takes the env's raw observations (a ``make_env`` run, or carried transforms)."""
         return self.observation_transform is not None or self.env_builder == ckpt.DEFAULT_ENV_BUILDER
 
     @property
@@ -265,15 +227,8 @@ class Policy:
         return next(self.module.parameters(), torch.empty(0)).device
 
     def predict(self, obs: Any) -> np.ndarray:
-        """The deterministic action for one observation or a batch of them.
-
-        Args:
-            obs: ``[obs_dim]`` or ``[batch, obs_dim]`` numbers (numpy array, list, tensor),
-                as :attr:`input` says: raw, or after the env's transforms for a
-                ``create_env_fn`` run loaded without ``env=``.
-
-        Returns:
-            ``[act_dim]`` or ``[batch, act_dim]`` float32 numpy actions, within the bounds.
+        """The deterministic action(s), float32 numpy within the bounds, for ``[obs_dim]`` or
+        ``[batch, obs_dim]`` observations as :attr:`input` says.
 
         Raises:
             ValueError: ``obs`` has another shape.
@@ -305,7 +260,6 @@ class Policy:
         return self
 
     def __iter__(self):
-        """``module, config = policy``: the pair ``load_policy`` returned before."""
         return iter((self.module, self.config))
 
     def __repr__(self) -> str:
@@ -318,18 +272,13 @@ class Policy:
 
 
 def resolve_checkpoint(run: str | Path, which: str | int | Path = "latest") -> Path | None:
-    """The checkpoint file that ``which`` names in run folder ``run``.
+    """The checkpoint file that ``which`` names in run folder ``run`` (or ``run`` itself, a file).
 
-    Args:
-        run: a run folder, or a checkpoint file itself.
-        which: ``"latest"`` (the newest good checkpoint: ``None`` is returned, the
-            loader picks it and falls back past a damaged one), ``"best"``
-            (``checkpoints/best.pt``), a step (``300000``, ``"step_300000"``) or a
-            checkpoint file.
+    ``which`` is ``"latest"`` (``None`` is returned: the loader picks the newest good one),
+    ``"best"`` (``checkpoints/best.pt``), a step (``300000``, ``"step_300000"``) or a file.
 
     Raises:
-        FileNotFoundError: no run folder, or no such checkpoint (the message says
-            what there is).
+        FileNotFoundError: no run folder, or no such checkpoint (the message says what there is).
     """
     run = Path(run)
     if run.is_file():
@@ -354,6 +303,39 @@ def resolve_checkpoint(run: str | Path, which: str | int | Path = "latest") -> P
     return ckpt.find_checkpoint(run, text)
 
 
+def actor_from_payload(payload: dict[str, Any], actor: TensorDictModule | None = None) -> tuple[TensorDictModule, Any]:
+    """The actor (on the CPU, in eval mode) and the config of a loaded checkpoint.
+
+    ``actor`` is a module to load the saved weights into, needed when the run built its
+    actor with its own ``actor_fn``; otherwise the actor is rebuilt from the config.
+
+    Raises:
+        td3_rl.trainers.checkpoint.CheckpointError: the saved actor does not fit its config
+            (or ``actor``), or the run's own actor builder is needed and no ``actor`` was given.
+    """
+    from torchrl.data import Bounded
+
+    from td3_rl.modules.networks import make_actor
+
+    meta = payload.get("policy") or {}
+    builder = meta.get("actor_builder", ckpt.DEFAULT_ACTOR_BUILDER)
+    if actor is None and builder != ckpt.DEFAULT_ACTOR_BUILDER:
+        raise ckpt.CheckpointError(
+            f"the actor of {payload.get('path')} was built by {builder} (actor_fn): build one the same way "
+            "and pass it, load_policy(run, actor=actor_fn(env, config))"
+        )
+    try:
+        config = TD3Config.from_dict(payload["config"])
+        if actor is None:
+            low, high = meta["action_low"], meta["action_high"]
+            spec = Bounded(low=low, high=high, shape=low.shape)
+            actor = make_actor(spec, int(meta["obs_dim"]), hidden_sizes=config.hidden_sizes)
+        actor.load_state_dict(meta["state_dict"])
+    except (KeyError, ValueError, RuntimeError, TypeError) as err:
+        raise ckpt.CheckpointError(f"cannot rebuild the actor from {payload.get('path')}: {err}") from err
+    return actor.eval(), config
+
+
 def load_policy(
     run: str | Path,
     which: str | int | Path = "latest",
@@ -362,31 +344,23 @@ def load_policy(
     actor: TensorDictModule | None = None,
     env: EnvBase | None = None,
 ) -> Policy:
-    """The trained policy of a run folder (or of one checkpoint file).
-
-    The actor is rebuilt from the config's ``hidden_sizes`` and the saved action
-    bounds and observation size, so no env is created.
+    """The trained policy of a run folder (or of one checkpoint file), built without an env.
 
     Args:
         run: the run folder (``runs/hopper/seed0``) or a checkpoint file.
-        which: ``"latest"`` (default), ``"best"``, a step or a checkpoint file
-            (see :func:`resolve_checkpoint`).
+        which: ``"latest"``, ``"best"``, a step or a checkpoint file (:func:`resolve_checkpoint`).
         device: where the actor goes.
-        actor: the module to load the weights into, for a run trained with its own
-            ``actor_fn`` (build it the same way); ``None`` rebuilds td3_rl's actor.
-        env: for a run trained on a ``create_env_fn``, one env it builds
-            (``create_env_fn()``): its observation transforms are applied by
-            :meth:`Policy.predict` and by the exported program, which then take raw
-            observations (:class:`ObservationTransform`). Without it, a policy of such a
-            run takes transformed observations, and a warning says so.
+        actor: the module to load the weights into, for a run trained with its own ``actor_fn``.
+        env: for a ``create_env_fn`` run, one env it builds: :meth:`Policy.predict` and the
+            exported program then apply its observation transforms to raw observations.
 
     Raises:
         TypeError: ``run`` is not a path, or ``env`` not a TorchRL env.
         FileNotFoundError: no such run folder or checkpoint.
-        ValueError: ``env`` has a transform of the observation that cannot be carried,
-            or observations of another size than the actor's.
-        td3_rl.trainers.checkpoint.CheckpointError: the checkpoint is damaged,
-            foreign, or its actor does not fit its config.
+        ValueError: ``env`` transforms the observation in a way that cannot be carried, or
+            has observations of another size than the actor's.
+        td3_rl.trainers.checkpoint.CheckpointError: the checkpoint is damaged, foreign, or
+            its actor does not fit its config.
     """
     if not isinstance(run, (str, os.PathLike)):
         raise TypeError(
@@ -394,29 +368,30 @@ def load_policy(
         )
     path = resolve_checkpoint(run, which)
     payload = ckpt.load_latest(run) if path is None else ckpt.load_checkpoint(path)
-    actor, config = ckpt.actor_from_payload(payload, actor)
+    actor, config = actor_from_payload(payload, actor)
     meta = payload["policy"]
-    evaluation = (payload.get("evaluation") or {}).get("last_eval")
-    obs_dim = int(meta["obs_dim"])
-    transform = None
-    if env is not None:
-        (in_key,) = actor.in_keys
-        transform = ObservationTransform.from_env(env, in_key)
-        size = env.observation_spec[in_key].shape[-1]
-        if size != obs_dim:
-            raise ValueError(f"env's {in_key!r} has {size} entries, the actor takes {obs_dim}: not the run's env")
     policy = Policy(
         actor.to(device).eval(),
         config,
-        obs_dim=obs_dim,
+        obs_dim=meta["obs_dim"],
         action_low=meta["action_low"],
         action_high=meta["action_high"],
         path=payload["path"],
         step=int(payload["step"]),
-        evaluation=evaluation,
+        evaluation=(payload.get("evaluation") or {}).get("last_eval"),
         env_builder=ckpt.env_builder_of(payload),
-        observation_transform=transform,
+        observation_transform=None if env is None else _transform_of(env, actor, int(meta["obs_dim"])),
     )
     if not policy.transforms_known:
         warnings.warn(f"{policy.path}: the policy takes {policy.input}", UserWarning, stacklevel=2)
     return policy
+
+
+def _transform_of(env: EnvBase, actor: TensorDictModule, obs_dim: int) -> ObservationTransform:
+    """``env``'s observation transforms of the actor's input, checked against the actor's size."""
+    (in_key,) = actor.in_keys
+    transform = ObservationTransform.from_env(env, in_key)
+    size = env.observation_spec[in_key].shape[-1]
+    if size != obs_dim:
+        raise ValueError(f"env's {in_key!r} has {size} entries, the actor takes {obs_dim}: not the run's env")
+    return transform
