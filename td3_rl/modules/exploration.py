@@ -1,9 +1,7 @@
 """Additive Gaussian exploration noise scaled to the action range.
 
-TorchRL's ``AdditiveGaussianModule`` draws noise with one scalar std and projects
-onto the spec; TD3 wants ``a = clip(π(s) + N(0, (σ·scale)²), low, high)`` with
-``scale = (high − low) / 2`` per dimension, so we keep our own (it is also a few
-ops cheaper per step, which matters at one policy call per env step).
+TD3 wants ``a = clip(π(s) + N(0, (σ·scale)²), low, high)`` with ``scale = (high − low) / 2``
+per dimension; TorchRL's ``AdditiveGaussianModule`` has one scalar std.
 
 Example:
     >>> import torch
@@ -35,17 +33,11 @@ __all__ = ["AdditiveGaussianExploration"]
 
 
 class AdditiveGaussianExploration(TensorDictModuleBase):
-    """Adds ``N(0, (sigma·half_range)²)`` to the action and clips it to the bounds.
+    """Adds ``N(0, (sigma·half_range)²)`` to the action and clips it to the bounds of ``action_spec``.
 
-    Active under ``ExplorationType.RANDOM`` (TorchRL's default while collecting);
-    a no-op under ``DETERMINISTIC``, ``MODE`` or ``MEAN``, so one policy module
-    (``TensorDictSequential(actor, AdditiveGaussianExploration(spec))``) serves
-    both collection and evaluation.
-
-    Args:
-        action_spec: a Bounded action spec (or a Composite holding one).
-        sigma: noise std in units of the half-range; the paper uses 0.1.
-        action_key: where the action lives.
+    Active under ``ExplorationType.RANDOM`` (TorchRL's default while collecting), a no-op
+    otherwise, so one policy module serves collection and evaluation. The paper's
+    ``sigma`` is 0.1.
     """
 
     def __init__(self, action_spec: TensorSpec, sigma: float = 0.1, *, action_key="action") -> None:

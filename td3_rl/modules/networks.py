@@ -1,23 +1,13 @@
 """Actor, critic and critic-ensemble builders for continuous control.
 
 The builders return :class:`tensordict.nn.TensorDictModule` objects with TorchRL's
-standard keys, so they plug into TorchRL losses, collectors and our
-:class:`~td3_rl.objectives.td3.TD3Loss` alike:
+standard keys: the actor ``"observation" -> "action"`` (an MLP, tanh rescaled to the
+bounds), the critic ``("observation", "action") -> "state_action_value"``, and the
+critic ensemble, ``N`` critics with stacked parameters in one pass (``[..., N]``).
 
-* actor: ``"observation" -> "action"`` — an MLP with ReLU, a tanh output rescaled
-  to the action bounds;
-* critic: ``("observation", "action") -> "state_action_value"`` — an MLP on the
-  concatenated inputs;
-* critic ensemble: the same, with ``N`` critics held as stacked parameters and
-  evaluated in one batched pass (output ``[..., N]``), for reuse in other agents.
-
-**Telling an ensemble from one critic.** A critic is an ensemble when its network is
-an :class:`EnsembleMLP` (what :func:`make_critic_ensemble` builds): the type, not the
-output width, decides, so no forward pass is needed to tell. td3_rl's ``TD3Loss``
-takes such a critic as its ``N`` critics (:func:`ensemble_members`); TorchRL's losses
-take it through an adapter: ``SACLoss(actor, ensemble_members(twin),
-num_qvalue_nets=N)`` (SAC's N critics) or ``DDPGLoss(actor, reduce_ensemble(twin))``
-(one critic, the members' mean or min).
+A critic is an ensemble when its network is an :class:`EnsembleMLP`. ``TD3Loss`` takes
+it as its ``N`` critics; TorchRL's losses take ``ensemble_members(twin)`` (SAC) or
+``reduce_ensemble(twin)`` (DDPG).
 
 Example:
     >>> import torch
@@ -67,11 +57,7 @@ _HOOK_ATTRS = ("_forward_hooks", "_forward_pre_hooks", "_backward_hooks", "_back
 
 
 def action_bounds(action_spec: TensorSpec, action_key="action") -> tuple[torch.Tensor, torch.Tensor]:
-    """``(low, high)`` float tensors of a Bounded action spec (or a Composite holding one).
-
-    Raises:
-        ValueError: the spec is not Bounded or has non-finite bounds.
-    """
+    """``(low, high)`` float tensors of a Bounded action spec (or a Composite holding one); else ``ValueError``."""
     if isinstance(action_spec, Composite):
         action_spec = action_spec[action_key]
     if not isinstance(action_spec, Bounded):
@@ -103,8 +89,7 @@ def _feature_size(spec_or_size: int | TensorSpec, key="observation") -> int:
 class MLP(nn.Sequential):
     """Linear layers with an activation between them; several inputs are concatenated.
 
-    A plain ``nn.Sequential`` underneath (layers ``0, 1, 2, ...``), which is what lets
-    :class:`~td3_rl.objectives.td3.TD3Loss` run it through its fused fast path.
+    A plain ``nn.Sequential``, which :class:`~td3_rl.objectives.td3.TD3Loss` runs fused.
 
     Example:
         >>> import torch
@@ -181,29 +166,14 @@ def make_critic(
     """One critic ``(observation, action) -> state_action_value`` (shape ``[..., 1]``)."""
     low, _ = action_bounds(action_spec)
     n_in = _feature_size(obs_dim, observation_key) + low.numel()
-    return TensorDictModule(
-        MLP(n_in, 1, hidden_sizes),
-        in_keys=[observation_key, action_key],
-        out_keys=[value_key],
-    )
+    return TensorDictModule(MLP(n_in, 1, hidden_sizes), in_keys=[observation_key, action_key], out_keys=[value_key])
 
 
 def ensemble_mlp(
-    x: torch.Tensor,
-    weights: Sequence[torch.Tensor],
-    biases: Sequence[torch.Tensor],
-    activation=torch.relu,
+    x: torch.Tensor, weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor], activation=torch.relu
 ) -> torch.Tensor:
-    """Evaluate ``N`` MLPs with stacked parameters on one shared input in one pass.
-
-    Args:
-        x: input of shape ``[B, in]`` shared by all members, or ``[N, B, in]``.
-        weights: per layer, ``[N, out, in]`` (``nn.Linear`` layout, stacked).
-        biases: per layer, ``[N, out]``.
-
-    Returns:
-        ``[N, B, out]``.
-    """
+    """``N`` MLPs in one pass: ``x`` ``[B, in]`` (shared) or ``[N, B, in]``, per layer ``weights``
+    ``[N, out, in]`` and ``biases`` ``[N, out]``; returns ``[N, B, out]``."""
     h = ensemble_linear(x, weights[0], biases[0])
     for w, b in zip(weights[1:], biases[1:]):
         h = ensemble_linear(activation(h), w, b)
@@ -211,10 +181,7 @@ def ensemble_mlp(
 
 
 class EnsembleMLP(nn.Module):
-    """``N`` MLPs of one shape with stacked parameters, evaluated in one batched pass.
-
-    ``forward(*inputs)`` concatenates its inputs and returns ``[..., N]`` (one value
-    per member), the layout TorchRL's ensemble critics use.
+    """``N`` MLPs of one shape with stacked parameters; ``forward(*inputs)`` returns ``[..., N]``.
 
     Example:
         >>> import torch
@@ -223,12 +190,7 @@ class EnsembleMLP(nn.Module):
         torch.Size([7, 3])
     """
 
-    def __init__(
-        self,
-        in_features: int,
-        num_members: int = 2,
-        hidden_sizes: Sequence[int] = (400, 300),
-    ) -> None:
+    def __init__(self, in_features: int, num_members: int = 2, hidden_sizes: Sequence[int] = (400, 300)) -> None:
         super().__init__()
         if num_members < 1:
             raise ValueError(f"num_members must be >= 1, got {num_members}")
@@ -250,10 +212,7 @@ class EnsembleMLP(nn.Module):
         return out.squeeze(-1).transpose(0, 1).reshape(*lead, self.num_members)
 
     def members(self) -> list[MLP]:
-        """The ``N`` members as separate :class:`MLP` s holding copies of their weights.
-
-        Draws no random numbers (the layers are made on the meta device, then filled).
-        """
+        """The ``N`` members as separate :class:`MLP` s holding copies of their weights (no RNG draws)."""
         hidden = [w.shape[1] for w in self.weights[:-1]]
         nets = []
         for i in range(self.num_members):
@@ -279,13 +238,9 @@ def make_critic_ensemble(
     action_key="action",
     value_key="state_action_value",
 ) -> TensorDictModule:
-    """A twin (or N-) critic ensemble ``(observation, action) -> [..., N]`` values.
-
-    Each member is initialised independently with PyTorch's default Linear init.
+    """A twin (or N-) critic ensemble ``(observation, action) -> [..., N]``, members initialised independently.
 
     Example:
-        >>> import torch
-        >>> from torchrl.data import Bounded
         >>> from tensordict import TensorDict
         >>> spec = Bounded(low=-1.0, high=1.0, shape=(2,))
         >>> twin = make_critic_ensemble(spec, obs_dim=3, hidden_sizes=(8,))
@@ -296,23 +251,14 @@ def make_critic_ensemble(
     low, _ = action_bounds(action_spec)
     n_in = _feature_size(obs_dim, observation_key) + low.numel()
     return TensorDictModule(
-        EnsembleMLP(n_in, num_critics, hidden_sizes),
-        in_keys=[observation_key, action_key],
-        out_keys=[value_key],
+        EnsembleMLP(n_in, num_critics, hidden_sizes), in_keys=[observation_key, action_key], out_keys=[value_key]
     )
 
 
 def ensemble_members(critic: TensorDictModule) -> list[TensorDictModule] | None:
-    """A critic ensemble's members as ``N`` separate critics with its keys; None for one critic.
-
-    The members start from copies of the ensemble's weights; the ensemble itself is
-    not trained through them. Pass the list where a loss takes several critics
-    (td3_rl's ``TD3Loss`` does this itself; ``torchrl.objectives.SACLoss(actor,
-    members, num_qvalue_nets=len(members))``).
+    """A critic ensemble's members as ``N`` separate critics (copies of its weights); None for one critic.
 
     Example:
-        >>> import torch
-        >>> from torchrl.data import Bounded
         >>> from tensordict import TensorDict
         >>> spec = Bounded(low=-1.0, high=1.0, shape=(2,))
         >>> twin = make_critic_ensemble(spec, obs_dim=3, hidden_sizes=(8,))
@@ -337,13 +283,7 @@ def ensemble_members(critic: TensorDictModule) -> list[TensorDictModule] | None:
 
 
 class EnsembleReduce(nn.Module):
-    """An ensemble network's ``[..., N]`` output reduced to one ``[..., 1]`` value.
-
-    Args:
-        ensemble: a network whose last output dimension holds the members' values.
-        reduction: ``"mean"`` (every member learns toward the same target) or
-            ``"min"`` (a pessimistic value; each sample trains its lowest member).
-    """
+    """An ensemble network's ``[..., N]`` output reduced to ``[..., 1]`` by ``"mean"`` or ``"min"``."""
 
     def __init__(self, ensemble: nn.Module, reduction: str = "mean") -> None:
         super().__init__()
@@ -357,13 +297,9 @@ class EnsembleReduce(nn.Module):
 
 
 def reduce_ensemble(critic: TensorDictModule, reduction: str = "mean") -> TensorDictModule:
-    """A critic ensemble as one critic (``[..., 1]``), for losses that take one: DDPG.
-
-    The returned module shares the ensemble's parameters (no copy) and keys.
+    """A critic ensemble as one critic (``[..., 1]``, sharing its parameters), for DDPG.
 
     Example:
-        >>> import torch
-        >>> from torchrl.data import Bounded
         >>> from tensordict import TensorDict
         >>> spec = Bounded(low=-1.0, high=1.0, shape=(2,))
         >>> one = reduce_ensemble(make_critic_ensemble(spec, obs_dim=3, hidden_sizes=(8,)), "min")

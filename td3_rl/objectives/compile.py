@@ -1,8 +1,7 @@
 """``torch.compile`` of a TD3 loss's two losses, for a user's own loop.
 
-The trainer does not use it (docs/benchmarks.md has its figure). The smoothing noise
-is drawn by torch's own generator (inductor's ``fallback_random``), so a seeded
-compiled run draws eager's noise.
+The trainer does not use it. The smoothing noise is drawn by torch's own generator
+(inductor's ``fallback_random``), so a seeded compiled run draws eager's noise.
 
 Example:
     >>> import torch
@@ -25,16 +24,11 @@ __all__ = ["compile_losses"]
 
 
 def compile_losses(loss: Any, **compile_kwargs: Any) -> Any:
-    """Replace ``loss.value_loss`` and ``loss.actor_loss`` by compiled versions.
+    """Replace the ``value_loss`` and ``actor_loss`` of a :class:`~td3_rl.objectives.td3.TD3Loss` by
+    compiled versions; return ``loss``, whose ``is_compiled`` turns the hand-written gradients off.
 
-    Args:
-        loss: a :class:`~td3_rl.objectives.td3.TD3Loss`.
-        compile_kwargs: passed to ``torch.compile`` (default ``dynamic=False``;
-            ``options`` are merged with ``fallback_random=True``).
-
-    Returns:
-        ``loss``; its ``is_compiled`` is then True, which turns the update hook's
-        hand-written gradients off for it.
+    ``compile_kwargs`` go to ``torch.compile`` (default ``dynamic=False``; ``options`` are
+    merged with ``fallback_random=True``).
     """
     options = {"fallback_random": True, **compile_kwargs.pop("options", {})}
     compile_kwargs.setdefault("dynamic", False)

@@ -1,13 +1,9 @@
 """How :class:`~td3_rl.objectives.td3.TD3Loss` calls its networks: the reference way.
 
-The loss writes its math once against three calls, and a *calls* object supplies
-them. :class:`TensorDictCalls` runs the TensorDict modules themselves, with the
-loss's parameters swapped in (``TensorDictParams.to_module``) and ``torch.vmap``
-over the stacked critics, so any module works and its hooks, parametrizations and
-transforms run as written. The private fast backend (``td3_rl._fast.fused_calls``)
-offers the same three calls on plain MLPs and computes the same numbers.
-
-The three calls (``td`` is the batch, or its ``"next"`` sub-TensorDict):
+The loss writes its math against three calls. :class:`TensorDictCalls` runs the
+TensorDict modules with the loss's parameters swapped in and ``torch.vmap`` over the
+critics, so any module works with its hooks; ``td3_rl._fast.fused_calls`` offers the
+same calls on plain MLPs. With ``td`` the batch or its ``"next"`` sub-TensorDict:
 
 * ``actor(params, td) -> [B, act]``;
 * ``critics(params, td, action) -> [N, B, 1]``, all N critics;
@@ -42,24 +38,17 @@ __all__ = ["TensorDictCalls"]
 
 
 class TensorDictCalls:
-    """The loss's networks called as TensorDict modules (any module, hooks honoured).
+    """The networks of ``loss`` (a :class:`~td3_rl.objectives.td3.TD3Loss`) called as TensorDict modules.
 
-    Args:
-        loss: the :class:`~td3_rl.objectives.td3.TD3Loss` whose networks, keys and
-            ``deactivate_vmap`` setting to use. Keys are read at each call, so
-            ``set_keys`` takes effect at once.
+    Keys are read at each call, so ``set_keys`` takes effect at once.
     """
 
     def __init__(self, loss: Any) -> None:
         self.loss = loss
 
     def check_keys(self) -> None:
-        """Raise ``KeyError`` with the fix unless the modules write and read the loss's keys.
-
-        As in TorchRL the loss does not guess keys from the modules: an actor that writes
-        ``"act"`` needs ``set_keys(action="act")``. Checked before each loss, so a
-        ``set_keys`` after construction is enough.
-        """
+        """Raise ``KeyError`` with the fix unless the modules write and read the loss's keys (as in
+        TorchRL, keys are not guessed from the modules)."""
         keys, actor, critic = self.loss.tensor_keys, self.loss.actor_network, self.loss.qvalue_network
         for found, key, message in (
             (

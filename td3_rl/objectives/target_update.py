@@ -1,8 +1,7 @@
 """Target-network updates: Polyak (soft) and hard copies, and an updater bound to a loss.
 
-``soft_update_`` computes ``θ' ← τ·θ + (1−τ)·θ'`` for every tensor pair in a single
-``torch._foreach_lerp_`` pass, whatever holds the tensors: modules, lists of
-tensors, or TensorDicts (including TorchRL's ``TensorDictParams``).
+``soft_update_`` computes ``θ' ← τ·θ + (1−τ)·θ'`` in one ``torch._foreach_lerp_`` pass,
+on modules, lists of tensors or TensorDicts (TorchRL's ``TensorDictParams`` included).
 
 Example:
     >>> import torch
@@ -79,14 +78,8 @@ def hard_update_(target: TensorSource, source: TensorSource) -> None:
 
 
 class TargetUpdater:
-    """Soft-updates every ``target_<name>_params`` of a TorchRL loss from ``<name>_params``.
-
-    Works with :class:`td3_rl.TD3Loss` and with any ``torchrl.objectives.LossModule``
-    that holds target parameters (DDPG, SAC, ...). Nothing moves until :meth:`step`.
-
-    Args:
-        loss_module: the loss whose targets to update.
-        tau: Polyak rate in (0, 1].
+    """Soft-updates every ``target_<name>_params`` of a TorchRL loss (TD3, DDPG, SAC, ...) from
+    ``<name>_params`` at each :meth:`step`, with Polyak rate ``tau`` in (0, 1].
 
     Example:
         >>> import torch

@@ -1,18 +1,11 @@
 """The TD3 loss as a TorchRL ``LossModule``: clipped double-Q targets, target smoothing.
 
-A drop-in for ``torchrl.objectives.TD3Loss`` (torchrl 0.15): same constructor, same
-methods (``value_loss``, ``actor_loss``, ``forward``, ``make_value_estimator``,
-``set_keys``), same parameter attributes (``actor_network_params``,
-``qvalue_network_params``, ``target_*_params``) and output keys, so TorchRL's
-``SoftUpdate``, ``TD3OptimizationStepper`` and prioritized replay buffers work with
-it unchanged. Where TorchRL departs from the paper, we follow the paper:
-
-* the critic loss defaults to ``"l2"`` (the paper's MSE; TorchRL: ``"smooth_l1"``);
-* the smoothing noise is scaled per dimension by the action half-range
-  ``(high − low) / 2`` (TorchRL adds it unscaled), so any Bounded action space works;
-* the extra critics are initialised like fresh ``nn.Linear`` layers (TorchRL
-  resamples them uniformly between the min and max of the first critic's weights);
-* the actor loss evaluates only ``Q1`` (TorchRL evaluates all N and keeps the first).
+A drop-in for ``torchrl.objectives.TD3Loss`` (torchrl 0.15): same constructor, methods,
+parameter attributes and output keys, so TorchRL's ``SoftUpdate``,
+``TD3OptimizationStepper`` and prioritized replay buffers work with it unchanged.
+Where TorchRL departs from the paper, we follow the paper: the critic loss defaults
+to ``"l2"`` (TorchRL: ``"smooth_l1"``); the smoothing noise is scaled by the action
+half-range; the extra critics start as fresh layers; the actor loss evaluates only ``Q1``.
 
 The math (Fujimoto et al., 2018), with ``scale = (high − low) / 2``::
 
@@ -22,15 +15,9 @@ The math (Fujimoto et al., 2018), with ``scale = (high − low) / 2``::
     loss_actor  = −mean_batch Q_1(s, π(s))                   (gradient into the actor only)
 
 Truncation (a time limit) is not terminal: only ``("next", "terminated")`` stops
-the bootstrap.
-
-How the networks are called is chosen at construction, and is the only thing that
-differs between the two backends: the reference calls
-(:class:`~td3_rl.objectives.network_calls.TensorDictCalls`: the TensorDict modules
-with the loss's parameters swapped in, ``torch.vmap`` over the critics) and, when
-both networks are plain MLPs and carry no hooks, private fused programs that
-compute the same numbers faster. The hand-written gradients of the update hook
-live with the fast backend (``td3_rl._fast.manual_update``), not here.
+the bootstrap. The networks are called by
+:class:`~td3_rl.objectives.network_calls.TensorDictCalls` or, for plain MLPs without
+hooks, by private fused programs that compute the same numbers faster.
 
 Example:
     >>> import torch
@@ -121,59 +108,41 @@ class TD3Loss(LossModule):
     """TD3's critic and actor losses over a batch of flat transitions.
 
     Args:
-        actor_network: deterministic policy; reads its ``in_keys`` and writes the
-            action key. As in TorchRL, another key (``"act"``, ``("agent", "action")``)
-            is accepted here and named with ``set_keys(action=...)`` before the first loss.
-        qvalue_network: one critic ``(observation, action) -> state_action_value``,
-            copied ``num_qvalue_nets`` times (copy 0 keeps its weights, the others
-            are freshly initialised), a list of ``num_qvalue_nets`` critics, or a
-            critic ensemble (:func:`~td3_rl.modules.networks.make_critic_ensemble`:
-            a module whose network is an ``EnsembleMLP``), whose members become the
-            critics (``num_qvalue_nets`` must equal its number of members).
+        actor_network: deterministic policy writing the action key (another key needs
+            ``set_keys(action=...)`` before the first loss, as in TorchRL).
+        qvalue_network: one critic ``(observation, action) -> state_action_value``
+            (copy 0 keeps its weights, the other copies start fresh), a list of
+            ``num_qvalue_nets`` critics, or a critic ensemble
+            (:func:`~td3_rl.modules.networks.make_critic_ensemble`), whose members become the critics.
 
     Keyword Args:
-        action_spec: a Bounded action spec giving the bounds, or a Composite holding
-            it under the action key (or under the one key of the actor's ``out_keys``
-            it holds; ``set_keys(action=...)`` re-reads the bounds from it). Exactly
-            one of ``action_spec`` and ``bounds`` is required.
+        action_spec: a Bounded action spec, or a Composite holding it under the action
+            key (or the one actor ``out_keys`` entry it holds). Exactly one of
+            ``action_spec`` and ``bounds`` is required.
         bounds: ``(low, high)``, scalars or per-dimension sequences/tensors.
-        num_qvalue_nets: number of critics N >= 1 (2 = TD3; 1 = DDPG-style target).
-            The target takes the min over all N; the actor uses the first.
+        num_qvalue_nets: number of critics N >= 1; the target takes the min over all N.
         policy_noise: σ of the target smoothing noise, in half-ranges (paper 0.2).
         noise_clip: c, the clip of that noise, in half-ranges (paper 0.5).
         loss_function: ``"l2"`` (default, the paper's MSE), ``"l1"`` or ``"smooth_l1"``.
-        delay_actor: keep a target actor (default True).
-        delay_qvalue: keep target critics (default True).
-        gamma: discount; shorthand for ``make_value_estimator(TD0, gamma=gamma)``.
-            Default TD(0) with γ = 0.99.
-        priority_key: refused, as in TorchRL (``RuntimeError``): use ``set_keys(priority=...)``.
-        separate_losses: when actor and critic share parameters, keep the shared
-            ones out of the critic loss (as in TorchRL).
+        delay_actor, delay_qvalue: keep a target actor / target critics (default True).
+        gamma: discount, shorthand for ``make_value_estimator(TD0, gamma=gamma)`` (default 0.99).
+        priority_key: refused, as in TorchRL: use ``set_keys(priority=...)``.
+        separate_losses: keep parameters shared with the actor out of the critic loss.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``.
         deactivate_vmap: reference calls only: loop over the critics instead of ``torch.vmap``.
-        use_prioritized_weights: ``"auto"`` (default) weights the critic loss by
-            ``priority_weight`` when the batch carries it; ``False`` never does.
+        use_prioritized_weights: ``"auto"`` weights the critic loss by ``priority_weight``
+            when the batch carries it; ``False`` never does.
         fast_path: use the fused MLP backend when the networks allow it (default True).
-        matmul_dtype: ``None``/``torch.float32`` (default): everything in fp32.
-            ``torch.bfloat16``: the hidden layers' matrix products run in bf16 on casts
-            of the fp32 parameters, which stay the optimizer's master weights; output
-            layers, the target and the losses stay fp32. Needs the fast backend.
-
-    Raises:
-        ValueError: on missing or contradictory bounds, ``noise_clip < 0``,
-            ``policy_noise < 0``, ``num_qvalue_nets < 1``, an unknown loss function or
-            reduction; a ``matmul_dtype`` other than fp32/bf16/fp16, or one that the
-            networks cannot run with.
+        matmul_dtype: ``torch.bfloat16`` runs the hidden layers' matrix products in bf16 on
+            casts of the fp32 parameters (needs the fast backend); default fp32.
     """
 
     @dataclass
     class _AcceptedKeys:
-        """Tensordict keys the loss reads and writes (defaults below); change them with ``set_keys``.
+        """Tensordict keys the loss reads and writes; change them with ``set_keys``.
 
-        ``action`` is in the batch and written by the actor, ``state_action_value`` by
-        the critic; ``reward``, ``done`` and ``terminated`` are read under ``"next"``
-        (only ``terminated`` stops the bootstrap); ``forward`` writes the TD error to
-        ``priority``; ``priority_weight`` holds a prioritized sampler's importance weights.
+        ``reward``, ``done`` and ``terminated`` are read under ``"next"``; ``forward``
+        writes the TD error to ``priority``.
         """
 
         action: NestedKey = "action"
@@ -264,7 +233,6 @@ class TD3Loss(LossModule):
         if gamma is not None:
             self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
 
-    # ------------------------------------------------------------ the math
     def td_target(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """``y = r + γ (1 − terminated) min_i Q'_i(s', ã)``, ã the smoothed target action.
 
@@ -302,13 +270,9 @@ class TD3Loss(LossModule):
         return (reward.reshape(next_value.shape) + (gamma * not_term) * next_value).reshape(reward.shape[:-1])
 
     def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Critic loss ``Σ_i mean (Q_i(s, a) − y)²`` and metadata.
-
-        Returns:
-            ``(loss, metadata)`` with ``td_error`` ``[N, *batch]`` (squared error per
-            critic, TorchRL's convention), ``pred_value`` ``[N, *batch]``,
-            ``target_value`` and ``next_state_value`` ``[*batch]``.
-        """
+        """Critic loss ``Σ_i mean (Q_i(s, a) − y)²``, and metadata: ``td_error`` and ``pred_value``
+        ``[N, *batch]`` (squared error per critic, TorchRL's convention), ``target_value``,
+        ``next_state_value``."""
         batch_shape = tensordict.batch_size
         target, next_value = self.td_target(tensordict)
         target = target.reshape(-1)
@@ -321,11 +285,7 @@ class TD3Loss(LossModule):
         return loss, self.value_metadata(q.detach(), td_error, target, next_value, batch_shape)
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Actor loss ``−mean Q_1(s, π(s))``; the critics get no gradient.
-
-        Returns:
-            ``(loss, metadata)`` with ``state_action_value_actor`` ``[*batch]`` (Q_1).
-        """
+        """Actor loss ``−mean Q_1(s, π(s))``, and ``state_action_value_actor``; the critics get no gradient."""
         action = self.calls.actor(self.actor_network_params, tensordict)
         q1 = self.calls.first_critic(self.qvalue_network_params, tensordict, action)
         q1 = q1.squeeze(-1).reshape(tensordict.batch_size)
@@ -339,7 +299,6 @@ class TD3Loss(LossModule):
         tensordict.set(self.tensor_keys.priority, meta_value.pop("td_error").max(0).values)
         return TensorDict(loss_actor=loss_actor, loss_qvalue=loss_qvalue, **meta_actor, **meta_value)
 
-    # ------------------------------------------------- shared by the backends
     @property
     def calls(self) -> TensorDictCalls | FusedCalls:
         """The network calls this loss uses now: fused when usable, else the reference."""
@@ -390,7 +349,6 @@ class TD3Loss(LossModule):
         """The dtype of the hidden layers' matrix products (``torch.float32`` unless set)."""
         return torch.float32 if self._matmul_dtype is None else self._matmul_dtype
 
-    # ------------------------------------------------------------------ keys
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         spec, key = self._composite_spec, unravel_key(self.tensor_keys.action)
         if kwargs.get("action") is not None and spec is not None and key in spec.keys(True, True):
@@ -417,7 +375,6 @@ class TD3Loss(LossModule):
     def in_keys(self, values: list[NestedKey]) -> None:
         self._in_keys = values
 
-    # -------------------------------------------------------- value estimator
     def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> TD3Loss:
         """Choose how targets are built: TD0 (default, γ = 0.99), TD1 or TDLambda."""
         value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
@@ -436,10 +393,8 @@ class TD3Loss(LossModule):
             return None
         return est.gamma
 
-    # ---------------------------------------------------------------- misc
     def compile_losses(self, **compile_kwargs: Any) -> TD3Loss:
-        """``torch.compile`` :meth:`value_loss` and :meth:`actor_loss` in place; see
-        :func:`~td3_rl.objectives.compile.compile_losses`. Returns ``self``."""
+        """``torch.compile`` both losses in place (:func:`~td3_rl.objectives.compile.compile_losses`)."""
         return compile_losses(self, **compile_kwargs)
 
     @property
@@ -449,12 +404,7 @@ class TD3Loss(LossModule):
 
     @property
     def losses_are_reference(self) -> bool:
-        """Whether :meth:`value_loss` and :meth:`actor_loss` are this class's own, uncompiled.
-
-        A subclass that changes either, or :meth:`compile_losses`, makes this False, so
-        a fast path that reproduces the reference losses (the update hook's
-        hand-written gradients) is never used in their place.
-        """
+        """Whether both losses are this class's own, uncompiled (else the hand-written gradients are off)."""
         cls = type(self)
         return not self.is_compiled and cls.value_loss is TD3Loss.value_loss and cls.actor_loss is TD3Loss.actor_loss
 
