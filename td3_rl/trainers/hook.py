@@ -1,18 +1,9 @@
 """The TD3 delayed update as a TorchRL optimisation stepper.
 
-One :class:`DelayedUpdateHook` owns the whole gradient step of TD3 (docs/design.md, "The TD3 update, exactly"):
-
-* every call: critic loss → backward → critic optimizer step → zero grad;
-* every ``policy_delay``-th call, after the critic: actor loss → backward → actor
-  optimizer step → zero grad, and *then* one soft update of every target network.
-
-"Loss → backward" is one hand-written pass (``td3_rl._fast.manual_update``) when
-the loss allows it, autograd otherwise.
-
-Targets move only on actor steps. TorchRL 0.15's ``TD3Trainer`` registers a
-``TargetNetUpdaterHook`` at ``post_optim`` and so moves them after every critic
-step; this hook refuses to run beside one (:mod:`td3_rl.trainers.stepper_contract`
-lists what else a Trainer may ask of the step, and what the hook does about it).
+Each call steps the critic; every ``policy_delay``-th call then steps the actor and,
+after it, moves the target networks once (docs/design.md, "The TD3 update, exactly").
+Gradients are hand-written (``td3_rl._fast.manual_update``) where the loss allows, autograd
+otherwise. Unlike TorchRL's ``TD3Trainer``, no target update follows a critic-only step.
 
 Example (a plain loop, no Trainer):
     >>> import torch
@@ -68,71 +59,30 @@ def _check_optimizer(opt: Any, name: str) -> None:
 class DelayedUpdateHook(OptimizationStepper):
     """TD3's critic / delayed-actor / delayed-target update, one call per optimisation step.
 
-    **Why an OptimizationStepper.** In torchrl 0.15 the ``Trainer`` calls
-    ``optimization_stepper.step(trainer, sub_batch)`` once per optimisation step and
-    nothing else touches the gradients; this is the extension point made for
-    algorithms with several optimizers and delayed updates. The older route
-    (``register_op("optimizer", ...)`` plus ``"post_loss"`` / ``"post_optim"`` hooks)
-    warns as deprecated, runs one loss forward for all components, and cannot order
-    "actor step, *then* targets" inside one step. So pass the hook to the Trainer::
-
-        trainer = Trainer(..., loss_module=loss, optimizer=None,
-                          optimization_stepper=hook)
-
-    The Trainer then registers the hook as a module (its :meth:`state_dict` goes into
-    ``trainer.state_dict()``), and no ``OptimizerHook`` or target-updater hook is
-    added. Calling ``hook.register(trainer)`` by hand does the same registration.
-
-    **Without a Trainer**, call ``hook.step(batch)`` from any loop.
-
-    **What a Trainer expects of the step** (:mod:`td3_rl.trainers.stepper_contract`):
-    its ``clip_grad_norm`` / ``clip_norm`` clip each optimizer's parameters before
-    its step, as TorchRL's ``TD3OptimizationStepper`` does; its ``post_loss`` hooks
-    run after the critic loss; its ``post_optim`` hooks run after every step, so once
-    per critic update; options and hook points the step cannot honour or that break
-    TD3's cadence (``process_loss`` and ``optimizer`` hooks, another ``optimizer``, a
-    ``TargetNetUpdaterHook`` at any stage, an ``LRSchedulerHook`` stepping the actor
-    optimizer's scheduler per critic update) are refused with the fix at the first step.
-
-    **Learning-rate schedulers**: :meth:`add_scheduler` steps a scheduler right after
-    its optimizer, the critic's every step and the actor's every ``policy_delay``-th.
-
-    Replay priorities: when a replay buffer with a
-    :class:`~torchrl.data.PrioritizedSampler` is known (``replay_buffer=`` here, the
-    Trainer's ``replay_buffer``, or a TorchRL ``ReplayBufferTrainer`` registered on
-    the Trainer), each step writes the per-sample TD error (max over critics) under
-    the loss's priority key and updates the buffer. The batch must then carry the
-    ``"index"`` the buffer's ``sample()`` put there. A batch from a prioritized
-    sampler (it carries ``"priority_weight"``) with no such buffer known is refused.
+    Pass it to a torchrl ``Trainer(..., optimizer=None, optimization_stepper=hook)``, which
+    then registers it as a module (its :meth:`state_dict` is in ``trainer.state_dict()``);
+    or call ``hook.step(batch)`` from any loop. The Trainer's options and hooks that act
+    inside the step are honoured or refused with the fix (:mod:`~td3_rl.trainers.stepper_contract`,
+    docs/hook.md). With a prioritized replay buffer known (``replay_buffer=``, the Trainer's,
+    or a ``ReplayBufferTrainer``'s), each step writes the TD error (max over critics) under
+    the loss's priority key and updates the buffer; the batch must carry its ``"index"``.
 
     Args:
-        loss_module: a TD3 loss with ``value_loss(td) -> (loss, metadata)`` (metadata
-            holding ``"td_error"`` of shape ``[num_critics, B]``) and
-            ``actor_loss(td) -> (loss, metadata)``: :class:`td3_rl.TD3Loss` or
-            ``torchrl.objectives.TD3Loss``.
-        critic_optimizer: steps the critic parameters.
-        actor_optimizer: steps the actor parameters.
-        target_updater: anything with ``step()`` (``td3_rl.TargetUpdater``,
-            ``torchrl.objectives.SoftUpdate``); it validates its own ``tau``.
-        policy_delay: the actor and targets update every this many critic updates
-            (``d >= 1``; the paper uses 2, 1 means no delay).
-        replay_buffer: a buffer whose priorities to update; defaults to the
-            Trainer's ``replay_buffer`` (or its ``ReplayBufferTrainer``'s) when run
-            by a Trainer.
-        check_finite: raise :class:`NonFiniteLossError` *before* any optimizer step
-            when a loss is NaN/inf, so the parameters stay the last finite ones
-            (one host sync per loss; turn off for the last bit of speed).
-        manual_grads: use hand-written gradients for :class:`td3_rl.TD3Loss` on
-            its fused backend instead of ``loss.backward()``. ``None``
-            (default): whenever the loss allows them; ``True``:
-            always (an error if it cannot); ``False``: always autograd. Both give the
-            same gradients up to float rounding; the hand-written ones are faster
-            (docs/benchmarks.md).
+        loss_module: a TD3 loss with ``value_loss(td)`` and ``actor_loss(td)``, each
+            returning ``(loss, metadata)`` (``metadata["td_error"]`` of shape
+            ``[num_critics, B]`` for the critic): :class:`td3_rl.TD3Loss` or torchrl's.
+        critic_optimizer, actor_optimizer: step the critic and actor parameters.
+        target_updater: anything with ``step()`` (``td3_rl.TargetUpdater``, ``SoftUpdate``).
+        policy_delay: the actor and targets update every this many critic updates (>= 1).
+        replay_buffer: a buffer whose priorities to update (default: the Trainer's).
+        check_finite: raise :class:`NonFiniteLossError` before any optimizer steps on a
+            NaN/inf loss (one host sync per loss).
+        manual_grads: hand-written gradients for :class:`td3_rl.TD3Loss` on its fused
+            backend: ``None`` where the loss allows them, ``True`` always (an error if it
+            cannot), ``False`` never (autograd).
 
-    Returns of :meth:`step`: a TensorDict of detached scalars ``loss_qvalue`` and
-    ``loss_actor``; on critic-only steps ``loss_actor`` repeats the latest actor
-    loss (0 before the first actor update), so a Trainer's per-batch average stays
-    meaningful.
+    :meth:`step` returns detached scalars ``loss_qvalue`` and ``loss_actor``; on critic-only
+    steps ``loss_actor`` repeats the latest actor loss (0 before the first).
     """
 
     # Tells torchrl's Trainer that priorities are updated here (not by a hook).
@@ -179,46 +129,19 @@ class DelayedUpdateHook(OptimizationStepper):
         self._plan: tuple[tuple, contract.StepPlan] | None = None  # (trainer signature, plan)
 
     def add_scheduler(self, scheduler: Any) -> Any:
-        """Step ``scheduler`` right after the optimizer it schedules, at that optimizer's cadence.
+        """Step ``scheduler`` right after its optimizer, at that optimizer's cadence.
 
         A scheduler of ``critic_optimizer`` steps after every critic update, one of
-        ``actor_optimizer`` after every actor update (every ``policy_delay``-th), so
-        ``StepLR(step_size=k)`` means k updates of *its* optimizer. The Trainer's own
-        routes cannot do this for the actor: a ``post_optim`` hook runs after every critic
-        update. Schedulers are stepped in the order added; their states are part of
-        :meth:`state_dict`, and a state loaded before a scheduler is added is applied when
-        it is added (a resumed run that attaches its schedulers after building the hook).
-
-        Args:
-            scheduler: a ``torch.optim.lr_scheduler`` scheduler (anything with
-                ``step()`` and an ``optimizer`` attribute) of one of the hook's optimizers.
+        ``actor_optimizer`` after every actor update, so ``StepLR(step_size=k)`` means k
+        updates of its optimizer (docs/hook.md, "Learning-rate schedulers"). Schedulers
+        step in the order added; their states are in :meth:`state_dict`, and a state
+        loaded before a scheduler is added is applied when it is added.
 
         Returns:
             ``scheduler``.
 
         Raises:
             ValueError: it schedules neither of the hook's optimizers, or is added twice.
-
-        Example:
-            >>> from torch.optim.lr_scheduler import ExponentialLR
-            >>> from td3_rl import TD3Loss, TargetUpdater, make_actor, make_critic
-            >>> from torchrl.data import Bounded
-            >>> spec = Bounded(-1.0, 1.0, shape=(1,))
-            >>> loss = TD3Loss(make_actor(spec, 3, hidden_sizes=(8,)),
-            ...                make_critic(spec, 3, hidden_sizes=(8,)), action_spec=spec)
-            >>> actor_opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-3)
-            >>> hook = DelayedUpdateHook(loss, torch.optim.Adam(loss.qvalue_network_params.values(True, True)),
-            ...                          actor_opt, TargetUpdater(loss, tau=0.005), policy_delay=2)
-            >>> _ = hook.add_scheduler(ExponentialLR(actor_opt, gamma=0.5))
-            >>> batch = TensorDict({
-            ...     "observation": torch.randn(4, 3), "action": torch.rand(4, 1),
-            ...     "next": {"observation": torch.randn(4, 3), "reward": torch.randn(4, 1),
-            ...              "done": torch.zeros(4, 1, dtype=torch.bool),
-            ...              "terminated": torch.zeros(4, 1, dtype=torch.bool)}}, [4])
-            >>> for _ in range(4):
-            ...     _ = hook.step(batch)
-            >>> hook.num_actor_updates, actor_opt.param_groups[0]["lr"]  # halved once per actor update
-            (2, 0.00025)
         """
         optimizer = getattr(scheduler, "optimizer", None)
         if not callable(getattr(scheduler, "step", None)) or optimizer is None:
@@ -248,12 +171,8 @@ class DelayedUpdateHook(OptimizationStepper):
         return getattr(getattr(self.loss_module, "tensor_keys", None), "priority", "td_error")
 
     def register(self, trainer: Trainer, name: str = "optimization_stepper") -> None:
-        """Register with a local torchrl ``Trainer`` (as a module, for its checkpoints).
-
-        Raises:
-            TypeError: ``trainer`` is not a torchrl ``Trainer`` (e.g. the learner of
-                ``learner_backend="ray"``, which moves the targets after every step).
-        """
+        """Register with a local torchrl ``Trainer`` (as a module, for its checkpoints); a
+        ``TypeError`` for anything else (the ray learner moves the targets after every step)."""
         if not isinstance(trainer, Trainer):
             raise TypeError(
                 f"DelayedUpdateHook runs in a local torchrl Trainer or a plain loop, not in {type(trainer).__name__} "
@@ -262,12 +181,8 @@ class DelayedUpdateHook(OptimizationStepper):
         super().register(trainer, name)
 
     def plan(self, trainer: Any = None) -> contract.StepPlan:
-        """What a step run by ``trainer`` (None: a plain loop) does besides the update; see
-        :mod:`td3_rl.trainers.stepper_contract`. Re-read whenever the Trainer's setup changes.
-
-        Raises:
-            ValueError: an option or hook point of ``trainer`` that the step cannot honour.
-        """
+        """What a step run by ``trainer`` (None: a plain loop) does besides the update
+        (:func:`~td3_rl.trainers.stepper_contract.plan_for`), re-read when the Trainer's setup changes."""
         key = (contract.signature(trainer), id(self.replay_buffer), self.priority_key)
         if self._plan is None or self._plan[0] != key:
             self._plan = (key, contract.plan_for(self, trainer))
@@ -277,21 +192,14 @@ class DelayedUpdateHook(OptimizationStepper):
     def step(
         self, trainer_or_batch: Trainer | TensorDictBase, sub_batch: TensorDictBase | None = None
     ) -> TensorDictBase:
-        """One TD3 optimisation step.
-
-        Called as ``step(batch)`` from a plain loop or ``step(trainer, batch)`` by
-        a torchrl ``Trainer``.
+        """One TD3 optimisation step: ``step(batch)`` from a loop, ``step(trainer, batch)`` by a Trainer.
 
         Raises:
-            NonFiniteLossError: a loss was NaN/inf (with ``check_finite``); nothing
-                was stepped for it.
-            ValueError: a Trainer option or hook point the step cannot honour, or a
-                batch from a prioritized sampler whose buffer is unknown.
+            NonFiniteLossError: a loss was NaN/inf (with ``check_finite``); nothing stepped on it.
+            ValueError: a Trainer option or hook the step cannot honour, or a batch from a
+                prioritized sampler whose buffer is unknown.
         """
-        if sub_batch is None:
-            trainer, batch = None, trainer_or_batch
-        else:
-            trainer, batch = trainer_or_batch, sub_batch
+        trainer, batch = (None, trainer_or_batch) if sub_batch is None else (trainer_or_batch, sub_batch)
         plan = self.plan(trainer)
         contract.refuse_unknown_prioritized_batch(batch, self.loss_module, plan)
         step = self.num_updates + 1
@@ -305,19 +213,11 @@ class DelayedUpdateHook(OptimizationStepper):
                 op(batch, **kwargs)
             if plan.buffer is not None:
                 plan.buffer.update_tensordict_priority(batch)
-        contract.clip_gradients_(self.critic_optimizer, plan)
-        self.critic_optimizer.step()
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        for scheduler in self.critic_schedulers:
-            scheduler.step()
+        self._step_optimizer(self.critic_optimizer, self.critic_schedulers, plan)
 
         if step % self.policy_delay == 0:
             a_loss, _ = self._loss_and_grads("actor", batch, step, manual)
-            contract.clip_gradients_(self.actor_optimizer, plan)
-            self.actor_optimizer.step()
-            self.actor_optimizer.zero_grad(set_to_none=True)
-            for scheduler in self.actor_schedulers:
-                scheduler.step()
+            self._step_optimizer(self.actor_optimizer, self.actor_schedulers, plan)
             # Targets move only after an actor step (TD3 paper, author code).
             self.target_updater.step()
             self.num_actor_updates += 1
@@ -326,6 +226,14 @@ class DelayedUpdateHook(OptimizationStepper):
 
         actor_out = self._last_actor_loss if self._last_actor_loss is not None else torch.zeros_like(q_loss.detach())
         return TensorDict({"loss_qvalue": q_loss.detach(), "loss_actor": actor_out}, batch_size=[])
+
+    @staticmethod
+    def _step_optimizer(optimizer: Any, schedulers: list[Any], plan: contract.StepPlan) -> None:
+        contract.clip_gradients_(optimizer, plan)
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        for scheduler in schedulers:
+            scheduler.step()
 
     def _loss_and_grads(self, name: str, batch: TensorDictBase, step: int, manual: bool):
         """The ``"value"`` or ``"actor"`` loss, checked, with its gradients in ``.grad``."""
