@@ -1,38 +1,10 @@
 """What a torchrl ``Trainer`` expects of :class:`~td3_rl.trainers.hook.DelayedUpdateHook`.
 
-Given an ``optimization_stepper``, torchrl 0.15's ``Trainer.optim_steps`` calls
-``stepper.step(trainer, sub_batch)`` *in place of* its own loss forward and its
-``post_loss``, ``process_loss`` and ``optimizer`` stages; it still runs
-``process_optim_batch`` before and ``post_optim`` / ``post_optim_log`` after each step,
-and averages and logs what the step returns. So each Trainer option and hook point
-that would act inside the step is either done by the hook or refused here, with the
-fix in the message:
-
-==============================  ============================================================
-``clip_grad_norm``/``clip_norm`` honoured: each optimizer's parameters are clipped before
-                                its step, as ``TD3OptimizationStepper`` does
-``post_loss`` hooks             honoured: run after the critic loss, on the batch with the
-                                TD error written under the loss's priority key (TorchRL's
-                                ``ReplayBufferTrainer.update_priority`` among them)
-``replay_buffer``               honoured: the priorities of the Trainer's buffer, else of the
-                                ``ReplayBufferTrainer`` registered on it, are updated
-``process_loss`` hooks          refused (the critic and actor losses are separate here)
-``optimizer`` hooks             refused (the hook steps both optimizers itself)
-``optimizer=``                  refused unless it is one of the hook's own optimizers
-``loss_module=``                refused unless it is the hook's loss
-``target_net_updater=``         refused unless it is the hook's updater
-a ``TargetNetUpdaterHook``      refused at any stage (``post_optim``: after every critic step;
-                                ``post_steps``, where its ``register`` puts it: every batch)
-``LRSchedulerHook``             at ``post_optim`` (``interval="optim"``) on the actor optimizer:
-                                refused, it would step after every critic update (use
-                                ``hook.add_scheduler``); on the critic optimizer, or per batch,
-                                run by the Trainer; one the hook also steps: refused
-==============================  ============================================================
-
-The other options (logger, ``log_interval``, ``progress_bar``, ``log_timings``,
-``optim_steps_per_batch``, ``num_epochs``, seeds, checkpoints) act around the step and
-are left to the Trainer. A batch that carries the sampler's ``priority_weight`` while no
-prioritized buffer is known is refused too: its priorities would silently stay fixed.
+Given an ``optimization_stepper``, torchrl 0.15's ``Trainer`` calls ``stepper.step(trainer,
+sub_batch)`` in place of its own loss, ``post_loss``, ``process_loss`` and ``optimizer``
+stages. Each option or hook that would act inside the step is honoured by the hook
+(``clip_grad_norm``/``clip_norm``, ``post_loss`` hooks, the replay buffer's priorities) or
+refused here with the fix; docs/hook.md has the table.
 
 Example:
     >>> from types import SimpleNamespace
@@ -146,46 +118,15 @@ def _check_priority_key(buffer: Any, loss: Any) -> None:
 def plan_for(hook: Any, trainer: Any) -> StepPlan:
     """Check ``trainer`` against the hook and say what each step must do for it.
 
-    ``hook`` None (or a ``trainer`` that is not a torchrl Trainer, with only some of its
-    attributes) checks only what is there.
+    ``hook`` None (or a ``trainer`` with only some of a Trainer's attributes) checks only what is there.
 
     Raises:
         ValueError: an option or hook point the step cannot honour, with the fix.
     """
     loss = getattr(hook, "loss_module", None)
-    own = getattr(trainer, "loss_module", None)
-    if hook is not None and own is not None and own is not loss:
-        raise ValueError(
-            "the Trainer's loss_module is not the DelayedUpdateHook's loss: pass the same loss "
-            "to Trainer(loss_module=...) and DelayedUpdateHook(...)"
-        )
-    optimizer = getattr(trainer, "optimizer", None)
-    if (
-        hook is not None
-        and optimizer is not None
-        and all(optimizer is not o for o in (hook.critic_optimizer, hook.actor_optimizer))
-    ):
-        raise ValueError(
-            "Trainer(optimizer=...) is never stepped when DelayedUpdateHook is the optimization_stepper "
-            "(the hook steps critic_optimizer and actor_optimizer): pass optimizer=None"
-        )
-    updater = getattr(trainer, "target_net_updater", None)
-    if hook is not None and updater is not None and updater is not hook.target_updater:
-        raise ValueError(
-            "Trainer(target_net_updater=...) is not the DelayedUpdateHook's target_updater, which alone "
-            "moves the targets (after each actor step): pass the same updater or none"
-        )
-    if _ops(trainer, "_optimizer_ops"):
-        raise ValueError(
-            "an 'optimizer' hook (e.g. OptimizerHook) never runs when the Trainer has an optimization_stepper; "
-            "DelayedUpdateHook steps both optimizers itself: remove the hook (pass optimizer=None)"
-        )
-    if _ops(trainer, "_process_loss_ops"):
-        raise ValueError(
-            "'process_loss' hooks never run when the Trainer has an optimization_stepper, and DelayedUpdateHook "
-            "computes the critic and actor losses separately: change the loss in a TD3Loss subclass "
-            "(value_loss / actor_loss) instead"
-        )
+    if hook is not None:
+        _refuse_foreign_parts(hook, trainer)
+    _refuse_skipped_stages(trainer)
     _refuse_cadence_breakers(hook, trainer)
     post_loss = _ops(trainer, "_post_loss_ops")
     buffer = getattr(hook, "replay_buffer", None)
@@ -205,6 +146,43 @@ def plan_for(hook: Any, trainer: Any) -> StepPlan:
         post_loss=post_loss,
         updates_priorities=buffer is not None or any(_is_prioritized(b) for b in updated_by_hooks),
     )
+
+
+def _refuse_foreign_parts(hook: Any, trainer: Any) -> None:
+    """Refuse a Trainer ``loss_module``, ``optimizer`` or ``target_net_updater`` that is not the hook's."""
+    own = getattr(trainer, "loss_module", None)
+    if own is not None and own is not hook.loss_module:
+        raise ValueError(
+            "the Trainer's loss_module is not the DelayedUpdateHook's loss: pass the same loss "
+            "to Trainer(loss_module=...) and DelayedUpdateHook(...)"
+        )
+    optimizer = getattr(trainer, "optimizer", None)
+    if optimizer is not None and all(optimizer is not o for o in (hook.critic_optimizer, hook.actor_optimizer)):
+        raise ValueError(
+            "Trainer(optimizer=...) is never stepped when DelayedUpdateHook is the optimization_stepper "
+            "(the hook steps critic_optimizer and actor_optimizer): pass optimizer=None"
+        )
+    updater = getattr(trainer, "target_net_updater", None)
+    if updater is not None and updater is not hook.target_updater:
+        raise ValueError(
+            "Trainer(target_net_updater=...) is not the DelayedUpdateHook's target_updater, which alone "
+            "moves the targets (after each actor step): pass the same updater or none"
+        )
+
+
+def _refuse_skipped_stages(trainer: Any) -> None:
+    """Refuse ``optimizer`` and ``process_loss`` hooks, which never run beside an optimization_stepper."""
+    if _ops(trainer, "_optimizer_ops"):
+        raise ValueError(
+            "an 'optimizer' hook (e.g. OptimizerHook) never runs when the Trainer has an optimization_stepper; "
+            "DelayedUpdateHook steps both optimizers itself: remove the hook (pass optimizer=None)"
+        )
+    if _ops(trainer, "_process_loss_ops"):
+        raise ValueError(
+            "'process_loss' hooks never run when the Trainer has an optimization_stepper, and DelayedUpdateHook "
+            "computes the critic and actor losses separately: change the loss in a TD3Loss subclass "
+            "(value_loss / actor_loss) instead"
+        )
 
 
 def _all_ops(trainer: Any) -> list[tuple[str, Any]]:
