@@ -1,9 +1,7 @@
-"""Building a run's pieces: envs, networks, loss, hook, buffer, collector, logger and the
-``torchrl.trainers.Trainer`` that holds them, with the schedule's hooks registered.
-
-:func:`build` runs once the run folder is checked and locked (:mod:`~td3_rl.trainers.resume`);
-it seeds, builds every piece in a fixed order (the order fixes the initial weights) and
-restores a checkpoint into them when the run resumes.
+"""Building a run's pieces (envs, networks, loss, hook, buffer, collector, logger) and the
+``torchrl.trainers.Trainer`` that holds them, once :mod:`~td3_rl.trainers.resume` has checked
+and locked the run folder. The pieces are built in one fixed order, which fixes the
+initial weights, and a resumed run's checkpoint is restored into them.
 """
 
 from __future__ import annotations
@@ -65,12 +63,10 @@ def seed_everything(seed: int) -> None:
 def make_collector(
     cfg: TD3Config, env: EnvBase, actor: TensorDictModule, policy: TensorDictModule, device: torch.device
 ):
-    """The lean collector where it collects what TorchRL's would (one gymnasium env with
-    make_env's transforms at most, :func:`~td3_rl._fast.collector.lean_collector_fits`);
-    TorchRL's Collector for every other env (its transforms run) or on request."""
+    """The lean collector where it collects what TorchRL's would
+    (:func:`~td3_rl._fast.collector.lean_collector_fits`), else TorchRL's Collector."""
     if cfg.collector == "lean" and lean_collector_fits(env):
-        # Same behaviour as the Collector below, a fraction of its per-step cost
-        # (benchmarks/bench_train.py): exact random phase, live actor weights.
+        # The Collector's behaviour at a fraction of its per-step cost (benchmarks/bench_train.py).
         return TransitionCollector(
             env,
             actor,
@@ -179,11 +175,8 @@ def assemble(
     eval_env: EnvBase,
     device: torch.device,
 ) -> Trainer:
-    """Build every piece on ``env`` and ``eval_env``, wire them into a Trainer, restore a resume.
-
-    The pieces are built in one fixed order (networks, loss, optimizers, exploration,
-    buffer, collector), which fixes the random numbers each draws.
-    """
+    """Build every piece on ``env`` and ``eval_env`` in a fixed order (which fixes the random
+    numbers each draws), wire them into a Trainer, restore a resume."""
     run_dir, payload = plan.run_dir, plan.payload
     spec = eval_env.action_spec  # one env's: the training env may be batched
     low, high = action_bounds(spec)

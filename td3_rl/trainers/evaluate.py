@@ -1,11 +1,8 @@
 """Deterministic evaluation of a policy, with an optional MP4 of the first episode.
 
-Exploration noise is off (``ExplorationType.DETERMINISTIC``: our
-:class:`~td3_rl.modules.exploration.AdditiveGaussianExploration` and TorchRL's exploration
-modules become no-ops), gradients are off, and the env is the caller's: give it
-its own seed (``train`` uses ``seed + 10_000`` and reseeds it before every
-evaluation, as the TD3 author's code does, so every evaluation sees the same
-start states).
+Exploration noise and gradients are off (``ExplorationType.DETERMINISTIC``); the env is
+the caller's, with its own seed (``train`` reseeds it with ``seed + 10_000`` before every
+evaluation, so every evaluation sees the same start states).
 
 Example:
     >>> import torch
@@ -30,18 +27,9 @@ import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from td3_rl.envs.tasks import render_frame
+
 __all__ = ["evaluate_policy"]
-
-
-def _frame_grabber(env: EnvBase) -> Callable[[], np.ndarray]:
-    """A callable returning the env's current RGB frame (via td3_rl.envs.tasks when it can)."""
-    try:
-        from td3_rl.envs.tasks import render_frame
-    except ImportError:  # pragma: no cover - envs.py is part of the package
-        render_frame = None
-    if render_frame is not None:
-        return lambda: render_frame(env)
-    return lambda: np.asarray(env.render(), dtype=np.uint8)  # pragma: no cover
 
 
 def evaluate_policy(
@@ -58,18 +46,14 @@ def evaluate_policy(
 
     Args:
         policy: a TensorDict policy (``observation -> action``), noise modules allowed.
-        env: a TorchRL env (e.g. from :func:`td3_rl.envs.tasks.make_env`); for a video it
-            must render RGB frames (``make_env(..., render=True)``).
+        env: a TorchRL env; for a video one that renders (``make_env(..., render=True)``).
         episodes: number of episodes (>= 1).
-        video_path: if given, the first episode is written there as an MP4.
+        video_path: if given, the first episode is written there as an MP4 at ``fps``.
         seed: if given, ``env.set_seed(seed)`` first (reproducible start states).
-        max_steps: cap on one episode's length (the env's own time limit normally
-            ends it first).
-        fps: frame rate of the video.
+        max_steps: cap on one episode's length (the env's time limit normally ends it first).
 
     Returns:
-        ``{"mean": float, "std": float, "returns": list[float]}``; ``std`` is the
-        population std (``ddof=0``) over episodes.
+        ``{"mean", "std", "returns"}``; ``std`` is the population std (``ddof=0``).
 
     Raises:
         ValueError: ``episodes < 1``, or a video was asked of an env that cannot render.
@@ -78,22 +62,21 @@ def evaluate_policy(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if seed is not None:
         env.set_seed(int(seed))
-    grab = _frame_grabber(env) if video_path is not None else None
     returns: list[float] = []
     frames: list[np.ndarray] = []
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for episode in range(episodes):
-            record = grab is not None and episode == 0
+            record = video_path is not None and episode == 0
             start = env.reset()
             if record:
-                frames.append(grab())
+                frames.append(render_frame(env))
             rollout = env.rollout(
                 max_steps,
                 policy,
                 auto_reset=False,
                 tensordict=start,
                 break_when_any_done=True,
-                callback=(lambda *_: frames.append(grab())) if record else None,
+                callback=(lambda *_: frames.append(render_frame(env))) if record else None,
             )
             returns.append(float(rollout.get(("next", "reward")).sum()))
     if video_path is not None:

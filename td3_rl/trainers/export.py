@@ -1,20 +1,11 @@
 """Export a trained actor as a file that runs without td3_rl or TorchRL.
 
-:func:`export_policy` writes the actor network (``observation -> action``, the
-tanh output already scaled to the action bounds) as a ``torch.export`` program
-(``.pt2``, the default) or as TorchScript (``torch.jit.trace``; deprecated by
-PyTorch, kept for runtimes that still load it). Both take a batch ``[batch, obs_dim]``
-(any batch size >= 1) of floats of any precision (float64 from gymnasium's MuJoCo
-envs included: the program casts to float32 first) and return ``[batch, act_dim]``.
-One observation is a batch of one, ``program(obs[None])[0]``: a ``torch.export``
-program's input rank is fixed, and torch checks it before the program runs.
-
-A policy loaded with its env's transforms (``load_policy(run, env=create_env_fn())``)
-exports them too: the program applies them to raw observations, as
-:meth:`~td3_rl.trainers.policy.Policy.predict` does. The file carries a JSON note of
-the task, step, sizes, bounds, input and transforms (:data:`METADATA`); a program of
-a ``create_env_fn`` run exported without its env takes transformed observations, which
-the note's ``input`` says and a warning repeats.
+:func:`export_policy` writes the actor (``observation -> action``, scaled to the action
+bounds), behind a float32 cast and the policy's carried observation transforms, as a
+``torch.export`` program (``.pt2``) or TorchScript. It takes ``[batch, obs_dim]`` floats of
+any precision (one observation: ``program(obs[None])[0]``) and returns ``[batch, act_dim]``.
+The file carries a JSON note (:data:`METADATA`, :func:`read_metadata`): task, step, sizes,
+bounds, input and transforms.
 
 Example:
     >>> import tempfile
@@ -94,20 +85,11 @@ def _metadata(policy: Policy, fmt: str) -> dict[str, Any]:
 
 
 def export_policy(policy: Policy, path: str | Path, *, format: str = "export") -> Path:
-    """Write ``policy``'s actor network to ``path`` (atomically), on the CPU.
+    """Write ``policy``'s actor network to ``path`` (atomically, on the CPU); returns ``path``.
 
-    Args:
-        policy: from :func:`~td3_rl.trainers.policy.load_policy`.
-        path: the file to write (``actor.pt2``; ``actor.ts`` for TorchScript, by convention).
-        format: ``"export"`` (``torch.export``; load with ``torch.export.load(path).module()``)
-            or ``"torchscript"`` (load with ``torch.jit.load(path)``).
-
-    Returns:
-        The path written.
-
-    Raises:
-        TypeError: ``policy`` is not a :class:`~td3_rl.trainers.policy.Policy`.
-        ValueError: an unknown format.
+    ``format`` is ``"export"`` (load with ``torch.export.load(path).module()``) or
+    ``"torchscript"`` (``torch.jit.load(path)``). A ``TypeError`` for anything but a
+    :class:`~td3_rl.trainers.policy.Policy`, a ``ValueError`` for another format.
     """
     if not isinstance(policy, Policy):
         raise TypeError(f"export_policy takes a Policy (td3_rl.load_policy(run)), got {type(policy).__name__}")
@@ -139,11 +121,8 @@ def export_policy(policy: Policy, path: str | Path, *, format: str = "export") -
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
-    """The JSON note :func:`export_policy` stored in an exported file (either format).
-
-    Raises:
-        ValueError: the file holds no such note (not written by :func:`export_policy`).
-    """
+    """The JSON note :func:`export_policy` stored in an exported file (either format);
+    ``ValueError`` if it holds none."""
     path = Path(path)
     extra = {METADATA: ""}
     try:

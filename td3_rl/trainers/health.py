@@ -1,13 +1,8 @@
 """Divergence checks: non-finite or exploding numbers are caught before a checkpoint holds them.
 
-:func:`find_divergence` looks at everything a checkpoint saves that a diverging
-run spoils: the loss module's tensors (online and target networks, buffers) must
-be finite and no larger than :data:`PARAMETER_LIMIT` in magnitude, and the
-optimizers' state (Adam's moments) must be finite. A run whose Adam second moment
-overflowed to ``inf`` keeps finite losses while its network stops learning, so the
-losses alone do not tell. The trainer runs the check at the end of a batch before
-any evaluation or checkpoint of it (and every few batches between them), and stops
-the run naming the last checkpoint written before the divergence.
+:func:`find_divergence` checks what a diverging run spoils: the loss module's tensors must
+be finite and at most :data:`PARAMETER_LIMIT` in magnitude, the optimizers' states finite
+(an Adam second moment at ``inf`` stops learning while the losses stay finite).
 
 Example:
     >>> import torch
@@ -47,11 +42,8 @@ class DivergenceError(TD3RLError, FloatingPointError):
 
 
 def _max_abs(tensors: list[torch.Tensor]) -> list[float]:
-    """Largest magnitude of each tensor (NaN where it holds a NaN), with one host sync.
-
-    ``aminmax`` per tensor is the cheapest reduction found for this (one pass, NaN
-    propagating): about a millisecond for the 1.6M numbers of a 400-300 run on one core.
-    """
+    """Largest magnitude of each tensor (NaN where it holds a NaN), with one host sync
+    (``aminmax``: one pass, NaN propagating)."""
     tensors = [t.detach() for t in tensors if t.numel()]
     if not tensors:
         return []
@@ -68,18 +60,9 @@ def _describe(value: float) -> str:
 def find_divergence(
     module: torch.nn.Module, optimizers: Sequence[Any] = (), *, limit: float = PARAMETER_LIMIT
 ) -> str | None:
-    """``None`` when ``module``'s tensors and the optimizers' states are sane, else what is not.
-
-    Args:
-        module: its floating-point ``state_dict`` entries must be finite and at most
-            ``limit`` in magnitude.
-        optimizers: their floating-point state tensors (Adam's ``exp_avg``,
-            ``exp_avg_sq``) must be finite.
-        limit: the largest magnitude a parameter may have.
-
-    Returns:
-        One line naming the first offending tensor, or ``None``.
-    """
+    """``None`` when ``module``'s floating-point ``state_dict`` entries are finite and at most
+    ``limit`` in magnitude and the optimizers' state tensors are finite; else one line naming
+    the first offending tensor."""
     named = [
         (k, v)
         for k, v in module.state_dict(keep_vars=True).items()

@@ -1,8 +1,7 @@
 """The run's logger: TorchRL's CSV, TensorBoard or W&B logger, named by task and seed.
 
-:func:`check_logger` runs before anything is written: the logger's package must be
-installed and, for W&B, an API key set up (or offline mode), so a run that could
-not log never creates its folder. :func:`make_logger` builds the logger:
+:func:`check_logger` runs before anything is written (the package, W&B's API key);
+:func:`make_logger` builds the logger:
 
 * ``csv``: ``<run_dir>/logs/scalars/<name>.csv``;
 * ``tensorboard``: event files in ``<run_dir>/logs/<run name>/``, so ``tensorboard

@@ -1,9 +1,8 @@
 """Progress of a run whose output is not a terminal: one plain line at an interval.
 
-In a terminal the Trainer's tqdm bar redraws itself in place. Sent to a file (a
-batch job, ``nohup``, CI), a bar cannot redraw and writes a new line at every
-update; :class:`ProgressLog` replaces it there with one line every
-:data:`PROGRESS_LOG_EVERY` seconds, plus the first and the last batch::
+Sent to a file (a batch job, ``nohup``, CI), the Trainer's tqdm bar cannot redraw itself;
+:class:`ProgressLog` replaces it with one line every :data:`PROGRESS_LOG_EVERY` seconds,
+plus the first and the last batch::
 
     step 12000/1000000 (1.2%), 151 steps/s, eval return 917.2 (step 10000), about 1h49m left
 
@@ -51,12 +50,8 @@ def format_duration(seconds: float) -> str:
 class ProgressLog:
     """``post_steps`` hook of a Trainer: a progress line every ``every`` seconds.
 
-    Args:
-        trainer: the Trainer (its ``collected_frames`` and ``total_frames``).
-        run: the run's :class:`~td3_rl.trainers.training.TD3Run` (its last evaluation).
-        every: seconds between two lines.
-        stream: where the lines go (default ``sys.stderr``, where the bar would be).
-        clock: the time source (seconds).
+    ``run`` is the run's :class:`~td3_rl.trainers.run.TD3Run` (its last evaluation);
+    ``stream`` defaults to ``sys.stderr``, where the bar would be; ``clock`` gives seconds.
     """
 
     def __init__(

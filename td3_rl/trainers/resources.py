@@ -1,9 +1,5 @@
-"""What a run needs of this machine: a device that exists, and memory or disk for its networks and buffer.
-
-:func:`check_memory` refuses sizes that cannot fit at the least they would take;
-:func:`device_problem` says why a device cannot hold the networks. Both are
-:meth:`~td3_rl.trainers.config.TD3Config.validate`'s, which runs them last.
-"""
+"""What a run needs of this machine: a device that exists, and memory or disk for its
+networks and buffer (:meth:`~td3_rl.trainers.config.TD3Config.validate` runs both checks last)."""
 
 from __future__ import annotations
 
@@ -19,11 +15,11 @@ __all__ = ["check_memory", "device_problem"]
 
 
 def _size(n: float) -> str:
-    for unit in ("B", "KB", "MB", "GB", "TB", "PB"):
-        if n < 1000 or unit == "PB":
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if n < 1000:
             return f"{n:.3g} {unit}"
         n /= 1000
-    return f"{n:.3g} PB"  # pragma: no cover
+    return f"{n:.3g} PB"
 
 
 def _physical_memory() -> int | None:
@@ -69,7 +65,8 @@ def device_problem(device: str) -> str | None:
 
 
 def check_memory(cfg: TD3Config) -> None:
-    """Raise ``ValueError`` when the networks or the replay buffer cannot fit (input/output layers aside)."""
+    """Raise ``ValueError`` when the networks or the replay buffer cannot fit at the least they
+    would take (input and output layers aside)."""
     widths = [int(h) for h in cfg.hidden_sizes]
     nets = 1 + cfg.num_critics  # the actor and the critics
     # Each network: weights, targets, gradients and two Adam moments, in float32.

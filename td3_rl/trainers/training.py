@@ -1,38 +1,11 @@
 """Assemble a TD3 run as a TorchRL ``Trainer`` and run it.
 
-:func:`build_trainer` wires, from one :class:`~td3_rl.trainers.config.TD3Config`::
-
-    make_env(task, seed) ─► Collector(actor + exploration noise; uniform random
-                                      actions for init_random_steps)
-        ─► batch_process: replay_buffer.extend          (every batch)
-        ─► process_optim_batch: replay_buffer.sample    (every optimisation step)
-        ─► optimization_stepper: DelayedUpdateHook      (critic; every d-th: actor, targets)
-        ─► post_steps: evaluation / checkpoint schedule (every batch, cheap check)
-
-and returns the ``torchrl.trainers.Trainer``, so you can register your own hooks
-before calling ``trainer.train()``. The run's pieces are on ``trainer.td3``
-(a :class:`TD3Run`). :func:`train` is ``build_trainer`` + ``trainer.train()`` +
-a summary. The pieces live by job: :mod:`~td3_rl.trainers.assembly` builds them,
-:mod:`~td3_rl.trainers.resume` decides between a fresh start and a resume,
-:mod:`~td3_rl.trainers.schedule` holds the Trainer hooks.
-
-What a run guarantees (docs/reliability.md):
-
-* **One writer.** ``build_trainer`` locks the run folder
-  (:mod:`~td3_rl.run_folder.lock`) until training ends (``train`` returns,
-  ``trainer.train()`` shuts down, or ``trainer.td3.close()``).
-* **Stops at a batch boundary.** Under :func:`train`, SIGINT/SIGTERM let the batch
-  in flight finish, write ``checkpoints/interrupt_step_<N>.pt`` and raise
-  :class:`TrainingInterrupted`; a resume from it is bit-identical to a run that
-  was never stopped. A second signal aborts at once, keeping the last checkpoint.
-* **Nothing spoiled is saved.** Before every evaluation and checkpoint (and every
-  :data:`HEALTH_EVERY` batches between them), parameters and optimizer states are
-  checked (:mod:`~td3_rl.trainers.health`); a diverged run stops with
-  :class:`~td3_rl.trainers.health.DivergenceError` naming the last good checkpoint,
-  from which ``resume=True, checkpoint=..., allow_changes=("lr_critic",)``
-  continues with a changed setting.
-* **Never bricked.** A folder whose run wrote no checkpoint starts afresh;
-  ``overwrite=True`` replaces a saved run.
+:func:`build_trainer` checks the config, the task and the run folder, locks the folder,
+and returns a ``torchrl.trainers.Trainer`` whose pieces are on ``trainer.td3``
+(a :class:`TD3Run`; docs/trainer.md lists its hooks): register your own hooks, then
+``trainer.train()``. :func:`train` is ``build_trainer`` + ``trainer.train()`` + a summary;
+under it SIGINT/SIGTERM stop at a batch boundary with an interrupt checkpoint, and an error
+that stops training says where and what was kept (docs/reliability.md).
 
 Example (a few hundred steps of Pendulum; a real run uses a recipe):
     >>> import tempfile
@@ -95,9 +68,8 @@ __all__ = [
 class TrainingInterrupted(KeyboardInterrupt):
     """Training stopped on a signal (or Ctrl-C); the message says what was kept.
 
-    Attributes:
-        exit_code: the process exit status that reports it (130 for SIGINT, 143 for SIGTERM).
-        checkpoint: the checkpoint to resume from (``None`` when none was written).
+    ``exit_code`` is the process status that reports it (130 for SIGINT, 143 for SIGTERM),
+    ``checkpoint`` the one to resume from (``None`` when none was written).
     """
 
     def __init__(self, message: str, *, signum: int | None = None, checkpoint: str | None = None) -> None:
@@ -118,38 +90,27 @@ def build_trainer(
 ) -> Trainer:
     """Build the whole TD3 run as a ``torchrl.trainers.Trainer`` (nothing runs yet).
 
-    The config, the task and the run folder are checked, and the folder locked, before anything is
-    written; with ``config.resume`` its newest good checkpoint (or ``checkpoint``) is loaded.
+    Nothing is written before the config, the task and the run folder are checked and the
+    folder locked; with ``config.resume`` its newest good checkpoint (or ``checkpoint``) is loaded.
 
     Args:
         config: the run's settings.
-        create_env_fn: builds one TorchRL env (any ``EnvBase``, transforms included),
-            called without arguments like TorchRL's ``create_env_fn``, for the training
-            env (``config.num_envs`` of them, batched) and the evaluation env; each is
-            seeded with ``set_seed``. Default: :func:`~td3_rl.envs.tasks.make_env` of
-            ``config.task``, which is then only the run's name.
-        actor_fn: ``actor_fn(env, config)`` builds the deterministic actor (a
-            TensorDictModule writing ``"action"``), ``env`` being one unbatched env of
-            the run for its specs. Default: :func:`~td3_rl.modules.networks.make_actor`
-            with ``config.hidden_sizes``. A run with its own actor loads back with
-            ``load_policy(run, actor=actor_fn(env, config))``.
-        critic_fn: ``critic_fn(env, config)`` builds one critic (observation and action
-            to ``"state_action_value"``); the loss makes ``config.num_critics`` of it.
-            Default: :func:`~td3_rl.modules.networks.make_critic`.
-        overwrite: a fresh run may replace the saved run in ``run_dir`` (its outputs are deleted).
-        checkpoint: with ``resume``, the checkpoint to continue from (a step, a name
-            such as ``"step_300"``, or a path) instead of the newest. Newer
-            checkpoints are moved to ``checkpoints/abandoned/``.
-        allow_changes: with ``resume``, fields of :data:`OVERRIDABLE_FIELDS` that may
-            differ from the checkpoint's config (the run continues with the new values).
-
-    Returns:
-        A Trainer; call ``trainer.train()``. Its pieces are on ``trainer.td3``.
+        create_env_fn: builds one unbatched TorchRL env without arguments, as TorchRL's
+            ``create_env_fn``, for the training envs and the evaluation env. Default:
+            ``make_env(config.task)``.
+        actor_fn, critic_fn: ``fn(env, config)`` builds the actor (writing ``"action"``) or
+            one critic (to ``"state_action_value"``); ``env`` is one env of the run, for its
+            specs. Default: td3_rl's MLPs of ``config.hidden_sizes``.
+        overwrite: a fresh run may replace the saved run in ``run_dir``.
+        checkpoint: with ``resume``, the checkpoint to continue from (a step, ``"step_300"``,
+            a path); newer checkpoints move to ``checkpoints/abandoned/``.
+        allow_changes: with ``resume``, fields of :data:`OVERRIDABLE_FIELDS` that may differ
+            from the checkpoint's config.
 
     Raises:
-        ValueError: an invalid config value, an unknown task, clashing arguments
-            or an unusable run folder (:class:`~td3_rl.run_folder.state.RunFolderError`).
-        FileExistsError: a fresh run into a folder that holds a saved run, without ``overwrite``.
+        ValueError: an invalid config value, an unknown task, clashing arguments or an
+            unusable run folder (:class:`~td3_rl.run_folder.state.RunFolderError`).
+        FileExistsError: a fresh run into a saved one, without ``overwrite``.
         FileNotFoundError: ``resume`` without a run in the folder, or an unknown ``checkpoint``.
         ConfigMismatchError: ``resume`` with a config that differs from the run's.
         td3_rl.run_folder.lock.RunLockedError: another process writes into the folder.
@@ -210,21 +171,15 @@ def _takes_build_options(fn: Callable[..., Any]) -> Callable[..., Any]:
 def train(config: TD3Config, **options: Any) -> dict[str, Any]:
     """Train TD3 as ``config`` says; the options and errors are those of :func:`build_trainer`.
 
-    SIGINT and SIGTERM stop the run at the end of the batch in flight, with an
-    interrupt checkpoint (see the module doc).
-
     Returns:
         ``{"final_eval_mean", "final_eval_std", "run_dir", "steps"}``.
 
     Raises:
-        NonFiniteLossError: a loss became NaN/inf; the run stopped, the checkpoints
-            already written are kept (the message names the last good one).
-        DivergenceError: parameters or optimizer states became non-finite or
-            exploded; nothing of it was saved (the message names the last good checkpoint).
-        td3_rl.trainers.checkpoint.CheckpointWriteError: a checkpoint could not be
-            written (full disk); the earlier ones are kept.
-        TrainingInterrupted: a signal stopped the run at a batch boundary after writing
-            a checkpoint; a second signal aborted at once, keeping the last checkpoint.
+        NonFiniteLossError, DivergenceError: training diverged; nothing of it was saved
+            (the message names the last good checkpoint).
+        td3_rl.trainers.checkpoint.CheckpointWriteError: a checkpoint could not be written.
+        TrainingInterrupted: a signal stopped the run (after writing a checkpoint, unless a
+            second signal aborted at once).
     """
     threads = torch.get_num_threads()  # config.threads is for this run only
     with GracefulStop() as stop:
