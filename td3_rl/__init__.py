@@ -11,8 +11,7 @@ The tiers, each a subpackage:
 * :mod:`td3_rl.cli` - the ``td3-rl`` command, sweeps, tables and plots;
 * ``td3_rl._fast`` - private pieces that exist only for speed.
 
-Names are imported lazily, so ``import td3_rl`` stays cheap and a worker process that
-only needs an env does not pay for the rest.
+Names are imported lazily, so ``import td3_rl`` stays cheap.
 """
 
 from __future__ import annotations
@@ -27,23 +26,16 @@ __version__ = "0.1.0"
 
 _EXPORTS = {
     "TD3Loss": "td3_rl.objectives.td3",
-    "soft_update_": "td3_rl.objectives.target_update",
-    "hard_update_": "td3_rl.objectives.target_update",
-    "TargetUpdater": "td3_rl.objectives.target_update",
-    "make_actor": "td3_rl.modules.networks",
-    "make_critic": "td3_rl.modules.networks",
-    "make_critic_ensemble": "td3_rl.modules.networks",
+    **dict.fromkeys(["soft_update_", "hard_update_", "TargetUpdater"], "td3_rl.objectives.target_update"),
+    **dict.fromkeys(["make_actor", "make_critic", "make_critic_ensemble"], "td3_rl.modules.networks"),
     "AdditiveGaussianExploration": "td3_rl.modules.exploration",
     "DelayedUpdateHook": "td3_rl.trainers.hook",
     "TD3Config": "td3_rl.trainers.config",
-    "train": "td3_rl.trainers.training",
-    "build_trainer": "td3_rl.trainers.training",
-    "load_policy": "td3_rl.trainers.policy",
-    "Policy": "td3_rl.trainers.policy",
+    **dict.fromkeys(["train", "build_trainer"], "td3_rl.trainers.training"),
+    **dict.fromkeys(["load_policy", "Policy"], "td3_rl.trainers.policy"),
     "export_policy": "td3_rl.trainers.export",
     "evaluate_policy": "td3_rl.trainers.evaluate",
-    "make_env": "td3_rl.envs.tasks",
-    "TASKS": "td3_rl.envs.tasks",
+    **dict.fromkeys(["make_env", "TASKS"], "td3_rl.envs.tasks"),
     "make_replay_buffer": "td3_rl.data.replay",
     "TD3RLError": "td3_rl.errors",
 }
@@ -51,8 +43,7 @@ _EXPORTS = {
 # Speed internals: importable from here too, with a warning, since they are private
 # (td3_rl._fast) and may change without notice.
 _INTERNALS = {
-    "LeanAdam": "td3_rl._fast.optim",
-    "make_optimizers": "td3_rl._fast.optim",
+    **dict.fromkeys(["LeanAdam", "make_optimizers"], "td3_rl._fast.optim"),
     "UniformBatchReader": "td3_rl._fast.replay_reader",
     "set_flush_denormal": "td3_rl._fast.denormal",
 }

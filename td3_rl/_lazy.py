@@ -1,9 +1,4 @@
-"""Lazy re-exports for package ``__init__`` modules.
-
-A package lists which of its names live in which submodule; a name is imported on
-first access, so ``import td3_rl`` (or a worker that needs only an env) stays cheap
-and importing one submodule does not pull in its siblings.
-"""
+"""Lazy re-exports for package ``__init__`` modules: a name is imported on first access."""
 
 from __future__ import annotations
 
@@ -15,10 +10,8 @@ from typing import Any
 def lazy_exports(package: str, exports: Mapping[str, str]) -> tuple[Callable[[str], Any], Callable[[], list[str]]]:
     """``__getattr__`` and ``__dir__`` for ``package`` that resolve ``exports``.
 
-    Args:
-        package: the package's ``__name__``.
-        exports: public name -> module that defines it (absolute, or relative to
-            ``package`` when it starts with a dot).
+    ``exports`` maps each public name to the module that defines it (absolute, or
+    relative to ``package`` when it starts with a dot).
 
     Example:
         >>> getattr_, dir_ = lazy_exports("td3_rl.objectives", {"TD3Loss": ".td3"})

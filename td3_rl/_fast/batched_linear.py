@@ -1,9 +1,6 @@
 """The critic ensemble's linear layers: one wide GEMM on a shared input, batched GEMMs after it.
 
-Speed code behind :func:`td3_rl.modules.networks.ensemble_mlp`: a stack of ``N``
-layers is evaluated as one product, and its autograd Function makes the weight
-gradient in the weights' own ``[N, out, in]`` layout (no strided copy when it is
-accumulated).
+Its autograd Function makes the weight gradient in the weights' own ``[N, out, in]`` layout.
 
 Example:
     >>> import torch
@@ -21,16 +18,8 @@ __all__ = ["BatchedLinear", "BatchedLinearVmap", "batched_linear", "ensemble_lin
 
 
 def ensemble_linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
-    """One linear layer of ``N`` stacked networks: ``[B, in]`` (shared) or ``[N, B, in]`` -> ``[N, B, out]``.
-
-    Args:
-        h: the layer input, shared by all members (2-D) or one per member (3-D).
-        w: ``[N, out, in]`` (``nn.Linear`` layout, stacked).
-        b: ``[N, out]`` or None.
-
-    On a shared input this is one wide GEMM over the members' concatenated weights;
-    otherwise a batched GEMM.
-    """
+    """One linear layer of ``N`` stacked networks (``w`` ``[N, out, in]``, ``b`` ``[N, out]`` or None):
+    ``[B, in]`` (shared, one wide GEMM) or ``[N, B, in]`` (batched GEMM) -> ``[N, B, out]``."""
     n, out_f, in_f = w.shape
     if h.dim() == 2:
         wide = w.reshape(n * out_f, in_f).t()
@@ -60,17 +49,10 @@ def _grads(ctx, g: torch.Tensor):
 
 
 class BatchedLinear(torch.autograd.Function):
-    """``h @ wᵀ + b`` over a stack of layers, with the weight gradient made in ``w``'s own layout.
+    """``h @ wᵀ + b`` over a stack of layers; ``gᵀ h`` gives the weight gradient in ``w``'s layout.
 
-    Autograd's bmm backward yields ``∂L/∂wᵀ = hᵀ g`` and transposes it, which costs a
-    strided copy of every weight gradient when it is accumulated; ``gᵀ h`` gives
-    the ``[N, out, in]`` gradient directly.
-
-    The ``forward(ctx, ...)`` form on purpose: with a separate ``setup_context``,
-    ``Function.apply`` binds the arguments through ``inspect.signature`` on every
-    call, a large part of a small layer's forward + backward
-    (``benchmarks/bench_batched_linear.py`` measures it). That form is kept in
-    :class:`BatchedLinearVmap` for calls under ``torch.vmap``, which needs it.
+    The ``forward(ctx, ...)`` form on purpose: with ``setup_context``, ``Function.apply``
+    binds arguments through ``inspect.signature`` at every call (kept for ``vmap``).
     """
 
     @staticmethod

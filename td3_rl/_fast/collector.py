@@ -1,19 +1,10 @@
 """A lean single-env collector of flat transitions for off-policy training.
 
-TorchRL's ``Collector`` pays for generality at every env step: a TensorDict per
-step, transforms, ``step_mdp``, policy calls through TensorDict plumbing. At one
-TD3 update per env step that overhead is a large share of a PyBullet step
-(``benchmarks/bench_train.py`` measures it). :class:`TransitionCollector` steps
-the gymnasium env under a TorchRL ``GymEnv``/``GymWrapper`` directly, runs the
-actor module on a plain tensor, writes into preallocated arrays, and yields one
-TensorDict per batch with the layout TorchRL's collector produces for flat
-transitions (``observation``, ``action``, ``("next", observation | reward |
-terminated | truncated | done | episode_reward | step_count)``).
-
-It offers what ``torchrl.trainers.Trainer`` uses of a collector (iteration,
-``init_random_frames``, ``set_seed``, ``state_dict``, ``shutdown``,
-``update_policy_weights_``), so it can replace one in a Trainer. Envs that are not
-gymnasium-backed are not supported here: use TorchRL's ``Collector`` for them.
+TorchRL's ``Collector`` pays for generality at every env step (a TensorDict per step,
+transforms, ``step_mdp``). :class:`TransitionCollector` steps the gymnasium env under
+a ``GymEnv``/``GymWrapper`` directly, runs the actor on a plain tensor and yields one
+TensorDict per batch in the layout of TorchRL's collector. It offers what
+``torchrl.trainers.Trainer`` uses of a collector, so it can replace one there.
 
 Example:
     >>> import torch
@@ -51,11 +42,8 @@ _REPRODUCED = (StepCounter, RewardSum, InitTracker, DoubleToFloat)
 def lean_collector_fits(env: EnvBase) -> bool:
     """Whether :class:`TransitionCollector` collects from ``env`` what TorchRL's ``Collector`` would.
 
-    True for one gymnasium-backed env (``GymEnv``/``GymWrapper``, no pixels) with a
-    single ``"observation"`` entry, bare or under :func:`td3_rl.make_env`'s transforms
-    only (a ``StepCounter`` without ``max_steps``, ``RewardSum`` of ``"reward"``,
-    ``InitTracker``, ``DoubleToFloat``). Any other transform, or a batched env, needs
-    TorchRL's ``Collector``, which runs it.
+    True for one gymnasium-backed env without pixels, with a single ``"observation"``,
+    bare or under :func:`td3_rl.make_env`'s transforms only.
 
     Example:
         >>> from torchrl.envs import ObservationNorm, TransformedEnv
@@ -101,18 +89,11 @@ class TransitionCollector:
     """Collects ``frames_per_batch`` transitions per iteration from one env.
 
     Args:
-        env: a TorchRL env made from gymnasium (``GymEnv``, ``GymWrapper``, or a
-            ``TransformedEnv`` of one, e.g. :func:`td3_rl.make_env`). Its specs give
-            the action bounds; its transforms are not run (the collector computes
-            ``episode_reward`` and ``step_count`` itself).
-        actor: deterministic actor ``observation -> action`` (a TensorDictModule);
-            its parameters are read live, so no weight syncing is needed.
-        frames_per_batch: transitions per yielded batch.
+        env: a gymnasium-backed TorchRL env (e.g. :func:`td3_rl.make_env`); its transforms are not run.
+        actor: deterministic actor ``observation -> action``, its parameters read live.
         total_frames: stop after this many transitions (``-1``: never).
         init_random_frames: the first transitions use uniform random actions.
-        exploration_noise: Gaussian noise std in half-ranges added to the actor's
-            action (clipped to the bounds); switched off under a deterministic
-            exploration type.
+        exploration_noise: Gaussian noise std in half-ranges (off under a deterministic exploration type).
         seed: seeds the env's first reset (the action noise uses torch's RNG).
     """
 
@@ -168,8 +149,7 @@ class TransitionCollector:
 
     @property
     def carrier(self) -> TensorDict | None:
-        """The step TorchRL's collector would carry between batches: none here, since the
-        pending episode lives in the gym env and in :meth:`state_dict`."""
+        """None: the pending episode lives in the gym env and in :meth:`state_dict`."""
         return None
 
     def update_policy_weights_(self, *args: Any, **kwargs: Any) -> None:
@@ -183,12 +163,7 @@ class TransitionCollector:
             pass
 
     def state_dict(self) -> dict[str, Any]:
-        """Counters and the pending episode (current observation, return, length).
-
-        The env's own state is not in here: with a pure-Python env, restoring it too
-        (see :mod:`td3_rl.trainers.checkpoint`) continues the same episode exactly; otherwise
-        call :meth:`reset` after loading to start a fresh episode.
-        """
+        """Counters and the pending episode (observation, return, length), not the env's own state."""
         return {
             "frames": self.frames,
             "episodes": self.episodes,
@@ -290,11 +265,7 @@ class TransitionCollector:
 
 
 def collector_carrier(collector: Any) -> TensorDict | None:
-    """The pending step a collector carries into its next batch (``None``: it carries none).
-
-    TorchRL's ``Collector`` keeps it in ``_carrier`` (a private attribute, guarded by
-    tests/test_private_apis.py); :class:`TransitionCollector` answers :attr:`~TransitionCollector.carrier`.
-    """
+    """The pending step a collector carries into its next batch (TorchRL's private ``_carrier``), or None."""
     if isinstance(collector, TransitionCollector):
         return collector.carrier
     return getattr(collector, "_carrier", None)

@@ -1,20 +1,10 @@
 """Flush subnormal floats to zero on every thread torch computes with.
 
-Why: Adam's first moment of a weight that stops getting gradient (an inactive ReLU
-unit) decays by ``beta1`` per step and spends about 150 steps in float32's
-subnormal range (below 1.2e-38) before it reaches 0. Many CPUs (x86 among them)
-compute on subnormals many times more slowly than on normal floats, and in a TD3
-run a large share of Adam's first moments is subnormal at any time
-(``benchmarks/count_subnormals.py`` counts them; docs/benchmarks.md, "Subnormal floats").
-Flushing them changes no weight: a step of ``lr * m / (sqrt(v) + eps)`` with
-``|m| < 1.2e-38`` lies far below any weight's rounding step (``tests/test_optim.py``).
-
-Why not just ``torch.set_flush_denormal(True)``: it sets the FTZ/DAZ bits of the
-calling thread, and threads inherit them only when they are created. The OpenMP
-workers that already run torch's kernels keep computing subnormals, so a kernel
-split over threads flushes on one part of a tensor and not on the other.
-:func:`set_flush_denormal` also runs the setting on each thread of the OpenMP team
-(GNU OpenMP, the runtime of torch's Linux wheels), through ``GOMP_parallel``.
+Adam's first moment of a weight without gradient decays through float32's subnormal
+range, on which many CPUs compute far more slowly; flushing it changes no weight.
+``torch.set_flush_denormal`` sets only the calling thread (threads inherit it when
+created), so :func:`set_flush_denormal` also runs it on each thread of the GNU OpenMP
+team through ``GOMP_parallel``.
 
 Example:
     >>> import torch
@@ -66,18 +56,8 @@ def _gnu_openmp() -> ctypes.CDLL | None:
 def set_flush_denormal(enabled: bool = True) -> int:
     """Turn flush-to-zero (FTZ/DAZ) on or off for this thread and torch's OpenMP threads.
 
-    Threads created later by this thread (a larger ``torch.set_num_threads``)
-    inherit the setting.
-
-    Args:
-        enabled: flush subnormals to zero (True) or compute them (False, PyTorch's
-            default).
-
-    Returns:
-        The number of threads set: ``torch.get_num_threads()`` where the OpenMP
-        team could be reached, 1 where only this thread could (another OpenMP
-        runtime, not Linux, or one thread), 0 where the CPU cannot flush
-        subnormals (then nothing changed).
+    Returns the number of threads set: the team's where reachable, 1 where only this
+    thread's, 0 where the CPU cannot flush subnormals (nothing changed).
     """
     if not torch.set_flush_denormal(bool(enabled)):
         return 0

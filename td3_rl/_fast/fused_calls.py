@@ -1,14 +1,10 @@
 """The fast backend of :class:`~td3_rl.objectives.td3.TD3Loss`: its three network
 calls on :class:`~td3_rl._fast.fused_mlp.MLPProgram` programs.
 
-The same calls as :class:`~td3_rl.objectives.network_calls.TensorDictCalls`, with the
-same numbers, but run straight on the parameter tensors: no TensorDict per layer,
-no ``vmap``, one wide GEMM for the critics' shared first layer. The loss asks
-:meth:`FusedCalls.usable` before each loss, so the reference calls take over
-whenever a module carries something a program would skip: a forward, pre-forward
-or backward hook, a parametrization, a global module hook, or keys the program
-does not read as the loss does (the actor must write only the action, the critic
-only the value).
+The calls of :class:`~td3_rl.objectives.network_calls.TensorDictCalls`, same numbers,
+on the parameter tensors. The loss asks :meth:`FusedCalls.usable` before each loss, so
+the reference calls take over when a module carries a hook or a parametrization, or
+its keys are not read as the loss does.
 
 Example:
     >>> import torch
@@ -65,11 +61,7 @@ def carries_hooks(module: nn.Module) -> bool:
 
 
 class _HookWatch:
-    """The hook dicts of a fixed set of modules, checked in one pass.
-
-    ``register_*_hook`` and ``register_parametrization`` add to dicts that each module
-    already holds, so the dicts are collected once and only their contents read later.
-    """
+    """The hook dicts of a fixed set of modules, collected once (registering adds to them), checked in one pass."""
 
     def __init__(self, modules: list[nn.Module]) -> None:
         self.hook_dicts = [getattr(m, name) for m in modules for name in MODULE_HOOK_ATTRS]
@@ -83,11 +75,7 @@ class _HookWatch:
 
 
 class FusedCalls:
-    """The loss's actor and critics as fused MLP programs over its parameter tensors.
-
-    Build it with :meth:`build`, which returns None when the networks are not plain
-    MLPs. Every layer's output is a fresh tensor.
-    """
+    """The loss's actor and critics as fused MLP programs; :meth:`build` returns None for other networks."""
 
     def __init__(self, loss: Any, actor: MLPProgram, critic: MLPProgram, matmul_dtype: torch.dtype | None) -> None:
         self.loss = loss
@@ -107,11 +95,7 @@ class FusedCalls:
         return cls(loss, actor, critic, matmul_dtype)
 
     def keys_fit(self) -> bool:
-        """Whether the modules' keys are the ones the programs read and write.
-
-        Any key, flat or nested, as long as the actor writes only the loss's action key,
-        the critic reads it and writes only the loss's value key.
-        """
+        """Whether the actor writes only the loss's action key, and the critic reads it and writes only the value."""
         keys, actor, critic = self.loss.tensor_keys, self.loss.actor_network, self.loss.qvalue_network
         action = unravel_key(keys.action)
         return (

@@ -1,13 +1,8 @@
 """The fast path of :class:`~td3_rl.objectives.td3.TD3Loss`: MLPs run straight from their parameters.
 
-TorchRL's losses call networks through TensorDicts and ``torch.vmap``, which costs
-more than the matrix products themselves at TD3's sizes on a CPU. When a network
-is a plain stack of ``nn.Linear`` layers and element-wise activations (our
-builders, ``torchrl.modules.MLP``, or an ``nn.Sequential``), we read it once into
-an :class:`MLPProgram` and evaluate it directly on the loss's parameter tensors:
-``addmm`` for one network, and for an ensemble with stacked parameters one wide
-GEMM on the shared first layer followed by batched GEMMs. Anything else is left
-to the generic (vmap) path, so every TorchRL-style network still works.
+A plain stack of ``nn.Linear`` layers and element-wise activations (our builders,
+``torchrl.modules.MLP``, an ``nn.Sequential``) is read once into an :class:`MLPProgram`
+and evaluated on the loss's parameter tensors, without TensorDicts or ``vmap``.
 
 Example:
     >>> import torch
@@ -67,11 +62,7 @@ INPLACE_ACTIVATIONS: dict[Callable, Callable[[torch.Tensor], torch.Tensor]] = {
 def cast_operands(
     h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, dtype: torch.dtype | None, is_last: bool
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """One linear layer's operands under a reduced matmul ``dtype``.
-
-    The output layer (``is_last``) runs in the parameters' dtype, every other layer
-    on casts to ``dtype``; with ``dtype=None`` nothing is cast.
-    """
+    """One linear layer's operands cast to ``dtype``; the output layer (``is_last``) keeps the parameters'."""
     if is_last:
         return h.to(w.dtype), w, b
     if dtype is not None:
@@ -177,11 +168,7 @@ class MLPProgram:
         return tuple(k for op in self.ops for k in op.keys)
 
     def tensors(self, params: TensorDictBase, detach: bool = False) -> list[torch.Tensor | None]:
-        """Fetch this program's tensors from a (possibly stacked) parameter TensorDict.
-
-        Read through the TensorDicts' own dicts when that is the same as ``get``: a
-        ``TensorDictParams.get`` costs microseconds, and an update makes ~40 of them.
-        """
+        """This program's tensors from a (possibly stacked) parameter TensorDict, by dict lookups where possible."""
         out = _direct_leaves(params, self._keys)
         if out is None:
             out = [None if k is None else params.get(k) for k in self._keys]
@@ -195,12 +182,7 @@ class MLPProgram:
         return max(i for i, op in enumerate(self.ops) if op.kind == "linear")
 
     def _evaluate(self, x, tensors, linear, dtype, squash) -> torch.Tensor:
-        """Shared body of :meth:`run` / :meth:`run_ensemble`.
-
-        With ``dtype`` (e.g. ``torch.bfloat16``) every linear layer but the last runs
-        in that dtype on casts of the fp32 parameters (autograd takes the gradients
-        back to fp32); the output layer and what follows stay fp32.
-        """
+        """Shared body of :meth:`run` / :meth:`run_ensemble`; ``dtype`` casts every linear layer but the last."""
         it = iter(tensors)
         last = self._last_linear
         h = x
@@ -228,10 +210,7 @@ class MLPProgram:
         tensors: Sequence[torch.Tensor | None],
         dtype: torch.dtype | None = None,
     ) -> torch.Tensor:
-        """One network: ``x`` is ``[B, in]``, tensors unstacked. Returns ``[B, out]``.
-
-        ``dtype``: run the hidden layers' matrix products in this dtype (see :meth:`_evaluate`).
-        """
+        """One network: ``[B, in]`` -> ``[B, out]``, tensors unstacked."""
         return self._evaluate(x, tensors, F.linear, dtype, torch.addcmul)
 
     def run_ensemble(
@@ -240,11 +219,7 @@ class MLPProgram:
         tensors: Sequence[torch.Tensor | None],
         dtype: torch.dtype | None = None,
     ) -> torch.Tensor:
-        """``N`` networks with stacked tensors (leading dim N) on a shared ``[B, in]`` input.
-
-        Returns ``[N, B, out]``. The first linear layer is one ``[B, in] x [in, N*out]``
-        GEMM; later layers are batched GEMMs.
-        """
+        """``N`` networks with stacked tensors on a shared ``[B, in]`` input -> ``[N, B, out]``."""
         return self._evaluate(
             x,
             tensors,

@@ -1,19 +1,10 @@
 """Hand-written forward and backward passes of :class:`~td3_rl._fast.fused_mlp.MLPProgram` networks.
 
-TD3's networks are small MLPs, and at TD3's sizes on a CPU autograd's bookkeeping
-(a graph node per op, the engine, gradient accumulation) is a sizeable part of an
-update (``benchmarks/bench_update.py`` times both paths; figures in
-docs/benchmarks.md). For a program of
-linear layers, ReLU or Tanh activations and an optional tanh squash to the action
-bounds, the backward pass is a fixed sequence of matrix products and element-wise
-masks.
-:func:`forward_with_tape` runs the network and keeps what that sequence needs;
-:func:`backward_from_tape` runs it. They back
-:mod:`td3_rl._fast.manual_update`, which the update hook calls.
-
-The gradients are the same as autograd's up to float rounding (``tests/test_manual_grad.py``
-compares every parameter's gradient with autograd's and with an independent
-computation of the TD3 formulas).
+At TD3's sizes on a CPU autograd's bookkeeping is a sizeable part of an update. For
+linear layers, ReLU/Tanh and the tanh squash, the backward is a fixed sequence of
+matrix products and masks: :func:`forward_with_tape` keeps what it needs and
+:func:`backward_from_tape` runs it, for :mod:`td3_rl._fast.manual_update`. The
+gradients equal autograd's up to float rounding.
 
 Example:
     >>> import torch
@@ -49,11 +40,8 @@ __all__ = ["Tape", "supports", "forward_with_tape", "backward_from_tape", "small
 
 _threshold_backward = torch.ops.aten.threshold_backward
 _tanh_backward = torch.ops.aten.tanh_backward
-# The out= forms, used with out = the incoming gradient when that is a buffer this
-# pass made: the activation's backward then allocates nothing. Those buffers are the
-# largest of a critic's backward ([N, B, hidden]); freeing and re-requesting them every
-# update would let glibc hand memory back to the OS and fault it in again
-# (docs/benchmarks.md, "Page faults").
+# The out= forms, writing into the incoming gradient when this pass made it: the
+# largest buffers of a critic's backward are then not freed and faulted in again.
 _threshold_backward_into = torch.ops.aten.threshold_backward.grad_input
 _tanh_backward_into = torch.ops.aten.tanh_backward.grad_input
 _ACTIVATIONS = (torch.relu, torch.tanh)  # the activations with a hand-written backward (all have an in-place form)
@@ -83,22 +71,13 @@ def forward_with_tape(
     ensemble: bool = False,
     dtype: torch.dtype | None = None,
 ) -> tuple[torch.Tensor, Tape]:
-    """Run ``program`` without autograd and record its tape.
+    """Run ``program`` without autograd; return ``(output, tape)``.
 
     Args:
-        program: a program for which :func:`supports` is true.
-        x: ``[B, in]`` (shared by all members for an ensemble) or, for an ensemble,
-            ``[N, B, in]``.
-        tensors: the program's tensors in :meth:`MLPProgram.keys` order; stacked
-            ``[N, ...]`` for an ensemble.
+        x: ``[B, in]`` (shared by an ensemble's members) or ``[N, B, in]``.
+        tensors: in :meth:`MLPProgram.keys` order; stacked ``[N, ...]`` for an ensemble.
         ensemble: evaluate ``N`` stacked networks (output ``[N, B, out]``).
-        dtype: run every linear layer but the last in this dtype (e.g.
-            ``torch.bfloat16``) on casts of the parameters, as
-            :meth:`MLPProgram.run` does; the backward then makes those layers'
-            gradients in that dtype and returns them in the parameters' dtype.
-
-    Returns:
-        ``(output, tape)``; the output is detached from any graph.
+        dtype: run every linear layer but the last on casts to this dtype, as :meth:`MLPProgram.run`.
     """
     tape = Tape(ensemble, [None if t is None else t.detach() for t in tensors], x.dtype)
     it = iter(tape.tensors)
@@ -135,28 +114,16 @@ def backward_from_tape(
     need_input_grad: bool = False,
     need_param_grads: bool = True,
 ) -> tuple[torch.Tensor | None, list[torch.Tensor | None]]:
-    """The gradients of ``Σ grad_output · output`` w.r.t. the input and the tensors.
+    """``(∂L/∂x or None, grads)`` for ``L = Σ grad_output · output``, ``grads`` in the tensors' order.
 
-    Args:
-        program: the program that made ``tape``.
-        tape: from :func:`forward_with_tape`.
-        grad_output: ∂L/∂output, the output's shape.
-        need_input_grad: also return ∂L/∂x (summed over members for a shared
-            ensemble input).
-        need_param_grads: return the linear layers' weight and bias gradients
-            (False: only the input gradient is made, e.g. through a frozen critic).
-
-    Returns:
-        ``(grad_x or None, grads)`` with ``grads`` in the tensors' order; None for the
-        squash's ``loc``/``scale``, a missing bias, or everything when
-        ``need_param_grads`` is False.
+    ``need_input_grad`` makes ∂L/∂x (summed over members for a shared input);
+    ``need_param_grads=False`` makes none of the parameters' (None, as for loc/scale).
     """
     tensors = tape.tensors
     grads: list[torch.Tensor | None] = [None] * len(tensors)
     slot = len(tensors)
     first_linear = next(i for i, op in enumerate(program.ops) if op.kind == "linear")
-    # owned: g is a buffer this pass made (not the caller's grad_output), so it may be
-    # overwritten in place.
+    # owned: g is a buffer this pass made, so it may be overwritten in place.
     g, owned = grad_output, False
     with torch.no_grad():
         for i in range(len(program.ops) - 1, -1, -1):
@@ -208,11 +175,7 @@ def _linear_input_grad(g: torch.Tensor, w: torch.Tensor, h: torch.Tensor, ensemb
 
 
 def small_loss_and_grad(pred: torch.Tensor, loss_of) -> tuple[torch.Tensor, torch.Tensor]:
-    """``loss_of(pred)`` and ∂loss/∂pred, by autograd on this one small tensor only.
-
-    For the loss terms that have no hand-written gradient (masks, priority weights,
-    L1 or smooth-L1 distances): the networks' backward stays hand-written.
-    """
+    """``loss_of(pred)`` and ∂loss/∂pred by autograd on this small tensor only (masks, weights, L1)."""
     leaf = pred.detach().requires_grad_()
     with torch.enable_grad():
         loss = loss_of(leaf)

@@ -4,10 +4,7 @@
 and :func:`actor_loss_with_grads` instead of ``loss.value_loss(td)[0].backward()``
 when :func:`supports` says the loss allows it. Each returns what the loss method
 returns and adds the same gradients to ``.grad`` (up to float rounding), without an
-autograd graph: the networks run through
-:func:`~td3_rl._fast.manual_grad.forward_with_tape` and
-:func:`~td3_rl._fast.manual_grad.backward_from_tape`. The target is the loss's own
-:meth:`~td3_rl.objectives.td3.TD3Loss.td_target`; only the backward is written here.
+autograd graph. The target is the loss's own :meth:`~td3_rl.objectives.td3.TD3Loss.td_target`.
 
 Example:
     >>> import torch
@@ -41,13 +38,8 @@ __all__ = ["supports", "value_loss_with_grads", "actor_loss_with_grads"]
 
 
 def supports(loss: Any) -> bool:
-    """Whether the hand-written update computes what ``loss``'s own losses would.
-
-    True for a :class:`~td3_rl.objectives.td3.TD3Loss` (not a subclass that changes
-    ``value_loss`` or ``actor_loss``) on the fused backend with ReLU/Tanh MLPs, a
-    ``"mean"`` or ``"sum"`` reduction and losses that ``compile_losses`` did not
-    replace. Checked at every step, so hooks added later switch it off.
-    """
+    """Whether the hand-written update computes what ``loss``'s own losses would: its uncompiled
+    losses on the fused backend with ReLU/Tanh MLPs and a ``"mean"`` or ``"sum"`` reduction."""
     return _fused_calls(loss) is not None
 
 
@@ -74,12 +66,7 @@ def _fused(loss: Any) -> FusedCalls:
 
 
 def value_loss_with_grads(loss: Any, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """``loss.value_loss(td)`` and its ``backward()`` in one pass.
-
-    Returns:
-        ``(loss, metadata)`` as ``value_loss``, the loss detached. The critics'
-        ``.grad`` hold ∂loss/∂θ.
-    """
+    """``loss.value_loss(td)`` (the loss detached) and its ``backward()`` in one pass."""
     fused = _fused(loss)
     batch_shape = tensordict.batch_size
     target, next_value = loss.td_target(tensordict)
@@ -110,12 +97,7 @@ def value_loss_with_grads(loss: Any, tensordict: TensorDictBase) -> tuple[torch.
 
 
 def actor_loss_with_grads(loss: Any, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """``loss.actor_loss(td)`` and its ``backward()`` in one pass; the critics get no gradient.
-
-    Returns:
-        ``(loss, metadata)`` as ``actor_loss``, the loss detached. The actor's
-        ``.grad`` hold ∂loss/∂φ.
-    """
+    """``loss.actor_loss(td)`` (the loss detached) and its ``backward()`` in one pass; the critics get no gradient."""
     fused = _fused(loss)
     batch_shape = tensordict.batch_size
     actor, critic = fused.actor_program, fused.critic_program

@@ -33,14 +33,10 @@ __all__ = ["LeanAdam", "make_optimizers"]
 class LeanAdam(torch.optim.Adam):
     """Fused Adam whose ``step()`` goes straight to ``torch._fused_adam_``.
 
-    The short path runs when every parameter has a gradient, all tensors share one
-    device and dtype, and the group uses none of amsgrad, maximize, capturable,
-    differentiable, decoupled weight decay, a tensor learning rate or a closure;
-    otherwise (and on the first step, which creates the state) it is stock
-    ``torch.optim.Adam.step``. Step hooks run either way (``Optimizer`` wraps ``step``).
-    On the short path each group's ``state[p]["step"]`` tensors are views into one
-    tensor, so that one ``add_`` counts every parameter's step (they hold the same
-    values as stock Adam's and save and load like them).
+    The short path needs every gradient, one device and dtype, and none of amsgrad,
+    maximize, capturable, differentiable, decoupled weight decay, tensor rates or a
+    closure; otherwise (and on the first step) it is stock ``Adam.step``. Each group's
+    ``state[p]["step"]`` tensors become views into one tensor, counted by one ``add_``.
 
     Example:
         >>> import torch
@@ -174,16 +170,8 @@ def _trainable(params) -> list[torch.Tensor]:
 def make_optimizers(
     loss: nn.Module, *, lr_critic: float = 1e-3, lr_actor: float = 1e-3, fused: bool | None = None
 ) -> tuple[torch.optim.Adam, torch.optim.Adam]:
-    """``(critic_optimizer, actor_optimizer)``: Adam over the loss's critic and actor parameters.
-
-    Args:
-        loss: a TD3Loss (or any TorchRL loss with ``qvalue_network_params`` and
-            ``actor_network_params``).
-        lr_critic, lr_actor: learning rates.
-        fused: ``True`` (default): :class:`LeanAdam`, the fused kernel on its short
-            path (fastest in ``benchmarks/bench_update.py``); ``False``: stock
-            ``torch.optim.Adam``.
-    """
+    """``(critic_optimizer, actor_optimizer)`` over a TorchRL loss's critic and actor parameters:
+    :class:`LeanAdam` (default) or, with ``fused=False``, stock ``torch.optim.Adam``."""
     fused = True if fused is None else fused
     cls = LeanAdam if fused else torch.optim.Adam
     critic = cls(_trainable(loss.qvalue_network_params), lr=lr_critic)

@@ -1,22 +1,9 @@
 """Uniform replay batches read straight from a TorchRL storage.
 
-``TensorDictReplayBuffer.sample()`` is general: locks, a sampler object, sample
-units, collate functions, transforms, priority bookkeeping and an indexed
-TensorDict lookup. For a plain uniform buffer in memory (what the trainer uses
-unless prioritized replay is asked for) all of that comes down to one
-``torch.randint`` and a gather per stored tensor, so at TD3's batch of 256 the
-generality costs most of the sample's time (``benchmarks/bench_sample.py``;
-docs/benchmarks.md). :class:`UniformBatchReader` does that draw and gather
-itself, on the buffer's own storage, and makes the same batch:
-
-- the indices come from the same ``torch.randint`` call as
-  ``RandomSampler`` makes (same bounds, shape, generator and device), so a seeded run
-  draws the same transitions either way;
-- the batch has the same keys, values, nesting and ``"index"`` entry.
-
-Any other buffer (prioritized, transformed, memory-mapped, prefetching, a
-different sampler) goes to ``buffer.sample()`` unchanged; this is checked at
-every call, so a buffer that changes is never read wrongly.
+For a plain uniform buffer in memory, ``TensorDictReplayBuffer.sample()`` comes down
+to one ``torch.randint`` and a gather per stored tensor. :class:`UniformBatchReader`
+does those itself, with ``RandomSampler``'s own draw, so it makes the same batch. Any
+other buffer goes to ``buffer.sample()`` (checked at every call).
 
 Example:
     >>> import torch
@@ -51,19 +38,9 @@ _STORAGES = (TensorStorage, LazyTensorStorage)
 
 
 class UniformBatchReader:
-    """``buffer.sample()`` for uniform in-memory buffers, without the general machinery.
+    """``buffer.sample()`` for uniform in-memory buffers (:meth:`is_direct`), without the general machinery.
 
-    Args:
-        buffer: a TorchRL replay buffer. The direct read is used when it is a plain
-            ``ReplayBuffer`` / ``TensorDictReplayBuffer`` with a ``RandomSampler``
-            (with replacement), an in-memory ``LazyTensorStorage`` / ``TensorStorage``
-            of TensorDicts with one batch dimension, no transforms, no prefetching and
-            no sample unit; otherwise every call is ``buffer.sample()``.
-        batch_size: transitions per batch; default the buffer's own.
-
-    Calling it (or :meth:`sample`) returns a ``[batch_size]`` TensorDict with the
-    stored keys, plus ``"index"`` for a ``TensorDictReplayBuffer``, as
-    ``buffer.sample()`` does.
+    ``batch_size`` defaults to the buffer's own.
     """
 
     def __init__(self, buffer: Any, batch_size: int | None = None) -> None:

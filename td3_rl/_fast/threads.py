@@ -1,19 +1,10 @@
 """Torch's thread count chosen while training, from the measured time of the updates.
 
-Why: at TD3's sizes one update is a few dozen small GEMMs. Splitting each of them
-over every core pays only when every core is free: on a quiet two-core machine
-two threads beat one, but once another process takes a core, each parallel
-region waits for a thread the scheduler has parked, and two threads become many
-times slower than one. Which count is faster therefore depends on the CPU, the
-sizes and on what else the machine runs, and it changes during a run.
-
-:class:`ThreadGovernor` times the updates of each collected batch (the Trainer's
-``pre_optim_steps`` to ``post_steps``), runs one batch in every ``probe_every`` (more
-rarely while the other count keeps losing by far) at the other candidate count (and at once when the current count's batches get
-much slower: the machine got busier), and keeps whichever count has the lower
-recent time per batch. It only chooses when :func:`kernels_thread_invariant` holds: the
-update's products and reductions give the same bits at every candidate count, so
-the choice changes how fast a run is, never what it computes.
+Splitting TD3's small GEMMs over every core pays only while every core is free, so
+the faster count depends on what else the machine runs. :class:`ThreadGovernor` times
+each batch's updates, probes the other count now and then, and keeps the faster one.
+It only chooses when :func:`kernels_thread_invariant` holds, so the choice changes
+how fast a run is, never what it computes.
 
 Example:
     >>> import torch
@@ -47,12 +38,8 @@ def available_cores() -> int:
 
 
 def kernels_thread_invariant(choices: Sequence[int], batch: int = 256, width: int = 400) -> bool:
-    """Whether an update's kinds of kernel give identical bits at every thread count in ``choices``.
-
-    Checks ``addmm`` (forward), ``mm`` with a transposed operand (weight gradients,
-    a reduction over the batch), ``bmm`` (the critic ensemble) and a column sum
-    (bias gradients) at TD3-like sizes. Restores the thread count it found.
-    """
+    """Whether an update's kinds of kernel (addmm, mm, bmm, column sums) give identical bits at every
+    thread count in ``choices``."""
     g = torch.Generator().manual_seed(0)
     x, w = torch.randn(batch, width, generator=g), torch.randn(width, width - 100, generator=g)
     b = torch.randn(width - 100, generator=g)
@@ -77,14 +64,9 @@ class ThreadGovernor:
 
     Args:
         choices: candidate thread counts; the first is the starting one.
-        probe_every: every this many batches, one batch runs at the next other candidate;
-            after a probe that lost by more than 20% the wait doubles, up to 8x.
-        margin: a candidate replaces the current count only when its recent time per
-            batch is at least this fraction lower (hysteresis against noise).
+        probe_every: batches between probes (doubling, up to 8x, while probes lose by 20%).
+        margin: how much faster a candidate must be to replace the current count.
         skip: first batches not measured (the first updates allocate their workspaces).
-
-    Register :meth:`start` at the Trainer's ``"pre_optim_steps"`` and :meth:`stop`
-    at ``"post_steps"`` (:meth:`register` does both).
     """
 
     def __init__(self, choices: Sequence[int], *, probe_every: int = 50, margin: float = 0.05, skip: int = 1) -> None:

@@ -1,11 +1,8 @@
 """Replay-buffer factory: flat transitions in a TorchRL ``TensorDictReplayBuffer``.
 
-Storage is in memory (``LazyTensorStorage``, the default) or memory-mapped on disk
-(``LazyMemmapStorage`` under the run folder); sampling is uniform or prioritized
-(``PrioritizedSampler``, priorities from the critics' TD error under
-``"td_error"``). Samplers draw from torch's global generator, so
-``torch.manual_seed`` makes the sampled indices reproducible, and a checkpoint's
-torch RNG state carries them across a resume.
+Storage in memory or memory-mapped under the run folder; sampling uniform or
+prioritized by the critics' TD error (``"td_error"``). Samplers draw from torch's
+global generator, so ``torch.manual_seed`` makes the sampled indices reproducible.
 
 Example:
     >>> import torch
@@ -43,13 +40,10 @@ def prioritized_available() -> bool:
 
 
 class TorchSeededPrioritizedSampler(PrioritizedSampler):
-    """A ``PrioritizedSampler`` whose CPU draws come from torch's global generator.
+    """A ``PrioritizedSampler`` whose CPU draws come from torch's global generator, not numpy's.
 
-    Without a generator, torchrl's sampler draws its CPU sampling mass from numpy's
-    global RNG, which ``torch.manual_seed`` does not touch. Handing it
-    ``torch.default_generator`` through ``ReplayBuffer.set_rng`` would not last (the
-    buffer's ``load_state_dict`` swaps in a private copy), so the default is
-    resolved here, at every draw. An explicit generator still wins.
+    Resolved at every draw: ``ReplayBuffer.set_rng`` would not survive the buffer's
+    ``load_state_dict``. An explicit generator still wins.
     """
 
     _explicit_rng: torch.Generator | None = None
@@ -100,76 +94,55 @@ def make_replay_buffer(
     scratch_dir: str | Path | None = None,
     device: str | torch.device | None = None,
 ) -> TensorDictReplayBuffer:
-    """A replay buffer for flat ``[N]`` transitions.
+    """A replay buffer for flat ``[N]`` transitions; ``sample()`` adds ``"index"`` (and ``"priority_weight"``).
 
-    Every keyword overrides the matching config field; without a config,
-    :data:`DEFAULTS` (those of :class:`~td3_rl.trainers.config.TD3Config`) apply.
+    Every keyword overrides the matching field of ``config`` (a ``TD3Config`` or any object
+    with its replay fields); without one, :data:`DEFAULTS` apply.
 
     Args:
-        config: a ``TD3Config``, or any object with its attributes ``buffer_size``,
-            ``batch_size``, ``buffer_storage``, ``prioritized``, ``priority_alpha``,
-            ``priority_beta``, ``device`` and ``resolved_run_dir``.
-        capacity: maximum number of transitions (``buffer_size``).
-        batch_size: transitions per ``sample()`` (``batch_size``).
-        storage: ``"memory"`` (``LazyTensorStorage``) or ``"memmap"``
-            (``LazyMemmapStorage``) (``buffer_storage``).
-        prioritized: prioritized replay with priorities from ``"td_error"``.
-        alpha: priority exponent (``priority_alpha``).
-        beta: importance-sampling exponent (``priority_beta``).
-        scratch_dir: folder of the memmap files; default ``<resolved_run_dir>/replay``
-            of the config (needed without one).
-        device: device of in-memory storage (``device``); memmap stays on CPU.
-
-    Returns:
-        A ``TensorDictReplayBuffer`` whose ``sample()`` adds ``"index"`` (and, when
-        prioritized, ``"priority_weight"``) to each batch.
+        capacity, batch_size: maximum number of transitions, transitions per ``sample()``.
+        storage: ``"memory"`` (``LazyTensorStorage`` on ``device``) or ``"memmap"``
+            (``LazyMemmapStorage`` in ``scratch_dir``, default ``<resolved_run_dir>/replay``).
+        prioritized, alpha, beta: prioritized replay and its two exponents.
 
     Raises:
-        ValueError: an out-of-range capacity or batch size, an unknown storage
-            name, or memmap storage with neither a config nor a scratch folder.
-        RuntimeError: prioritized replay asked for but torchrl's compiled extension
-            does not load against the installed torch.
+        ValueError: an out-of-range size, an unknown storage, memmap without a folder.
+        RuntimeError: prioritized replay without torchrl's compiled extension.
     """
-    given = {"capacity": capacity, "batch_size": batch_size, "storage": storage, "device": device}
+    given = dict(capacity=capacity, batch_size=batch_size, storage=storage, device=device)
     given.update(prioritized=prioritized, alpha=alpha, beta=beta)
     base = DEFAULTS if config is None else {name: getattr(config, f) for name, f in _CONFIG_FIELDS.items()}
     values = {name: base[name] if value is None else value for name, value in given.items()}
-    capacity, batch_size, storage = values["capacity"], values["batch_size"], values["storage"]
-    prioritized, alpha, beta = bool(values["prioritized"]), float(values["alpha"]), float(values["beta"])
-    device = values["device"]
-    if scratch_dir is None and storage == "memmap" and config is not None:
-        scratch_dir = Path(config.resolved_run_dir) / "replay"
-
-    capacity, batch_size = int(capacity), int(batch_size)
+    capacity, batch_size = int(values["capacity"]), int(values["batch_size"])
     if capacity < 1:
         raise ValueError(f"replay capacity must be >= 1, got {capacity}")
     if not 1 <= batch_size <= capacity:
         raise ValueError(f"batch_size must lie in [1, capacity={capacity}], got {batch_size}")
-    if storage == "memory":
-        store = LazyTensorStorage(capacity, device=device)
-    elif storage == "memmap":
-        if scratch_dir is None:
-            raise ValueError("memmap storage needs a scratch_dir (the folder of its files)")
-        folder = Path(scratch_dir)
-        folder.mkdir(parents=True, exist_ok=True)
-        # existsok: a resumed run reopens the same scratch folder.
-        store = LazyMemmapStorage(capacity, scratch_dir=str(folder), existsok=True)
-    else:
-        raise ValueError(f"storage must be 'memory' or 'memmap', got {storage!r}")
-
-    if prioritized:
+    if scratch_dir is None and values["storage"] == "memmap" and config is not None:
+        scratch_dir = Path(config.resolved_run_dir) / "replay"
+    store = _storage(values["storage"], capacity, values["device"], scratch_dir)
+    if values["prioritized"]:
         if not prioritized_available():
             raise RuntimeError(
                 "prioritized replay needs torchrl's compiled extension (segment trees), which "
                 f"does not load against torch {torch.__version__}; install the torch build "
                 "torchrl was compiled for (see the Makefile: torch==2.14.1) or set prioritized=False"
             )
-        sampler = TorchSeededPrioritizedSampler(capacity, alpha=alpha, beta=beta)
+        sampler = TorchSeededPrioritizedSampler(capacity, alpha=float(values["alpha"]), beta=float(values["beta"]))
     else:
         sampler = RandomSampler()
-    return TensorDictReplayBuffer(
-        storage=store,
-        sampler=sampler,
-        batch_size=batch_size,
-        priority_key=PRIORITY_KEY,
-    )
+    return TensorDictReplayBuffer(storage=store, sampler=sampler, batch_size=batch_size, priority_key=PRIORITY_KEY)
+
+
+def _storage(kind: str, capacity: int, device: Any, scratch_dir: str | Path | None) -> Any:
+    """A ``LazyTensorStorage`` on ``device`` (``"memory"``) or a ``LazyMemmapStorage`` in ``scratch_dir``."""
+    if kind == "memory":
+        return LazyTensorStorage(capacity, device=device)
+    if kind != "memmap":
+        raise ValueError(f"storage must be 'memory' or 'memmap', got {kind!r}")
+    if scratch_dir is None:
+        raise ValueError("memmap storage needs a scratch_dir (the folder of its files)")
+    folder = Path(scratch_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    # existsok: a resumed run reopens the same scratch folder.
+    return LazyMemmapStorage(capacity, scratch_dir=str(folder), existsok=True)

@@ -1,11 +1,10 @@
 """A training env's state in a checkpoint: what continues it where it stopped.
 
-:func:`env_state` reads a gymnasium env under TorchRL's ``GymWrapper`` (through
-any ``TransformedEnv``) into plain values that ``torch.load(weights_only=True)``
-reads back; :func:`restore_env_state` puts them back. Envs whose whole state is
-plain Python and numpy attributes (gymnasium's classic control and toy text) are
-restored exactly, mid-episode, with the collector's pending input; any other env
-resumes on a fresh episode with only its reset RNG carried over.
+:func:`env_state` reads a gymnasium env under TorchRL's ``GymWrapper`` into plain
+values that ``torch.load(weights_only=True)`` reads back; :func:`restore_env_state`
+puts them back. Envs whose whole state is plain Python and numpy attributes
+(gymnasium's classic control and toy text) continue exactly, mid-episode; any other
+env resumes on a fresh episode with only its reset RNG carried over.
 
 Example:
     >>> from td3_rl.envs.tasks import make_env
@@ -29,9 +28,7 @@ from td3_rl._fast.collector import unwrap_transforms
 
 __all__ = ["env_state", "restore_env_state"]
 
-# Envs whose whole state is plain Python/numpy attributes (no physics engine):
-# these are restored exactly mid-episode. Any other env resumes on a fresh
-# episode, with only its reset RNG carried over.
+# Envs whose whole state is plain Python/numpy attributes (no physics engine).
 _PLAIN_STATE_MODULES = ("gymnasium.envs.classic_control.", "gymnasium.envs.toy_text.")
 
 
@@ -69,17 +66,8 @@ def _unplain(value: Any, current: Any) -> Any:
 
 
 def env_state(env: EnvBase, carrier: TensorDict | None = None) -> dict[str, Any] | None:
-    """What is needed to continue ``env`` where it is, or ``None`` for a non-gymnasium env.
-
-    Args:
-        env: the training env (``make_env`` output).
-        carrier: the collector's pending input (current observation, step count,
-            ...), saved with an exact state.
-
-    Returns:
-        ``{"exact": True, "layers": [...], "carrier": {...}}`` for pure-Python envs
-        (gymnasium classic control), else ``{"exact": False, "np_random": ...}``.
-    """
+    """What is needed to continue ``env`` where it is (with ``carrier``, the collector's pending
+    input, for an exact state), or ``None`` for a non-gymnasium env."""
     gym_env = _gym_env(env)
     if gym_env is None:
         return None
@@ -97,9 +85,8 @@ def env_state(env: EnvBase, carrier: TensorDict | None = None) -> dict[str, Any]
 def restore_env_state(env: EnvBase, state: dict[str, Any] | None, carrier: TensorDict | None = None) -> bool:
     """Put ``env`` (and the collector's ``carrier``) back into :func:`env_state`'s state.
 
-    Returns:
-        ``True`` when the env continues exactly (same episode, same step); ``False``
-        when only its RNG was restored and the caller must start a fresh episode.
+    Returns ``True`` when the env continues exactly; ``False`` when only its RNG was
+    restored and the caller must start a fresh episode.
     """
     gym_env = _gym_env(env)
     if state is None or gym_env is None:

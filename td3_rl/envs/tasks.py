@@ -389,13 +389,27 @@ def make_env(
         >>> env.close()
     """
     _check_seed(seed)
+    gym_env = _gym_make(task, max_episode_steps, render=from_pixels or render)
+    base = GymWrapper(_QuietConnect(gym_env), from_pixels=from_pixels, pixels_only=pixels_only, device=device)
+    transforms = [StepCounter(), RewardSum(), InitTracker()]
+    doubles = _float64_keys(base)
+    if doubles:
+        transforms.insert(0, DoubleToFloat(in_keys=doubles))
+    env = TransformedEnv(base, Compose(*transforms))
+    if seed is not None:
+        env.set_seed(int(seed))
+    return env
+
+
+def _gym_make(task: str, max_episode_steps: int | None, render: bool) -> gym.Env:
+    """The gymnasium env of ``task``, refused unless its action space is a continuous Box."""
     env_id = resolve_env_id(task)
     if _is_mujoco(env_id):
-        _prepare_mujoco(from_pixels or render)
+        _prepare_mujoco(render)
     kwargs: dict = {"disable_env_checker": True}
     if max_episode_steps is not None:
         kwargs["max_episode_steps"] = int(max_episode_steps)
-    if from_pixels or render:
+    if render:
         kwargs["render_mode"] = "rgb_array"
         if _headless():  # pygame (classic control) draws off-screen without a display server
             os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -407,15 +421,7 @@ def make_env(
     if not (isinstance(space, gym.spaces.Box) and np.issubdtype(space.dtype, np.floating)):
         gym_env.close()
         raise ValueError(f"task {task!r} has a {type(space).__name__} action space; TD3 needs a continuous Box")
-    base = GymWrapper(_QuietConnect(gym_env), from_pixels=from_pixels, pixels_only=pixels_only, device=device)
-    transforms = [StepCounter(), RewardSum(), InitTracker()]
-    doubles = _float64_keys(base)
-    if doubles:
-        transforms.insert(0, DoubleToFloat(in_keys=doubles))
-    env = TransformedEnv(base, Compose(*transforms))
-    if seed is not None:
-        env.set_seed(int(seed))
-    return env
+    return gym_env
 
 
 def _check_seed(seed: object) -> None:

@@ -195,13 +195,10 @@ class EnsembleMLP(nn.Module):
         if num_members < 1:
             raise ValueError(f"num_members must be >= 1, got {num_members}")
         members = [MLP(in_features, 1, hidden_sizes) for _ in range(num_members)]
-        linears = [[m for m in net if isinstance(m, nn.Linear)] for net in members]
-        self.weights = nn.ParameterList(
-            [nn.Parameter(torch.stack([ls[i].weight.detach() for ls in linears])) for i in range(len(linears[0]))]
-        )
-        self.biases = nn.ParameterList(
-            [nn.Parameter(torch.stack([ls[i].bias.detach() for ls in linears])) for i in range(len(linears[0]))]
-        )
+        # Per layer, that layer of every member.
+        layers = list(zip(*[[m for m in net if isinstance(m, nn.Linear)] for net in members]))
+        self.weights = nn.ParameterList([nn.Parameter(torch.stack([m.weight.detach() for m in ls])) for ls in layers])
+        self.biases = nn.ParameterList([nn.Parameter(torch.stack([m.bias.detach() for m in ls])) for ls in layers])
         self.num_members = num_members
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:

@@ -2,11 +2,6 @@
 
 from td3_rl._lazy import lazy_exports
 
-_EXPORTS = {
-    "TD3Loss": ".td3",
-    "soft_update_": ".target_update",
-    "hard_update_": ".target_update",
-    "TargetUpdater": ".target_update",
-}
+_EXPORTS = {"TD3Loss": ".td3", **dict.fromkeys(["soft_update_", "hard_update_", "TargetUpdater"], ".target_update")}
 __all__ = list(_EXPORTS)
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -9,20 +9,10 @@
 from td3_rl._lazy import lazy_exports
 
 _EXPORTS = {
-    "LOCK_FILE": ".lock",
-    "RunLock": ".lock",
-    "RunLockedError": ".lock",
-    "lock_holder": ".lock",
-    "atomic_write": ".atomic",
-    "write_text_atomic": ".atomic",
-    "write_json_atomic": ".atomic",
-    "remove_temp_files": ".atomic",
-    "GracefulStop": ".signals",
-    "restore_default_sigint": ".signals",
-    "RunFolderError": ".state",
-    "folder_state": ".state",
-    "clear_outputs": ".state",
-    "check_writable_folder": ".state",
+    **dict.fromkeys(["LOCK_FILE", "RunLock", "RunLockedError", "lock_holder"], ".lock"),
+    **dict.fromkeys(["atomic_write", "write_text_atomic", "write_json_atomic", "remove_temp_files"], ".atomic"),
+    **dict.fromkeys(["GracefulStop", "restore_default_sigint"], ".signals"),
+    **dict.fromkeys(["RunFolderError", "folder_state", "clear_outputs", "check_writable_folder"], ".state"),
 }
 __all__ = list(_EXPORTS)
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -1,10 +1,7 @@
 """Atomic file writes: a temporary file in the same folder, flushed, then renamed.
 
-A reader (or a run resumed after a crash) sees either the old file or the new
-one, never half of either: ``os.replace`` within one folder is atomic on POSIX
-and Windows. The temporary name is ``.<name>.tmp-<pid>``; :func:`remove_temp_files`
-clears the ones a killed process left behind (call it while holding the run
-folder's lock, so no live writer owns them).
+A reader sees the old file or the new one, never half of either. The temporary name
+is ``.<name>.tmp-<pid>``; :func:`remove_temp_files` clears those a killed process left.
 
 Example:
     >>> import tempfile
@@ -60,15 +57,10 @@ def _fsync_dir(folder: Path) -> None:
 
 @contextlib.contextmanager
 def atomic_write(path: str | Path, mode: str = "wb", *, fsync: bool = True, **open_kwargs) -> Iterator[IO]:
-    """Open a temporary file for writing; on success rename it to ``path``.
+    """Open a temporary file for writing (``mode`` ``"wb"`` or ``"w"``); on success rename it to ``path``.
 
-    On any exception (a full disk, Ctrl-C) the temporary file is removed and
-    ``path`` is left as it was.
-
-    Args:
-        path: the file to (re)place.
-        mode: ``"wb"`` or ``"w"`` (text; ``open_kwargs`` such as ``newline=""`` pass on).
-        fsync: flush to disk before the rename (a crash after it keeps the new content).
+    On any exception the temporary file is removed and ``path`` left as it was.
+    ``fsync`` flushes to disk before the rename.
     """
     if mode not in ("w", "wb"):
         raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
@@ -100,11 +92,7 @@ def write_json_atomic(path: str | Path, data: Any, *, fsync: bool = True) -> Non
 
 
 def remove_temp_files(folder: str | Path, *, recursive: bool = True) -> list[Path]:
-    """Delete temporary files (``.<name>.tmp-<pid>``) under ``folder``; return them.
-
-    Only call this while no other process writes into ``folder`` (hold its
-    :class:`~td3_rl.run_folder.lock.RunLock`).
-    """
+    """Delete temporary files (``.<name>.tmp-<pid>``) under ``folder``; return them. Hold the folder's lock."""
     folder = Path(folder)
     if not folder.is_dir():
         return []

@@ -1,22 +1,11 @@
 """One writer per folder: an exclusive lock on a file in it, taken with ``filelock``.
 
-Training, resuming, evaluations that write into a run folder and sweeps hold
-``<folder>/.lock`` while they write; a second writer is refused at once with
-one line naming the holder's PID, or waits up to a timeout when asked to. The
-lock is the operating system's (``flock`` on POSIX, ``LockFileEx`` on Windows,
-through :func:`filelock.lock_descriptor`), which the kernel releases when its
-holder dies (even by ``kill -9``): a lock left by a killed process is simply
-taken over, and there is no stale-lock file to delete by hand.
-
-The holder writes its PID into the lock file while it holds it and empties the
-file before letting go, so a folder at rest is byte-identical before and after a
-run that was refused or that released its lock. :meth:`RunLock.hand_over`
-passes the lock to a child process (a sweep's training): the child holds it
-until it exits, even if the parent dies first.
-
-This module uses filelock's descriptor functions rather than its ``FileLock``
-class because a lock handed to a child must outlive the parent's copy of the
-descriptor: ``FileLock`` unlocks on release, which would release the child too.
+Whatever writes into a run or sweep folder holds ``<folder>/.lock``; a second writer
+is refused with one line naming the holder's PID, or waits up to a timeout. The lock
+is the operating system's (``flock``, ``LockFileEx``), which the kernel releases when
+its holder dies, so there is no stale lock to delete by hand. The holder writes its PID
+into the file and empties it before letting go. :meth:`RunLock.hand_over` passes the
+lock to a child process; filelock's ``FileLock`` class would release the child's too.
 
 Example:
     >>> import tempfile
@@ -64,11 +53,7 @@ def _alive(pid: int) -> bool:
 
 
 def lock_holder(folder: str | Path, name: str = LOCK_FILE) -> int | None:
-    """The PID of the live process written in ``folder``'s lock file.
-
-    ``None``: none written, unreadable, or stale (a process killed with ``kill -9``
-    leaves its PID in the file; the next holder overwrites it).
-    """
+    """The PID of the live process written in ``folder``'s lock file (``None``: none, unreadable or dead)."""
     try:
         text = (Path(folder) / name).read_text().strip()
         pid = int(text) if text else None
@@ -78,13 +63,7 @@ def lock_holder(folder: str | Path, name: str = LOCK_FILE) -> int | None:
 
 
 class RunLock:
-    """An exclusive lock of one folder (a context manager).
-
-    Args:
-        folder: the folder to lock; it must exist when :meth:`acquire` is called.
-        what: how the refusal names the folder ("run folder", "sweep folder").
-        name: the lock file's name in the folder.
-    """
+    """An exclusive lock of an existing ``folder`` (a context manager); ``what`` names it in the refusal."""
 
     def __init__(self, folder: str | Path, what: str = "run folder", name: str = LOCK_FILE) -> None:
         self.folder = Path(folder)
@@ -108,15 +87,8 @@ class RunLock:
         return self._fd
 
     def acquire(self, timeout_s: float = 0.0) -> RunLock:
-        """Take the lock, or raise :class:`RunLockedError` naming its holder.
-
-        Args:
-            timeout_s: how long to wait for a held lock (``0``: refuse at once).
-
-        Raises:
-            RunLockedError: another holder kept the lock for ``timeout_s``.
-            OSError: the folder cannot hold the lock file (missing, read-only).
-        """
+        """Take the lock, waiting up to ``timeout_s``, or raise :class:`RunLockedError` naming its holder
+        (``OSError`` when the folder cannot hold the lock file)."""
         if self.held:
             return self
         # No O_TRUNC: opening must not erase the holder's PID before we know we own it.
@@ -146,26 +118,21 @@ class RunLock:
 
     def release(self) -> None:
         """Empty the lock file and let go (a no-op when not held)."""
-        fd, self._fd = self._fd, None
-        if fd is None:
-            return
-        with contextlib.suppress(OSError):
-            os.ftruncate(fd, 0)
-        with contextlib.suppress(OSError):
-            filelock.unlock_descriptor(fd)
-        os.close(fd)
+        self._let_go(unlock=True)
 
     def hand_over(self) -> None:
-        """Let go of this process's copy only: a child started with :attr:`fd` keeps the lock.
+        """Let go of this process's copy only: a child started with :attr:`fd` keeps the lock (no PID written)."""
+        self._let_go(unlock=False)
 
-        The kernel releases the lock when the last process holding the descriptor
-        exits. The file is emptied first: the child holds it, but writes no PID.
-        """
+    def _let_go(self, unlock: bool) -> None:
         fd, self._fd = self._fd, None
         if fd is None:
             return
         with contextlib.suppress(OSError):
             os.ftruncate(fd, 0)
+        if unlock:
+            with contextlib.suppress(OSError):
+                filelock.unlock_descriptor(fd)
         os.close(fd)
 
     def __enter__(self) -> RunLock:

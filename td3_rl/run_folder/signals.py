@@ -1,16 +1,9 @@
 """Graceful stops: SIGINT and SIGTERM ask training to stop at the next batch boundary.
 
-While :class:`GracefulStop` is active, the first SIGINT (Ctrl-C) or SIGTERM only
-records the request and prints one line; the training loop finishes the batch
-in flight (collection, its updates, a due evaluation or checkpoint), writes an
-interrupt checkpoint and returns. A second signal raises ``KeyboardInterrupt``
-at once: the batch in flight is dropped and the run resumes from its last
-checkpoint. The previous handlers are restored on exit.
-
-A process started in the background by a script (``cmd &``) inherits SIGINT
-*ignored*; the handler installed here replaces that, so such a run stops on
-SIGINT like any other, and :func:`restore_default_sigint` does the same for a
-whole command.
+While :class:`GracefulStop` is active, the first SIGINT or SIGTERM only records the
+request; training finishes the batch in flight, writes a checkpoint and returns. A
+second signal raises ``KeyboardInterrupt`` at once. A background process (``cmd &``)
+inherits SIGINT ignored: the handler here replaces that, as does :func:`restore_default_sigint`.
 
 Example:
     >>> import os, signal
@@ -47,17 +40,9 @@ def restore_default_sigint() -> None:
 
 
 class GracefulStop:
-    """Turn SIGINT/SIGTERM into a stop request; a second signal aborts.
+    """Turn SIGINT/SIGTERM into a stop request (:attr:`requested`, :attr:`signum`); a second aborts.
 
-    Outside the main thread (where Python cannot set handlers) it is inactive and
-    :attr:`requested` stays ``False``.
-
-    Args:
-        announce: print one line to stderr when a stop is requested.
-
-    Attributes:
-        requested: whether a signal asked for a stop.
-        signum: the first signal received (``None`` before one).
+    Inactive outside the main thread. ``announce`` prints one line to stderr on a request.
     """
 
     def __init__(self, announce: bool = True) -> None:

@@ -1,17 +1,9 @@
 """What a run folder holds, whether it can be written, and clearing it for a fresh start.
 
-A run folder is in one of four states (:func:`folder_state`):
-
-* ``"absent"`` / ``"empty"``: nothing of a run; a fresh run starts in it;
-* ``"unsaved"``: a run's outputs but no checkpoint (it stopped before its first
-  one: a kill, an early divergence, an allocation failure). Nothing in it can be
-  continued, so a fresh run or a resume starts it again from step 0 after
-  :func:`clear_outputs`: the folder is never left needing hand work;
-* ``"saved"``: at least one checkpoint: resume it, or start afresh with
-  ``overwrite`` (which clears the run's outputs first).
-
-Only the files a run writes (:data:`OUTPUTS`) are ever deleted; anything else a
-user keeps in the folder stays.
+A run folder (:func:`folder_state`) is ``"absent"`` or ``"empty"`` (a fresh run starts
+in it), ``"unsaved"`` (outputs but no checkpoint: a run starts again from step 0 after
+:func:`clear_outputs`) or ``"saved"`` (resume it, or ``overwrite``). Only the files a
+run writes (:data:`OUTPUTS`) are ever deleted.
 
 Example:
     >>> import tempfile
@@ -42,9 +34,9 @@ from td3_rl.trainers.checkpoint import list_checkpoints
 
 __all__ = ["OUTPUTS", "RunFolderError", "folder_state", "clear_outputs", "check_writable_folder"]
 
-# Everything a run writes into its folder (the lock file and a sweep's stdout.log stay).
 NAME_MAX = 255  # bytes in one file or folder name (Linux, macOS and Windows file systems)
 PATH_MAX = 4096  # bytes in a whole path (Linux)
+# Everything a run writes into its folder (the lock file and a sweep's stdout.log stay).
 OUTPUTS = ("config.json", "evaluations.csv", "logs", "checkpoints", "final.mp4", "replay", "wandb")
 
 
@@ -53,7 +45,7 @@ class RunFolderError(TD3RLError, ValueError):
 
 
 def folder_state(run_dir: str | Path) -> str:
-    """``"absent"``, ``"empty"``, ``"unsaved"`` or ``"saved"`` (see the module doc)."""
+    """``"absent"``, ``"empty"``, ``"unsaved"`` or ``"saved"``."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         return "absent"
@@ -78,11 +70,7 @@ def clear_outputs(run_dir: str | Path) -> list[Path]:
 
 
 def check_writable_folder(path: str | Path, what: str = "run_dir") -> None:
-    """Raise :class:`RunFolderError` unless ``path`` is (or can be created as) a writable folder.
-
-    Checked without writing anything: an existing path must be a folder we may
-    write into; a missing one needs its nearest existing parent to be such a folder.
-    """
+    """Raise :class:`RunFolderError` unless ``path`` is (or can be created as) a writable folder; writes nothing."""
     path = Path(path)
     _check_name_lengths(path, what)
     try:
