@@ -36,6 +36,7 @@ from td3_rl.cli.options import (
     CommandError,
     add_config_arguments,
     check_config,
+    config_from_args,
     parse_int,
     parse_override,
     resolve_config,
@@ -135,12 +136,6 @@ def register_subcommand(
 
 def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "--config",
-        type=Path,
-        metavar="CONFIG_JSON",
-        help="Start from this saved config.json (e.g. of an earlier run); options override it.",
-    )
-    p.add_argument(
         "--overwrite",
         action="store_true",
         help="Start afresh in a run folder that holds a saved run, deleting that run's outputs "
@@ -168,7 +163,7 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
 
 def _train_options(args: argparse.Namespace, config: TD3Config) -> tuple[TD3Config, dict[str, Any]]:
     """The config with ``--override`` applied and ``train``'s keyword arguments; clashes refused."""
-    from td3_rl.trainers.training import OVERRIDABLE_FIELDS, RUNTIME_FIELDS
+    from td3_rl.trainers.resume import check_allow_changes
 
     if args.overwrite and config.resume:
         raise CommandError("--overwrite and --resume clash: --overwrite starts the run afresh, --resume continues it")
@@ -180,33 +175,21 @@ def _train_options(args: argparse.Namespace, config: TD3Config) -> tuple[TD3Conf
         raise CommandError("--config and --resume clash: a resumed run starts from its own config.json")
     with user_errors(ValueError):
         overrides = dict(parse_override(text) for text in args.override)
-    changes = {}
-    for name, value in overrides.items():
-        if name not in OVERRIDABLE_FIELDS and name not in RUNTIME_FIELDS:
-            raise CommandError(
-                f"--override {name}: it cannot change on resume (the saved networks, buffer or env depend on it); "
-                f"overridable: {', '.join(OVERRIDABLE_FIELDS)}"
-            )
-        given = hasattr(args, name)
-        if value is not ... and given and getattr(config, name) != value:
+    check_allow_changes(overrides)
+    changes = {name: value for name, value in overrides.items() if value is not ...}
+    for name, value in changes.items():
+        if hasattr(args, name) and getattr(config, name) != value:
             raise CommandError(
                 f"{name} is given twice, by --{name.replace('_', '-')} and by --override, with two values"
             )
-        if value is not ...:
-            changes[name] = value
-    config = config.replace(**changes)
     options = {"overwrite": args.overwrite, "checkpoint": args.from_checkpoint, "allow_changes": tuple(overrides)}
-    return config, options
+    return config.replace(**changes), options
 
 
 def _run_train(args: argparse.Namespace) -> int:
-    with user_errors(FileNotFoundError, ValueError):
-        if args.config:
-            base = TD3Config.load(args.config)
-        else:  # the task's recipe settings, as the recipes and `td3-rl sweep` use
-            base = TD3Config.for_task(getattr(args, "task", TD3Config().task))
-    config = resolve_config(args, base)
-    config, options = _train_options(args, config)
+    task = config_from_args(args, TD3Config()).task  # the option's, or --config's
+    # the task's recipe settings, as the recipes and `td3-rl sweep` use, under the options given
+    config, options = _train_options(args, resolve_config(args, TD3Config.for_task(task)))
     from td3_rl.trainers.resume import check_total_steps
 
     check_total_steps(config, options["checkpoint"])

@@ -1,5 +1,6 @@
-"""Command-line options from :class:`~td3_rl.trainers.config.TD3Config`, shared by
-``td3-rl`` subcommands, sweeps and recipes.
+"""Command-line options from :class:`~td3_rl.trainers.config.TD3Config`'s fields, shared by
+``td3-rl`` subcommands, sweeps and recipes: each option's type, choices and help come
+from its field, and pydantic reads each word as the field's type.
 
 Example:
     >>> import argparse
@@ -18,11 +19,15 @@ import argparse
 import contextlib
 import dataclasses
 import typing
-from collections.abc import Iterator
-from typing import Any
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import TypeAdapter, ValidationError
 
 from td3_rl.errors import TD3RLError
-from td3_rl.trainers.config import TD3Config
+from td3_rl.trainers.config import TD3Config, read_config_file
+from td3_rl.trainers.config_types import FROM_TEXT, Count, describe_error, text_type
 
 __all__ = [
     "CommandError",
@@ -49,26 +54,31 @@ def user_errors(*types: type[BaseException]) -> Iterator[None]:
         raise CommandError(str(err) or type(err).__name__) from err
 
 
-def parse_int(text: str) -> int:
-    """An int that may be written as ``200000``, ``200_000`` or ``2e5``."""
-    try:
-        return int(text)
-    except ValueError:
-        value = float(text)
-        if not value.is_integer():
-            raise
-        return int(value)
+def _field_types() -> dict[str, Any]:
+    """Each field's type as a command-line word is read (no range: :meth:`TD3Config.validate` checks it)."""
+    return {k: text_type(v) for k, v in typing.get_type_hints(TD3Config, include_extras=True).items()}
 
 
-parse_int.__name__ = "int"  # argparse names the type in "invalid int value: ..."
+def _word_parser(hint: Any) -> Callable[[str], Any]:
+    """argparse's ``type=`` for one word of type ``hint``; named as argparse's "invalid int value" reads."""
+    adapter = TypeAdapter(hint)
+
+    def parse(word: str) -> Any:
+        try:
+            return adapter.validate_python(word, context=FROM_TEXT)
+        except ValidationError:
+            raise ValueError(word) from None
+
+    parse.__name__ = typing.get_args(hint)[0].__name__ if typing.get_origin(hint) else hint.__name__
+    return parse
+
+
+parse_int = _word_parser(text_type(Count))  # 200000, 200_000 or 2e5
 
 
 def parse_override(text: str) -> tuple[str, Any]:
-    """``--override`` text: ``KEY=VALUE`` (the field set to VALUE) or ``KEY`` (the value given
-    by the field's own option), both naming a field a resume may change.
-
-    VALUE is read as the field's type: ``2e5`` for an integer, ``true``/``false`` for a
-    flag, widths separated by spaces or commas for ``hidden_sizes``.
+    """``--override`` text: ``KEY=VALUE`` (the field set to VALUE, read as its option's word;
+    widths separated by spaces or commas) or ``KEY`` (the value of the field's own option).
 
     Example:
         >>> parse_override("lr-critic=3e-4"), parse_override("policy_delay=3"), parse_override("tau")
@@ -77,99 +87,93 @@ def parse_override(text: str) -> tuple[str, Any]:
         Traceback (most recent call last):
         ...
         ValueError: --override batch_size=1.5: batch_size must be an integer, got '1.5'
-
-    Returns:
-        ``(field, value)``; the value is ``...`` when only the key was given.
-
-    Raises:
-        ValueError: no such field, or a value that is not of its type.
     """
     key, sep, raw = text.partition("=")
-    name = key.strip().replace("-", "_")
-    hints = typing.get_type_hints(TD3Config)
-    if name not in hints:
+    name, types = key.strip().replace("-", "_"), _field_types()
+    if name not in types:
         raise ValueError(f"--override {text}: {name!r} is not a config field")
     if not sep:
         return name, ...
-    hint, raw = hints[name], raw.strip()
+    raw = raw.strip()
+    words = raw.replace(",", " ").split() if typing.get_origin(types[name]) is tuple else raw
     try:
-        if hint is bool:
-            if raw.lower() not in ("true", "false"):
-                raise ValueError
-            return name, raw.lower() == "true"
-        if hint is int:
-            return name, parse_int(raw)
-        if hint is float:
-            return name, float(raw)
-        if typing.get_origin(hint) is tuple:
-            return name, tuple(parse_int(part) for part in raw.replace(",", " ").split())
-        return name, raw
-    except ValueError:
-        want = {bool: "true or false", int: "an integer", float: "a number"}.get(hint, "a list of integers")
-        raise ValueError(f"--override {text}: {name} must be {want}, got {raw!r}") from None
+        return name, TypeAdapter(types[name]).validate_python(words, context=FROM_TEXT)
+    except ValidationError as err:
+        raise ValueError(f"--override {text}: {describe_error(err, {name: raw}, TD3Config, name)}") from None
 
 
 def _show(value: Any) -> str:
     """How a default reads on the command line."""
     if isinstance(value, tuple):
         return " ".join(map(str, value))
-    if isinstance(value, str):
-        return repr(value) if not value else value
-    return str(value)
+    return repr(value) if value == "" else str(value)
 
 
 def add_config_arguments(parser: argparse.ArgumentParser, defaults: TD3Config) -> None:
-    """Add one ``--kebab-case`` option per :class:`TD3Config` field to ``parser``.
+    """Add ``--config FILE`` and one ``--kebab-case`` option per :class:`TD3Config` field to ``parser``.
 
-    Help text comes from the field's ``metadata["help"]`` followed by the default
-    taken from ``defaults`` (a recipe passes its own config, so ``--help`` shows
-    the recipe's values). Choices come from ``metadata["choices"]``; bools become
-    ``--flag/--no-flag``; tuples take one or more ints. Options the user does not
-    give are absent from the parsed namespace, so :func:`config_from_args` only
-    changes what was given.
+    Help is the field's ``metadata["help"]`` and its value in ``defaults`` (a recipe
+    passes its own config); a ``Literal`` gives choices, a flag ``--flag/--no-flag``, the
+    widths one or more ints. Options not given are absent from the namespace, so
+    :func:`config_from_args` changes only what was given.
     """
-    hints = typing.get_type_hints(TD3Config)
     group = parser.add_argument_group("TD3 config (defaults shown are this command's)")
+    group.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help="Start from this config file: JSON, or YAML by its .yaml/.yml suffix (e.g. an earlier run's "
+        "config.json), read strictly; options given here override its values.",
+    )
+    types = _field_types()
     for f in dataclasses.fields(TD3Config):
-        hint, default = hints[f.name], getattr(defaults, f.name)
-        text = f.metadata.get("help", "").replace("%", "%%")  # argparse %-formats help
+        hint, default = types[f.name], getattr(defaults, f.name)
+        text = f.metadata["help"].replace("%", "%%")  # argparse %-formats help
         kwargs: dict[str, Any] = {"dest": f.name, "default": argparse.SUPPRESS}
         if hint is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
             text += f" (default: {'on' if default else 'off'})"
         else:
-            if typing.get_origin(hint) is tuple:
-                (item, *_), kwargs["nargs"] = typing.get_args(hint), "+"
-                kwargs["type"] = parse_int if item is int else item
+            if typing.get_origin(hint) is Literal:
+                kwargs["choices"] = typing.get_args(hint)
+                kwargs["metavar"] = "{" + ",".join(kwargs["choices"]) + "}"
             else:
-                kwargs["type"] = parse_int if hint is int else hint
-            kwargs["metavar"] = {int: "N", float: "X"}.get(hint, f.name.upper())
-            if kwargs.get("nargs"):
-                kwargs["metavar"] = "N"
-            if "choices" in f.metadata:
-                kwargs["choices"] = tuple(f.metadata["choices"])
-                kwargs["metavar"] = "{" + ",".join(map(str, kwargs["choices"])) + "}"
+                many = typing.get_origin(hint) is tuple
+                kwargs["type"] = _word_parser(typing.get_args(hint)[0] if many else hint)
+                kwargs["nargs"] = "+" if many else None
+                kwargs["metavar"] = {"int": "N", "float": "X"}.get(kwargs["type"].__name__, f.name.upper())
             text += f" (default: {_show(default)})"
         group.add_argument("--" + f.name.replace("_", "-"), help=text, **kwargs)
 
 
+def _apply_config_file(ns: argparse.Namespace) -> None:
+    """Put the values of ``--config FILE`` into ``ns`` where the command line gave none."""
+    path = getattr(ns, "config", None)
+    if path is None:
+        return
+    with user_errors(FileNotFoundError):
+        data = read_config_file(path)
+        config = TD3Config.from_dict(data, source=path)  # strict: a ConfigFileError names the file
+    for name in data:
+        if not hasattr(ns, name):
+            setattr(ns, name, getattr(config, name))
+
+
 def config_from_args(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
-    """``base`` with the config options present in ``ns`` applied (others ignored)."""
-    hints = typing.get_type_hints(TD3Config)
-    changes = {}
-    for f in dataclasses.fields(TD3Config):
-        if hasattr(ns, f.name):
-            value = getattr(ns, f.name)
-            changes[f.name] = tuple(value) if typing.get_origin(hints[f.name]) is tuple else value
-    return base.replace(**changes)
+    """``base`` with the config options present in ``ns`` (and ``--config``'s values) applied.
+
+    Raises:
+        CommandError: the ``--config`` file does not exist; ConfigFileError: it is not a valid config.
+    """
+    _apply_config_file(ns)
+    changes = {f.name: getattr(ns, f.name) for f in dataclasses.fields(TD3Config) if hasattr(ns, f.name)}
+    return base.replace(**{k: tuple(v) if isinstance(v, list) else v for k, v in changes.items()})
 
 
 def resolve_config(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
-    """:func:`config_from_args`, except that ``--resume`` of an existing run starts
-    from the run's saved ``config.json``, so only what changes (``--total-steps``)
-    needs giving again. Fields ``config.json`` lacks, or all of them where it was
-    deleted, come from the checkpoint resumed from
-    (:func:`~td3_rl.trainers.resume.run_config`).
+    """:func:`config_from_args`, except that ``--resume`` of an existing run starts from the
+    run's saved config (:func:`~td3_rl.trainers.resume.run_config`), so only what changes
+    (``--total-steps``) needs giving again.
 
     Raises:
         CommandError: the saved config cannot be read.
@@ -177,30 +181,25 @@ def resolve_config(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
     from td3_rl.run_folder.state import check_writable_folder
 
     config = config_from_args(ns, base)
-    saved = config.resolved_run_dir / "config.json"
     if config.resume:
         with user_errors(ValueError):  # a name the file system cannot look up
             check_writable_folder(config.resolved_run_dir)
-    if config.resume and saved.parent.is_dir():
+    if config.resume and config.resolved_run_dir.is_dir():
         from td3_rl.trainers.resume import run_config
 
         with user_errors(ValueError, OSError):
-            found = run_config(saved.parent, getattr(ns, "from_checkpoint", None))
+            found = run_config(config.resolved_run_dir, getattr(ns, "from_checkpoint", None))
         if found is not None:
             config = config_from_args(ns, found)
     return config
 
 
 def check_config(config: TD3Config) -> None:
-    """Validate a config, its run folder and its task before training starts.
-
-    The cheap checks come first; the task's action space needs its env built
-    (cheap too: pybullet connects only on reset), so it is checked last.
+    """Validate a config, its run folder and its task (its env built last: the dearest check).
 
     Raises:
-        CommandError: a value is out of range, the run folder cannot be written,
-            the task is unknown, its action space is not continuous, or it needs a
-            package that is not installed (MuJoCo).
+        CommandError: a value is out of range, the run folder cannot be written, the task
+            is unknown, not continuous, or needs a package that is not installed (MuJoCo).
     """
     from td3_rl.envs.tasks import make_env, resolve_env_id
     from td3_rl.run_folder.state import check_writable_folder

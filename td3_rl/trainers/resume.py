@@ -1,14 +1,17 @@
 """The resume policy: what a run folder holds decides between a fresh start, a resume
 and a refusal, before anything is written; a resume loads the checkpoint into the new pieces.
 
-:data:`RUNTIME_FIELDS` may change freely on resume; :data:`OVERRIDABLE_FIELDS` only
-when named (``allow_changes`` / ``--override``); any other difference from the saved
-config is refused with :class:`ConfigMismatchError`.
+:data:`RUNTIME_FIELDS` (the :class:`~td3_rl.trainers.config.RunSettings`) may change
+freely on resume; :data:`OVERRIDABLE_FIELDS` (the
+:class:`~td3_rl.trainers.config.Hyperparameters`) only when named (``allow_changes`` /
+``--override``); a change of any other field (the
+:class:`~td3_rl.trainers.config.RunIdentity`) is refused with :class:`ConfigMismatchError`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import warnings
@@ -27,7 +30,7 @@ from td3_rl.run_folder.atomic import remove_temp_files
 from td3_rl.run_folder.lock import RunLock
 from td3_rl.run_folder.state import check_writable_folder, clear_outputs, folder_state
 from td3_rl.trainers import checkpoint as ckpt
-from td3_rl.trainers.config import TD3Config
+from td3_rl.trainers.config import Hyperparameters, RunSettings, TD3Config
 from td3_rl.trainers.run import EnvFactory, RunSetupError, TD3Run
 
 __all__ = [
@@ -44,47 +47,9 @@ __all__ = [
     "run_config",
 ]
 
-# Fields a resumed run may change freely: they move no number of the training itself.
-# flush_denormal moves no weight (tests/test_optim.py); manual_grads gives autograd's
-# gradients up to rounding (tests/test_manual_grad.py); evaluations are reseeded and
-# draw from no RNG of the training.
-RUNTIME_FIELDS = (
-    "resume",
-    "total_steps",
-    "progress",
-    "run_dir",
-    "flush_denormal",
-    "manual_grads",
-    "threads",
-    "device",
-    "eval_every",
-    "eval_episodes",
-    "logger",
-    "logger_project",
-    "logger_name",
-    "checkpoint_every",
-    "save_buffer",
-    "video",
-)
-RESUMABLE_FIELDS = RUNTIME_FIELDS  # the older name
-# Algorithm settings a resume may change only when asked to (allow_changes / --override):
-# the run continues from the checkpoint with the new value.
-OVERRIDABLE_FIELDS = (
-    "lr_actor",
-    "lr_critic",
-    "tau",
-    "gamma",
-    "policy_noise",
-    "noise_clip",
-    "exploration_noise",
-    "policy_delay",
-    "batch_size",
-    "updates_per_step",
-    "frames_per_batch",
-    "init_random_steps",
-    "priority_beta",
-    "matmul_dtype",
-)
+# What a resume may change follows from the config's groups (td3_rl.trainers.config).
+RUNTIME_FIELDS = tuple(f.name for f in dataclasses.fields(RunSettings))  # freely: no number of the training moves
+OVERRIDABLE_FIELDS = tuple(f.name for f in dataclasses.fields(Hyperparameters))  # when named (allow_changes)
 
 
 class ConfigMismatchError(TD3RLError, ValueError):
@@ -116,30 +81,27 @@ def mismatch_error(what: str, diffs: list[str]) -> ConfigMismatchError:
 
 
 def check_allow_changes(allow_changes: Collection[str]) -> tuple[str, ...]:
-    names = {f for f in TD3Config.__dataclass_fields__}
+    """The field names of ``allow_changes`` (one name or several), each one a resume may change."""
     if isinstance(allow_changes, str):  # one name, not its letters
         allow_changes = (allow_changes,)
     allowed = tuple(dict.fromkeys(str(a).replace("-", "_") for a in allow_changes))
     for name in allowed:
-        if name not in names:
+        if name not in TD3Config.__dataclass_fields__:
             raise RunSetupError(f"cannot override {name!r}: not a config field")
         if name not in OVERRIDABLE_FIELDS and name not in RUNTIME_FIELDS:
             raise RunSetupError(
-                f"cannot override {name} on resume: the saved networks, buffer or env depend on it "
+                f"{name} cannot change on resume: the saved networks, buffer or env depend on it "
                 f"(overridable: {', '.join(OVERRIDABLE_FIELDS)}); start a new run instead"
             )
     return allowed
 
 
-def _named_step(run_dir: Path, checkpoint: str | Path | int | None) -> int | None:
-    """The step of the checkpoint a resume would start from, by its file name (``None``: none found)."""
+def _candidates(run_dir: Path, checkpoint: str | Path | int | None) -> list[Path]:
+    """The checkpoints a resume would start from, newest last (none found: ``[]``)."""
     try:
-        files = (
-            [ckpt.find_checkpoint(run_dir, checkpoint)] if checkpoint is not None else ckpt.list_checkpoints(run_dir)
-        )
+        return [ckpt.find_checkpoint(run_dir, checkpoint)] if checkpoint is not None else ckpt.list_checkpoints(run_dir)
     except FileNotFoundError:  # reported where the checkpoint is loaded
-        return None
-    return ckpt.checkpoint_step_of(files[-1]) if files else None
+        return []
 
 
 def check_total_steps(cfg: TD3Config, checkpoint: str | Path | int | None = None, step: int | None = None) -> None:
@@ -157,7 +119,8 @@ def check_total_steps(cfg: TD3Config, checkpoint: str | Path | int | None = None
     if not cfg.resume or not isinstance(cfg.total_steps, int):  # a bad value is validate()'s to report
         return
     run_dir = cfg.resolved_run_dir
-    step = _named_step(run_dir, checkpoint) if step is None else step
+    files = _candidates(run_dir, checkpoint) if step is None else []
+    step = ckpt.checkpoint_step_of(files[-1]) if files else step
     if step is not None and cfg.total_steps < step:
         raise RunSetupError(
             f"run {run_dir} is already at step {step}; total_steps {cfg.total_steps} would end before it "
@@ -172,13 +135,7 @@ def _checkpoint_config(run_dir: Path, checkpoint: str | Path | int | None) -> tu
     Read memory-mapped, so the networks and a saved replay buffer are not read; a
     damaged newest checkpoint gives way to the one before, as in a resume.
     """
-    try:
-        files = (
-            [ckpt.find_checkpoint(run_dir, checkpoint)] if checkpoint is not None else ckpt.list_checkpoints(run_dir)
-        )
-    except FileNotFoundError:  # reported where the checkpoint is loaded
-        return None
-    for path in reversed(files):
+    for path in reversed(_candidates(run_dir, checkpoint)):
         try:
             payload = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
         except Exception:  # noqa: BLE001 - damaged: the resume itself reports it and falls back

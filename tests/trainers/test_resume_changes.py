@@ -60,7 +60,7 @@ def test_an_algorithm_change_is_refused_unless_named(runs, tmp_path):
         build_trainer(_cfg(run_dir, resume=True, tau=0.01))
     with pytest.raises(ConfigMismatchError, match="hidden_sizes cannot change on resume"):
         build_trainer(_cfg(run_dir, resume=True, hidden_sizes=(32, 32)))
-    with pytest.raises(RunSetupError, match="cannot override hidden_sizes on resume"):
+    with pytest.raises(RunSetupError, match="hidden_sizes cannot change on resume: the saved"):
         build_trainer(_cfg(run_dir, resume=True, hidden_sizes=(32, 32)), allow_changes=("hidden_sizes",))
     with pytest.raises(RunSetupError, match="needs resume=True"):
         build_trainer(_cfg(run_dir), checkpoint="step_100")
