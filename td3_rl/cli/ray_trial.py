@@ -1,14 +1,8 @@
 """One Ray Tune trial of td3_rl: a run folder trained by a child ``td3-rl train``.
 
-The worker side of the Ray scheduler, :mod:`td3_rl.cli.ray_sweep`. A trial (:func:`trial_class`)
-waits for its run folder's lock, works out the command from the folder as
-:meth:`Sweep.jobs <td3_rl.cli.sweep.Sweep.jobs>` does (start, resume, skip),
-starts it, and returns each new row of ``evaluations.csv`` to Tune as a result.
-Tune stopping the trial (a scheduler, the sweep's Ctrl-C) stops the training with
-SIGINT, so it writes a checkpoint first. The training inherits the lock
-(``<run_dir>/.trial.lock``, a :class:`~td3_rl.run_folder.lock.RunLock`): it stays held until the training exits,
-even if the Ray worker dies, so a retry never runs beside it. Only
-:func:`trial_class` imports Ray.
+The worker side of :mod:`td3_rl.cli.ray_sweep`. A trial holds ``<run_dir>/.trial.lock``
+and hands it to the training, so that it stays held until the training exits, even if
+the Ray worker dies: a retry never runs beside it. Only :func:`trial_class` imports Ray.
 
 Example:
     A trial's work without Ray, on a run that an earlier attempt finished:
@@ -27,32 +21,20 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
-import os
-import signal
-import subprocess
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from td3_rl.cli.run_dirs import (
-    LOG_FILE,
-    TRIAL_LOCK_FILE,
-    checkpoint_step,
-    drop_rows_after,
-    log_tail,
-    read_evaluations,
-    start_training,
-)
-from td3_rl.cli.sweep import Job, Sweep
+from td3_rl.cli import run_dirs
+from td3_rl.cli.sweep import Sweep
 from td3_rl.run_folder.lock import RunLock, RunLockedError
 
 __all__ = ["LOCK_FILE", "ChildRun", "SearchTrials", "trial_class", "trial_lock", "wait_for_runs"]
 
-LOCK_FILE = TRIAL_LOCK_FILE
+LOCK_FILE = run_dirs.TRIAL_LOCK_FILE
 
 
 def trial_lock(run_dir: Path) -> RunLock:
@@ -79,68 +61,46 @@ def _metrics(row: tuple[int, float, float]) -> dict[str, Any]:
 
 
 class ChildRun:
-    """One run of a sweep, trained by a child ``td3-rl train`` process: what a trial does.
-
-    Creating it waits for the run folder's lock (an earlier attempt's training may
-    still be writing its checkpoint), works out the command from the folder as
-    :meth:`Sweep.jobs` does (start, resume or skip), and starts it. The lock passes
-    to the child, so it is held until the training exits, even if this process dies.
-
-    Args:
-        sweep: the sweep of the run.
-        seed: its seed.
-        threads: torch threads of the training (unless the sweep's options set them).
-        lock_timeout_s: how long to wait for the run folder's lock.
-    """
+    """What a trial does: wait for the run folder's lock (an earlier attempt's training may
+    still be writing its checkpoint), work out the seed's :class:`~td3_rl.cli.sweep.Job` from
+    the folder (start, resume or skip) and start it, handing the lock to the training."""
 
     def __init__(self, sweep: Sweep, seed: int, threads: int, lock_timeout_s: float = 300.0) -> None:
-        self.sweep = dataclasses.replace(sweep, seeds=[seed])
-        self.run_dir = self.sweep.run_dir(seed).resolve()
-        self.total = self.sweep.template.total_steps
+        self.run_dir = sweep.run_dir(seed).resolve()
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._lock: RunLock | None = trial_lock(self.run_dir).acquire(lock_timeout_s)
-        self.proc: subprocess.Popen | None = None
+        self._evaluations = self.run_dir / run_dirs.EVALUATIONS_FILE
+        self._last: dict[str, Any] | None = None
+        self.proc = None
         try:
-            self.job: Job = self.sweep.jobs(threads)[0]
+            self.job = sweep.job(seed, threads)  # from the folder as the lock's last holder left it
             self.status = self.job.status
-            if self.job.before is not None:  # a stale folder: clear it, keeping the locks
-                self.job.before()
-            resumed = checkpoint_step(self.run_dir)
+            resumed = run_dirs.checkpoint_step(self.run_dir)
             self._reported = -1 if resumed is None else resumed
-            evaluations = self.run_dir / "evaluations.csv"
-            if resumed is not None and self.job.argv is not None:
-                drop_rows_after(evaluations, resumed)
-            self._evaluations = evaluations
-            self._last: dict[str, Any] | None = None
             if self.job.argv is not None:
-                self._start(self._lock.fd)
+                if resumed is not None:  # a dead training's rows after its checkpoint
+                    run_dirs.drop_rows_after(self._evaluations, resumed)
+                self.proc = self.job.start(pass_fds=(self._lock.fd,))
         except BaseException:
             self._release()
             raise
 
-    def _start(self, lock_fd: int) -> None:
-        self.proc = start_training(self.job.argv or [], self.run_dir, self.job.env, pass_fds=(lock_fd,))
-
-    def _new_rows(self) -> list[tuple[int, float, float]]:
-        return [row for row in read_evaluations(self._evaluations) if row[0] > self._reported]
-
     def next_result(self, poll_s: float = 1.0, should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
         """Block until the next evaluation (or the end) and return it as Tune metrics.
 
-        The last one has ``done=True``: the training exited and its run is finished,
-        or ``should_stop()`` turned true and the training stopped with a checkpoint.
+        The last one has ``done=True``: the training exited and its run is finished, or
+        ``should_stop()`` turned true and the training stopped with a checkpoint.
 
         Raises:
             RuntimeError: the training exited before its last step.
         """
         while True:
             code = 0 if self.proc is None else self.proc.poll()
-            rows = self._new_rows()  # after poll: an exited training's rows are all there
-            if rows and not (len(rows) == 1 and code is None and rows[0][0] >= self.total):
+            rows = [row for row in run_dirs.read_evaluations(self._evaluations) if row[0] > self._reported]
+            # after poll: an exited training's rows are all there; the last row waits for the exit
+            if rows and not (len(rows) == 1 and code is None and rows[0][0] >= self.job.total_steps):
                 self._reported, self._last = rows[0][0], _metrics(rows[0])
-                if len(rows) > 1 or code is None:
-                    return self._last
-                return self._finish(code)
+                return self._last if len(rows) > 1 or code is None else self._finish(code)
             if not rows and code is not None:
                 return self._finish(code)
             if should_stop is not None and should_stop():
@@ -148,38 +108,30 @@ class ChildRun:
                 return {**(self._last or {}), "done": True, "stopped": True}
             time.sleep(poll_s)
 
-    def _finish(self, code: int | None) -> dict[str, Any]:
+    def _finish(self, code: int) -> dict[str, Any]:
         self._release()
-        if (code or 0) != 0 or not self.job.finished():
-            why = f"exit {code}" if code else f"exited before step {self.total}"
+        why = self.job.failure(code)
+        if why is not None:
+            log = self.run_dir / run_dirs.LOG_FILE
             raise RuntimeError(
-                f"training in {self.run_dir} failed ({why}); {self.run_dir / LOG_FILE}: {' | '.join(log_tail(self.run_dir / LOG_FILE))}"
+                f"training in {self.run_dir} failed ({why}); {log}: {' | '.join(run_dirs.log_tail(self.run_dir))}"
             )
         if self._last is None:  # nothing new this attempt: report the newest evaluation
-            rows = read_evaluations(self._evaluations)
-            self._last = _metrics(rows[-1]) if rows else {"step": self.total}
+            rows = run_dirs.read_evaluations(self._evaluations)
+            self._last = _metrics(rows[-1]) if rows else {"step": self.job.total_steps}
         return {**self._last, "done": True}
 
     def stop(self, grace_s: float = 60.0) -> None:
         """Stop the training with SIGINT (it writes a checkpoint), SIGKILL after ``grace_s``."""
-        if self.proc is not None and self.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(self.proc.pid, signal.SIGINT)
-            try:
-                self.proc.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError, PermissionError):
-                    os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait()
+        if self.proc is not None:
+            run_dirs.stop_children([self.proc], grace_s)
         self._release()
 
     def _release(self) -> None:
         lock, self._lock = self._lock, None
-        if lock is None:
-            return
-        if self.proc is None:
+        if lock is not None and self.proc is None:
             lock.release()
-        else:  # the training holds the lock until it exits: drop only this process's copy
+        elif lock is not None:  # the training holds the lock until it exits: drop only this process's copy
             lock.hand_over()
 
 
@@ -193,10 +145,7 @@ class _TrialBody:
         search: SearchTrials | None = None,
         stop_file: Path | None = None,
     ) -> None:
-        if runs is not None:
-            sweep, seed, threads = runs[config["run"]]
-        else:
-            sweep, seed, threads = search.trial(config, self.trial_id)
+        sweep, seed, threads = runs[config["run"]] if runs is not None else search.trial(config, self.trial_id)
         self._stop_file = stop_file
         # A trial that starts after Ctrl-C has nothing to do.
         self._child = None if self._should_stop() else ChildRun(sweep, seed, threads)

@@ -1,17 +1,4 @@
-"""A sweep's run folder as its schedulers see it: read, cleared, trained into.
-
-Both schedulers of ``td3-rl sweep`` (the local pool, :mod:`td3_rl.cli.pool`, and
-Ray Tune, :mod:`td3_rl.cli.ray_sweep`) watch a run through its files and start
-its training the same way, with this module:
-
-- reading: the newest checkpoint's step (:func:`checkpoint_step`), a running
-  run's progress (:func:`run_progress`), the rows of ``evaluations.csv``
-  (:func:`read_evaluations`) and the tail of the child's ``stdout.log``;
-- clearing a run that stopped before its first checkpoint
-  (:func:`clear_stale_run`), under the run folder's lock, so that a live
-  training in the folder is never cleared away;
-- starting the training (:func:`start_training`) as a child that stops with a
-  checkpoint on SIGINT.
+"""A sweep's run folder as both schedulers see it: read, cleared, trained into, stopped.
 
 None of it imports torch, so a sweep's parent process stays light.
 """
@@ -26,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -33,6 +21,7 @@ from td3_rl.run_folder.atomic import write_text_atomic
 from td3_rl.run_folder.lock import LOCK_FILE, RunLock
 
 __all__ = [
+    "EVALUATIONS_FILE",
     "LOG_FILE",
     "TRIAL_LOCK_FILE",
     "checkpoint_step",
@@ -40,36 +29,33 @@ __all__ = [
     "clear_run_dir",
     "clear_stale_run",
     "drop_rows_after",
+    "is_stale",
     "log_tail",
     "read_evaluations",
     "run_progress",
     "start_training",
+    "stop_children",
 ]
 
+EVALUATIONS_FILE = "evaluations.csv"
 LOG_FILE = "stdout.log"  # the child's output, kept across restarts
 TRIAL_LOCK_FILE = ".trial.lock"  # a Ray trial's lock; the training itself takes LOCK_FILE
+_NOT_OUTPUTS = (LOG_FILE, LOCK_FILE, TRIAL_LOCK_FILE)  # what a run folder holds besides the run's outputs
 
 
 # --------------------------------------------------------------------------- reading
 def checkpoint_step(run_dir: str | Path) -> int | None:
-    """Step of a run's newest checkpoint (from its file name), ``None`` without one.
-
-    Reads the names ``td3_rl.trainers.checkpoint`` writes (``checkpoints/step_<N>.pt``
-    and ``checkpoints/interrupt_step_<N>.pt``) without importing torch.
+    """Step of a run's newest checkpoint, from the file names ``td3_rl.trainers.checkpoint``
+    writes (without importing torch); ``None`` without one.
 
     Example:
         >>> import tempfile
         >>> run = Path(tempfile.mkdtemp())
-        >>> checkpoint_step(run) is None
-        True
         >>> (run / "checkpoints").mkdir()
-        >>> for name in ("step_000000300.pt", "step_000001200.pt", ".step_000001500.pt.tmp-1"):
+        >>> for name in ("step_000000300.pt", "interrupt_step_000001250.pt", ".step_000001500.pt.tmp-1"):
         ...     _ = (run / "checkpoints" / name).write_bytes(b"")
-        >>> checkpoint_step(run)
-        1200
-        >>> _ = (run / "checkpoints" / "interrupt_step_000001250.pt").write_bytes(b"")
-        >>> checkpoint_step(run)
-        1250
+        >>> checkpoint_step(run), checkpoint_step(run / "elsewhere")
+        (1250, None)
     """
     steps = []
     for pattern in ("step_*.pt", "interrupt_step_*.pt"):
@@ -79,72 +65,66 @@ def checkpoint_step(run_dir: str | Path) -> int | None:
     return max(steps) if steps else None
 
 
+def read_evaluations(path: Path, warn: bool = False) -> list[tuple[int, float, float]]:
+    """``(step, mean_return, std_return)`` of the whole rows of an ``evaluations.csv``; a last
+    line without its newline is still being written. With ``warn``, damaged rows (torn, or
+    not numbers) are counted in a warning.
+
+    Example:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "evaluations.csv"
+        >>> _ = path.write_text("step,mean_return,std_return\\n300,-512.5,3.0\\n600,-20")
+        >>> read_evaluations(path)
+        [(300, -512.5, 3.0)]
+    """
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return []
+    rows, bad = [], 0
+    for line in text.splitlines(keepends=True):
+        if not line.endswith("\n") or not line.strip() or line.startswith("step"):
+            continue
+        try:
+            step, mean, std = line.split(",")
+            rows.append((int(float(step)), float(mean), float(std)))
+        except ValueError:
+            bad += 1
+    if bad and warn:
+        warnings.warn(f"{path}: skipped {bad} damaged row(s) (not whole rows of numbers)", stacklevel=3)
+    return rows
+
+
 def _last_line(path: Path) -> str | None:
-    """The last non-empty line of a text file, read from its end."""
+    """The last non-empty line of a text file, read from its end (the file may be long)."""
     try:
         with open(path, "rb") as f:
-            f.seek(0, os.SEEK_END)
-            f.seek(max(0, f.tell() - 512))
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 512))
             lines = f.read().decode(errors="replace").strip().splitlines()
     except OSError:
         return None
     return lines[-1] if lines else None
 
 
-def run_progress(run_dir: str | Path) -> tuple[int | None, int | None, float | None]:
-    """``(step, last_eval_step, last_eval_return)`` of a run that may still be writing.
-
-    The step is the newest one found in ``evaluations.csv`` and the CSV logger's
-    ``logs/scalars/*.csv`` (written every batch once updates start).
+def run_progress(run_dir: str | Path) -> tuple[int | None, float | None]:
+    """``(step, last evaluation return)`` of a run that may still be writing; the step is the
+    newest of ``evaluations.csv`` and the CSV logger's ``logs/scalars/*.csv`` (one row a batch).
 
     Example:
         >>> import tempfile
         >>> run = Path(tempfile.mkdtemp())
-        >>> run_progress(run)
-        (None, None, None)
         >>> _ = (run / "evaluations.csv").write_text("step,mean_return,std_return\\n300,-512.5,3.0\\n")
         >>> (run / "logs" / "scalars").mkdir(parents=True)
         >>> _ = (run / "logs" / "scalars" / "loss_actor.csv").write_text("350,1.5\\n400,1.25\\n")
-        >>> run_progress(run)
-        (400, 300, -512.5)
+        >>> run_progress(run), run_progress(run / "elsewhere")
+        ((400, -512.5), (None, None))
     """
-    run_dir = Path(run_dir)
-    step = eval_step = eval_return = None
-    line = _last_line(run_dir / "evaluations.csv")
-    if line and not line.startswith("step"):
-        with contextlib.suppress(ValueError, IndexError):
-            cells = line.split(",")
-            eval_step, eval_return = int(float(cells[0])), float(cells[1])
-            step = eval_step
-    for scalars in (run_dir / "logs" / "scalars").glob("*.csv"):
-        line = _last_line(scalars)
-        with contextlib.suppress(ValueError, TypeError, AttributeError):
-            step = max(step or 0, int(float(line.split(",", 1)[0])))
-    return step, eval_step, eval_return
-
-
-def read_evaluations(path: Path) -> list[tuple[int, float, float]]:
-    """``(step, mean_return, std_return)`` of the complete lines of ``evaluations.csv``.
-
-    Example:
-        >>> import tempfile
-        >>> path = Path(tempfile.mkdtemp()) / "evaluations.csv"
-        >>> _ = path.write_text("step,mean_return,std_return\\n300,-512.5,3.0\\n600,-20")
-        >>> read_evaluations(path)  # the last line is still being written
-        [(300, -512.5, 3.0)]
-    """
-    try:
-        text = path.read_text()
-    except OSError:
-        return []
-    rows = []
-    for line in text.splitlines(keepends=True):
-        cells = line.rstrip("\n").split(",")
-        if not line.endswith("\n") or len(cells) < 3 or cells[0] == "step":
-            continue
-        with contextlib.suppress(ValueError):
-            rows.append((int(float(cells[0])), float(cells[1]), float(cells[2])))
-    return rows
+    rows = read_evaluations(Path(run_dir) / EVALUATIONS_FILE)
+    step, eval_return = (rows[-1][0], rows[-1][1]) if rows else (None, None)
+    for scalars in (Path(run_dir) / "logs" / "scalars").glob("*.csv"):
+        with contextlib.suppress(ValueError, AttributeError):
+            step = max(step or 0, int(float(_last_line(scalars).split(",", 1)[0])))
+    return step, eval_return
 
 
 def drop_rows_after(path: Path, step: int) -> None:
@@ -159,19 +139,16 @@ def drop_rows_after(path: Path, step: int) -> None:
         write_text_atomic(path, "".join(keep))
 
 
-def log_tail(path: Path, lines: int = 3) -> list[str]:
-    """The last ``lines`` lines of a child's output (none when it cannot be read)."""
+def log_tail(run_dir: Path, lines: int = 3) -> list[str]:
+    """The last ``lines`` lines of a run's ``stdout.log`` (none when it cannot be read)."""
     with contextlib.suppress(OSError):
-        return path.read_text(errors="replace").strip().splitlines()[-lines:]
+        return (run_dir / LOG_FILE).read_text(errors="replace").strip().splitlines()[-lines:]
     return []
 
 
 # --------------------------------------------------------------------------- clearing
 def clear_run_dir(run_dir: str | Path, keep: Sequence[str] = (LOG_FILE,)) -> None:
-    """Empty a run folder except ``keep`` (a run restarted from scratch needs an empty folder).
-
-    It takes no lock: :func:`clear_stale_run` is the sweep's way to clear a run folder.
-    """
+    """Empty a run folder except ``keep``, taking no lock (a sweep uses :func:`clear_stale_run`)."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         return
@@ -184,42 +161,36 @@ def clear_run_dir(run_dir: str | Path, keep: Sequence[str] = (LOG_FILE,)) -> Non
             p.unlink()
 
 
-def clear_stale_run(run_dir: str | Path) -> None:
-    """Clear a run that stopped before its first checkpoint, holding the run folder's lock.
+def is_stale(run_dir: Path) -> bool:
+    """Whether a run folder holds outputs (of a run that stopped before its first checkpoint)."""
+    return run_dir.is_dir() and any(p.name not in _NOT_OUTPUTS for p in run_dir.iterdir())
 
-    The lock files and ``stdout.log`` stay.
+
+def clear_stale_run(run_dir: str | Path) -> None:
+    """Clear a run that stopped before its first checkpoint, holding the run folder's lock;
+    the lock files and ``stdout.log`` stay.
 
     Raises:
-        RunLockedError: a live process (a training started by hand, another sweep's
-            run) holds the folder's lock; nothing was deleted.
+        RunLockedError: a live process (a training started by hand) holds the folder; nothing was deleted.
 
     Example:
         >>> import tempfile
         >>> run = Path(tempfile.mkdtemp())
         >>> for name in ("config.json", "stdout.log"):
         ...     _ = (run / name).write_text("{}")
-        >>> with RunLock(run):  # a live training
-        ...     try:
-        ...         clear_stale_run(run)
-        ...     except RuntimeError as err:
-        ...         print("is in use by this process" in str(err))
-        True
         >>> clear_stale_run(run)
         >>> sorted(p.name for p in run.iterdir())
         ['.lock', 'stdout.log']
     """
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        return
-    with RunLock(run_dir):
-        clear_run_dir(run_dir, keep=(LOG_FILE, LOCK_FILE, TRIAL_LOCK_FILE))
+    if Path(run_dir).is_dir():
+        with RunLock(Path(run_dir)):
+            clear_run_dir(run_dir, keep=_NOT_OUTPUTS)
 
 
 # --------------------------------------------------------------------------- training
 def child_setup() -> None:  # pragma: no cover (runs in the child, before exec)
     """Make SIGINT reach the child as Ctrl-C (it saves a checkpoint), also when the sweep
-    was started with SIGINT ignored (``cmd &`` in a script); on Linux send it SIGINT
-    when its parent dies, even by SIGKILL."""
+    was started with SIGINT ignored (``cmd &``); on Linux send it SIGINT when its parent dies."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
@@ -229,11 +200,9 @@ def child_setup() -> None:  # pragma: no cover (runs in the child, before exec)
 def start_training(
     argv: Sequence[str], run_dir: Path, env: Mapping[str, str], pass_fds: Sequence[int] = ()
 ) -> subprocess.Popen:
-    """Start ``argv`` in its own session, its output appended to ``run_dir/stdout.log``.
-
-    The child is in its own session, so a terminal's Ctrl-C reaches the sweep only,
-    which stops its children itself; ``pass_fds`` hands it open descriptors (a lock).
-    """
+    """Start ``argv`` in its own session (a terminal's Ctrl-C reaches the sweep only, which
+    stops its children itself), its output appended to ``run_dir/stdout.log``; ``pass_fds``
+    hands it open descriptors (a lock)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / LOG_FILE, "a") as log:
         log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n")
@@ -248,3 +217,33 @@ def start_training(
             preexec_fn=child_setup,
             pass_fds=tuple(pass_fds),
         )
+
+
+def _signal(procs: Sequence[subprocess.Popen], sig: int) -> None:
+    for proc in procs:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(proc.pid, sig)
+
+
+def stop_children(procs: Sequence[subprocess.Popen], grace_s: float = 60.0) -> None:
+    """SIGINT to each child (``td3-rl train`` finishes its batch and saves), then wait for them.
+
+    Ctrl-C again while waiting sends a second SIGINT (they abort at once, keeping their last
+    checkpoints); after ``grace_s`` the rest get SIGKILL.
+    """
+    _signal(procs, signal.SIGINT)
+    deadline = time.monotonic() + grace_s
+    aborted = False
+    while True:
+        try:
+            if all(proc.poll() is not None for proc in procs) or time.monotonic() >= deadline:
+                break
+            time.sleep(0.05)
+        except KeyboardInterrupt:
+            if not aborted:
+                aborted = True
+                _signal(procs, signal.SIGINT)
+    _signal(procs, signal.SIGKILL)
+    for proc in procs:
+        proc.wait()

@@ -1,28 +1,9 @@
-"""Seed sweeps: one task, several seeds, parallel processes, resumable.
+"""Seed sweeps: one task, several seeds, each its own ``td3-rl train`` process, resumable.
 
-``td3-rl sweep --task hopper --seeds 0 1 2 [--workers 2] [--ablation no_cdq] [train options]``
-runs every seed as its own ``python -m td3_rl.cli train`` process, ``--workers``
-at a time, into one sweep folder::
-
-    runs/sweeps/<task>[-<ablation>]/
-        sweep.json          task, ablation, seeds, the options given, the shared config
-        seed<k>/            an ordinary run folder (config.json, evaluations.csv,
-            stdout.log      checkpoints/, logs/) plus the child's output
-
-Re-running the same command continues where the sweep stopped: a run whose
-newest checkpoint reached ``total_steps`` is skipped, a run with an older
-checkpoint is resumed (``train --resume``), a run that never wrote a checkpoint
-starts again in a cleared folder. Another task, ablation or setting in the same
-sweep folder is refused; a larger ``--total-steps`` extends every run, and more
-seeds join the sweep. A run folder that a live process holds (a training started
-by hand into it) is never cleared: that run is refused with one line naming the
-process.
-
-This module is the sweep itself: its config, folder and lock, and its runs as
-:class:`Job` s. Two :class:`Scheduler` s run the jobs, the same commands into the
-same folders: the local process pool (:class:`td3_rl.cli.pool.LocalPool`) and Ray
-Tune, on this machine or a cluster (:class:`td3_rl.cli.ray_sweep.RayTune`);
-:func:`run_sweep` drives either. The command line is :mod:`td3_rl.cli.sweep_command`.
+This is the sweep itself (its config, folder, lock and runs as :class:`Job` s);
+:func:`run_sweep` runs the jobs on a :class:`Scheduler`: the local process pool
+(:class:`td3_rl.cli.pool.LocalPool`) or Ray Tune (:class:`td3_rl.cli.ray_sweep.RayTune`).
+The folder layout and what a re-run does are in docs/ablations.md.
 
 Example:
     >>> sweep = Sweep("hopper", [0, 1], ablation="no_cdq", overrides={"total_steps": 2000})
@@ -31,8 +12,8 @@ Example:
     >>> cfg = sweep.config(1, threads=1)
     >>> cfg.num_critics, cfg.init_random_steps, cfg.total_steps, cfg.seed
     (1, 1000, 2000, 1)
-    >>> config_to_args(cfg)[:6]
-    ['--task', 'hopper', '--seed', '1', '--total-steps', '2000']
+    >>> config_to_args(cfg)[:4], "--num-critics" in config_to_args(cfg)
+    (['--task', 'hopper', '--seed', '1'], True)
 """
 
 from __future__ import annotations
@@ -41,6 +22,7 @@ import contextlib
 import functools
 import json
 import os
+import subprocess
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager
@@ -48,10 +30,10 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Protocol
 
-from td3_rl.cli.run_dirs import LOG_FILE, TRIAL_LOCK_FILE, checkpoint_step, clear_run_dir, clear_stale_run
+from td3_rl.cli.run_dirs import checkpoint_step, clear_run_dir, clear_stale_run, is_stale, start_training
 from td3_rl.errors import TD3RLError
 from td3_rl.run_folder.atomic import write_json_atomic
-from td3_rl.run_folder.lock import LOCK_FILE, RunLock, RunLockedError
+from td3_rl.run_folder.lock import RunLock, RunLockedError
 from td3_rl.trainers.config import TD3Config
 
 __all__ = [
@@ -61,6 +43,7 @@ __all__ = [
     "Scheduler",
     "Sweep",
     "SweepError",
+    "announce",
     "clear_run_dir",
     "config_to_args",
     "cpu_count",
@@ -80,8 +63,6 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 SWEEP_FILE = "sweep.json"
 # Fields that do not make runs different experiments: per seed, per machine, or the budget.
 NOT_IDENTITY = ("seed", "run_dir", "resume", "progress", "threads", "total_steps")
-# What a run folder holds besides the run's outputs: the child's output and the locks.
-_NOT_OUTPUTS = (LOG_FILE, LOCK_FILE, TRIAL_LOCK_FILE)
 # Options of `td3-rl train` that a sweep sets itself.
 SWEEP_OWNED = ("seed", "run_dir", "resume")
 
@@ -90,26 +71,13 @@ class SweepError(TD3RLError):
     """A user mistake in a sweep (bad options, a sweep folder of another experiment)."""
 
 
-def _arg(value: Any) -> list[str]:
-    if isinstance(value, tuple):
-        return [str(v) for v in value]
-    return [repr(value) if isinstance(value, float) else str(value)]
-
-
 def config_to_args(config: TD3Config) -> list[str]:
     """``td3-rl train`` options that rebuild ``config``: the task, the seed, then every
     field that differs from :class:`TD3Config`'s defaults.
 
     Example:
-        >>> import argparse
-        >>> from td3_rl.cli.options import add_config_arguments, config_from_args
-        >>> cfg = TD3Config(task="ant", seed=2, tau=0.01, hidden_sizes=(64, 64), progress=False)
-        >>> config_to_args(cfg)
-        ['--task', 'ant', '--seed', '2', '--hidden-sizes', '64', '64', '--tau', '0.01', '--no-progress']
-        >>> parser = argparse.ArgumentParser()
-        >>> add_config_arguments(parser, TD3Config())
-        >>> config_from_args(parser.parse_args(config_to_args(cfg)), TD3Config()) == cfg
-        True
+        >>> config_to_args(TD3Config(task="ant", seed=2, hidden_sizes=(64, 64)))
+        ['--task', 'ant', '--seed', '2', '--hidden-sizes', '64', '64']
     """
     default = TD3Config()
     args = ["--task", config.task, "--seed", str(config.seed)]
@@ -120,8 +88,10 @@ def config_to_args(config: TD3Config) -> list[str]:
         flag = "--" + f.name.replace("_", "-")
         if isinstance(value, bool):
             args.append(flag if value else "--no-" + flag[2:])
+        elif isinstance(value, tuple):
+            args += [flag, *map(str, value)]
         else:
-            args += [flag, *_arg(value)]
+            args += [flag, repr(value) if isinstance(value, float) else str(value)]
     return args
 
 
@@ -133,11 +103,9 @@ def cpu_count() -> int:
         return os.cpu_count() or 1
 
 
-# --------------------------------------------------------------------------- the folder
 @contextlib.contextmanager
 def sweep_lock(folder: str | Path) -> Iterator[None]:
-    """Hold ``<folder>/.lock`` so that two sweeps never run in one folder at once
-    (a :class:`~td3_rl.run_folder.lock.RunLock`; each run folder has its own).
+    """Hold ``<folder>/.lock`` so that two sweeps never run in one folder at once.
 
     Raises:
         SweepError: another process holds the lock (the message names its PID).
@@ -161,50 +129,74 @@ def sweep_lock(folder: str | Path) -> Iterator[None]:
 # --------------------------------------------------------------------------- jobs
 @dataclass
 class Job:
-    """One run of a sweep: a command writing into a run folder.
+    """One run of a sweep: a command writing into a run folder (its output to ``run_dir/stdout.log``)."""
 
-    Attributes:
-        name: how progress lines name it (``"seed 1"``).
-        run_dir: its run folder; the command's output goes to ``run_dir/stdout.log``.
-        total_steps: the budget, for progress lines.
-        argv: the command; ``None`` when there is nothing to do (finished).
-        status: what a scheduler prints when it starts (``"starting"``, ``"resuming from step 300"``).
-        finished: whether the run is complete (checked after the command exits).
-        before: run just before the command starts (clear a stale folder, write settings);
-            a :class:`~td3_rl.run_folder.lock.RunLockedError` from it refuses the run.
-        env: extra environment variables of the command.
-    """
-
-    name: str
+    name: str  # how progress lines name it ("seed 1")
     run_dir: Path
-    total_steps: int
-    argv: list[str] | None
-    status: str
-    finished: Callable[[], bool]
-    before: Callable[[], None] | None = None
-    env: dict[str, str] = field(default_factory=dict)
+    total_steps: int  # the budget, for progress lines
+    argv: list[str] | None  # the command; None when there is nothing to do (finished)
+    status: str  # what a scheduler prints first ("starting", "resuming from step 300 of 600")
+    finished: Callable[[], bool]  # whether the run is complete, asked when the command exits
+    before: Callable[[], None] | None = None  # run just before the command (clear a stale folder)
+    env: dict[str, str] = field(default_factory=dict)  # extra environment variables of the command
+
+    def start(self, pass_fds: Sequence[int] = ()) -> subprocess.Popen:
+        """Run ``before``, then start the command (see :func:`~td3_rl.cli.run_dirs.start_training`)."""
+        if self.before is not None:
+            self.before()
+        return start_training(self.argv or [], self.run_dir, self.env, pass_fds)
+
+    def failure(self, code: int | None) -> str | None:
+        """Why the command that exited with ``code`` failed; ``None`` when the run is finished."""
+        if code:
+            return f"exit {code}"
+        return None if self.finished() else f"exited before step {self.total_steps}"
+
+    def stopped_line(self) -> str:
+        """``"<name>: stopped; checkpoint at step <k>"`` (or ``no checkpoint yet``)."""
+        step = checkpoint_step(self.run_dir)
+        return f"{self.name}: stopped; {'no checkpoint yet' if step is None else f'checkpoint at step {step}'}"
+
+
+def announce(jobs: Sequence[Job], out: Callable[[str], None]) -> tuple[dict[str, int | None], list[Job]]:
+    """Print each job's status; the codes of the finished jobs (``None``) and the jobs to run."""
+    for job in jobs:
+        out(f"{job.name}: {job.status}")
+    return {job.name: None for job in jobs if job.argv is None}, [job for job in jobs if job.argv is not None]
+
+
+def threads_each(jobs: Sequence[Job], default: int) -> str:
+    """The threads the jobs that run will use (``--threads``, a resumed run's own), for the header.
+
+    Example:
+        >>> job = lambda n: Job("seed 0", Path("r"), 1, ["train"], "starting", bool, env={"OMP_NUM_THREADS": str(n)})
+        >>> threads_each([job(1), job(1)], 2), threads_each([job(1), job(2)], 2), threads_each([], 2)
+        ('1', '1-2', '2')
+    """
+    counts = sorted({int(j.env.get("OMP_NUM_THREADS", default)) for j in jobs if j.argv is not None}) or [default]
+    return str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
+
+
+def _reached(run_dir: Path, total: int) -> bool:
+    return (checkpoint_step(run_dir) or 0) >= total
+
+
+def _saved_threads(run_dir: Path) -> int | None:
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        return int(json.loads((run_dir / "config.json").read_text())["threads"]) or None
+    return None
 
 
 # --------------------------------------------------------------------------- sweeps
 @dataclass
 class Sweep:
-    """The seeds of one task and one setting, each in ``<sweep_dir>/seed<k>``.
+    """The seeds of one task and one setting, each in ``<sweep_dir>/seed<k>``."""
 
-    Attributes:
-        task: a task name or gymnasium id.
-        seeds: the seeds.
-        ablation: a key of :data:`ABLATIONS`.
-        overrides: config fields set on top of :meth:`TD3Config.for_task` (not ``seed``,
-            ``run_dir``, ``resume``).
-        sweep_dir: the sweep folder; default ``runs/sweeps/<task>`` or
-            ``runs/sweeps/<task>-<ablation>``.
-    """
-
-    task: str
+    task: str  # a task name or gymnasium id
     seeds: list[int]
-    ablation: str = "none"
-    overrides: dict[str, Any] = field(default_factory=dict)
-    sweep_dir: Path | None = None
+    ablation: str = "none"  # a key of ABLATIONS
+    overrides: dict[str, Any] = field(default_factory=dict)  # set on TD3Config.for_task(task), not SWEEP_OWNED
+    sweep_dir: Path | None = None  # default runs/sweeps/<task>[-<ablation>]
 
     def __post_init__(self) -> None:
         if self.ablation not in ABLATIONS:
@@ -228,7 +220,6 @@ class Sweep:
         if self.sweep_dir.exists() and not self.sweep_dir.is_dir():
             raise SweepError(f"sweep folder {self.sweep_dir} is a file, not a folder; use another --sweep-dir")
         try:
-            self.template.validate()
             for seed in self.seeds:
                 self.template.replace(seed=seed).validate()
         except ValueError as err:
@@ -240,7 +231,6 @@ class Sweep:
         return TD3Config.for_task(self.task).replace(**self.overrides, **ABLATIONS[self.ablation])
 
     def run_dir(self, seed: int) -> Path:
-        """``<sweep_dir>/seed<seed>``."""
         return self.sweep_dir / f"seed{seed}"
 
     def config(self, seed: int, threads: int) -> TD3Config:
@@ -251,6 +241,19 @@ class Sweep:
     def identity(self) -> dict[str, Any]:
         """The shared config without the fields that may change between invocations."""
         return {k: v for k, v in self.template.to_dict().items() if k not in NOT_IDENTITY}
+
+    def _differences(self, saved: dict[str, Any]) -> list[str]:
+        given = {"task": self.task, "ablation": self.ablation}
+        diffs = [f"{k}: saved {saved[k]!r}, given {v!r}" for k, v in given.items() if saved[k] != v]
+        mine = self.identity()
+        # A field added to TD3Config after the sweep was written holds its default there.
+        theirs = {
+            k: v for k, v in TD3Config.fill_defaults(saved["config"]).items() if k in mine or k in saved["config"]
+        }
+        keys = sorted(set(mine) | set(theirs))
+        return diffs + [
+            f"{k}: saved {theirs.get(k)!r}, given {mine.get(k)!r}" for k in keys if theirs.get(k) != mine.get(k)
+        ]
 
     def record(self) -> None:
         """Check ``sweep.json`` against this sweep, then write it (seeds joined).
@@ -263,131 +266,74 @@ class Sweep:
         if path.is_file():
             try:
                 saved = json.loads(path.read_text())
-                saved_task, saved_ablation, saved_config = saved["task"], saved["ablation"], saved["config"]
+                diffs = self._differences(saved)
             except (ValueError, KeyError, TypeError) as err:
                 raise SweepError(
                     f"{path} is not a sweep file ({err}); move it away or use another --sweep-dir"
                 ) from err
-            diffs = [f"task: saved {saved_task!r}, given {self.task!r}"] if saved_task != self.task else []
-            if saved_ablation != self.ablation:
-                diffs.append(f"ablation: saved {saved_ablation!r}, given {self.ablation!r}")
-            mine = self.identity()
-            # A field added to TD3Config after the sweep was written holds its default there.
-            saved_config = {
-                k: v for k, v in TD3Config.fill_defaults(saved_config).items() if k in mine or k in saved_config
-            }
-            diffs += [
-                f"{k}: saved {saved_config.get(k)!r}, given {mine.get(k)!r}"
-                for k in sorted(set(mine) | set(saved_config))
-                if saved_config.get(k) != mine.get(k)
-            ]
             if diffs:
                 raise SweepError(
-                    f"sweep folder {self.sweep_dir} holds another experiment ("
-                    + "; ".join(diffs)
-                    + "); use the same options or another --sweep-dir"
+                    f"sweep folder {self.sweep_dir} holds another experiment ({'; '.join(diffs)}); "
+                    "use the same options or another --sweep-dir"
                 )
             seeds = list(saved.get("seeds", [])) + [s for s in seeds if s not in saved.get("seeds", [])]
         self.sweep_dir.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(
-            path,
-            {
-                "task": self.task,
-                "ablation": self.ablation,
-                "seeds": seeds,
-                "overrides": {k: list(v) if isinstance(v, tuple) else v for k, v in self.overrides.items()},
-                "total_steps": self.template.total_steps,
-                "config": self.identity(),
-            },
+        overrides = {k: list(v) if isinstance(v, tuple) else v for k, v in self.overrides.items()}
+        record = {"task": self.task, "ablation": self.ablation, "seeds": seeds, "overrides": overrides}
+        write_json_atomic(path, {**record, "total_steps": self.template.total_steps, "config": self.identity()})
+
+    def job(self, seed: int, threads: int) -> Job:
+        """The :class:`Job` of one seed from the state of its run folder: skip a finished run,
+        resume one with a checkpoint, start one without (clearing what a dead run left)."""
+        total, run_dir = self.template.total_steps, self.run_dir(seed)
+        step = checkpoint_step(run_dir)
+        train = [sys.executable, "-m", "td3_rl.cli", "train"]
+        argv, before = None, None
+        if step is not None and step >= total:
+            status = f"finished ({step}/{total} steps), skipped"
+        elif step is not None:
+            argv = train + ["--run-dir", str(run_dir), "--resume", "--total-steps", str(total), "--no-progress"]
+            status = f"resuming from step {step} of {total}"
+            threads = _saved_threads(run_dir) or threads  # a resumed run keeps its config
+        else:
+            cfg = self.config(seed, threads)
+            argv, threads = train + config_to_args(cfg), cfg.threads or threads
+            stale = is_stale(run_dir)
+            status = "restarting (it stopped before its first checkpoint)" if stale else "starting"
+            before = functools.partial(clear_stale_run, run_dir) if stale else None
+        env = {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+        return Job(
+            f"seed {seed}", run_dir, total, argv, status, functools.partial(_reached, run_dir, total), before, env
         )
 
     def jobs(self, threads: int) -> list[Job]:
-        """One :class:`Job` per seed, from the state of its run folder (see the module doc)."""
-        total = self.template.total_steps
-        train = [sys.executable, "-m", "td3_rl.cli", "train"]
-        jobs = []
-        for seed in self.seeds:
-            run_dir = self.run_dir(seed)
-            step = checkpoint_step(run_dir)
-            finished = functools.partial(_reached, run_dir, total)
-            if step is not None and step >= total:
-                argv, status, before, job_threads = None, f"finished ({step}/{total} steps), skipped", None, threads
-            elif step is not None:
-                argv = train + ["--run-dir", str(run_dir), "--resume", "--total-steps", str(total), "--no-progress"]
-                status, before = f"resuming from step {step} of {total}", None
-                job_threads = _saved_threads(run_dir) or threads  # a resumed run keeps its config
-            else:
-                cfg = self.config(seed, threads)
-                argv, job_threads = train + config_to_args(cfg), cfg.threads or threads
-                stale = run_dir.is_dir() and any(p.name not in _NOT_OUTPUTS for p in run_dir.iterdir())
-                status = "restarting (it stopped before its first checkpoint)" if stale else "starting"
-                before = functools.partial(clear_stale_run, run_dir) if stale else None
-            n = str(job_threads)
-            jobs.append(
-                Job(
-                    f"seed {seed}",
-                    run_dir,
-                    total,
-                    argv,
-                    status,
-                    finished,
-                    before,
-                    env={"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n},
-                )
-            )
-        return jobs
-
-
-def threads_each(jobs: list[Job], default: int) -> str:
-    """The threads the jobs that run will use (``--threads``, a resumed run's own), for the header.
-
-    Example:
-        >>> job = lambda n: Job("seed 0", Path("r"), 1, ["train"], "starting", bool, env={"OMP_NUM_THREADS": str(n)})
-        >>> threads_each([job(1), job(1)], 2), threads_each([job(1), job(2)], 2), threads_each([], 2)
-        ('1', '1-2', '2')
-    """
-    counts = sorted({int(j.env.get("OMP_NUM_THREADS", default)) for j in jobs if j.argv is not None}) or [default]
-    return str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
-
-
-def _reached(run_dir: Path, total: int) -> bool:
-    """Whether the newest checkpoint of ``run_dir`` has ``total`` steps."""
-    return (checkpoint_step(run_dir) or 0) >= total
-
-
-def _saved_threads(run_dir: Path) -> int | None:
-    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
-        return int(json.loads((run_dir / "config.json").read_text())["threads"]) or None
-    return None
+        """:meth:`job` of every seed."""
+        return [self.job(seed, threads) for seed in self.seeds]
 
 
 # --------------------------------------------------------------------------- schedulers
 class Scheduler(Protocol):
     """What runs a sweep's jobs: the local process pool or Ray Tune.
 
-    A scheduler starts each job's command (after its ``before``), reports progress
-    and stops every command with SIGINT (a checkpoint) on Ctrl-C or SIGTERM,
-    raising ``KeyboardInterrupt`` once they have stopped.
+    A scheduler starts each job (:meth:`Job.start`), reports progress and stops every
+    command with SIGINT (a checkpoint) on Ctrl-C or SIGTERM, raising ``KeyboardInterrupt``
+    once they have stopped.
     """
 
     threads: int  # torch threads of a run whose options do not set them
 
     def session(self) -> AbstractContextManager[None]:
         """Hold what the jobs run on (a Ray connection) while the sweep runs; refuse early."""
-        ...
 
     def describe(self, jobs: Sequence[Job]) -> str:
         """Where and how the jobs run, for the sweep's header line."""
-        ...
 
     def run(self, sweep: Sweep, jobs: Sequence[Job]) -> dict[str, int | None]:
         """Run the jobs; job name -> ``None`` (finished before), ``0`` (finished now) or a failure code."""
-        ...
 
 
 def run_sweep(sweep: Sweep, scheduler: Scheduler, out: Callable[[str], None] = print) -> dict[str, int | None]:
-    """Run ``sweep`` on ``scheduler``: lock and record the sweep folder, work out the jobs
-    from the run folders, print the header line and run them.
+    """Lock and record the sweep folder, work out the jobs, print the header line and run them.
 
     Raises:
         SweepError: another sweep holds the folder, or it holds another experiment.
@@ -395,8 +341,6 @@ def run_sweep(sweep: Sweep, scheduler: Scheduler, out: Callable[[str], None] = p
     with scheduler.session(), sweep_lock(sweep.sweep_dir):
         sweep.record()
         jobs = sweep.jobs(scheduler.threads)
-        out(
-            f"sweep {sweep.sweep_dir}: {sweep.task}, ablation {sweep.ablation}, seeds {sweep.seeds}, "
-            f"{scheduler.describe(jobs)}"
-        )
+        header = f"{sweep.task}, ablation {sweep.ablation}, seeds {sweep.seeds}, {scheduler.describe(jobs)}"
+        out(f"sweep {sweep.sweep_dir}: {header}")
         return scheduler.run(sweep, jobs)

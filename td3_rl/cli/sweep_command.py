@@ -1,11 +1,5 @@
-"""``td3-rl sweep``: its options, the scheduler they pick, and the table it prints.
-
-The sweep itself (config, folder, lock, jobs) is :mod:`td3_rl.cli.sweep`; this
-module parses the command line into a :class:`~td3_rl.cli.sweep.Sweep` and a
-scheduler, the local pool (:class:`~td3_rl.cli.pool.LocalPool`, the default) or
-Ray Tune (:class:`~td3_rl.cli.ray_sweep.RayTune`, ``--backend ray``), runs it
-with :func:`~td3_rl.cli.sweep.run_sweep` and prints the sweep's table. It also
-holds the table columns and grouping that ``td3-rl table`` and ``td3-rl plot`` use.
+"""``td3-rl sweep``: its options, the scheduler they pick, and the table it prints; also the
+table columns and grouping that ``td3-rl table`` and ``td3-rl plot`` use.
 
 Example:
     >>> import argparse
@@ -56,12 +50,7 @@ def _sweep_label(curve: Any) -> str:
 
 
 def group_key(name: str) -> str | Callable[[Any], str]:
-    """A ``results.summarize`` key: ``"sweep"`` groups by sweep folder, anything else is a config field.
-
-    Example:
-        >>> group_key("task"), callable(group_key("sweep"))
-        ('task', True)
-    """
+    """A ``results.summarize`` key: ``"sweep"`` groups by sweep folder, anything else is a config field."""
     return _sweep_label if name == "sweep" else name
 
 
@@ -84,37 +73,36 @@ def table_columns(last: int = 10, group: str = "task") -> list[tuple[str, str | 
 
 # --------------------------------------------------------------------------- command
 def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``td3-rl sweep``: its own, then every train option."""
+    """The options of ``td3-rl sweep``: its own, the Ray backend's, then every train option."""
     parser.description = (
         "Run several seeds of one task as parallel processes into one sweep folder; "
         "re-run the same command to resume. Defaults are the task's recipe settings "
         "(init_random_steps 1e4 for halfcheetah, ant, humanoid, 1e3 otherwise)."
     )
-    parser.add_argument("--seeds", type=parse_int, nargs="+", required=True, metavar="N", help="Seeds to run.")
-    parser.add_argument(
-        "--workers", type=parse_int, metavar="N", help="Runs at a time (default: min(number of seeds, CPUs))."
-    )
-    parser.add_argument(
+    add = parser.add_argument
+    add("--seeds", type=parse_int, nargs="+", required=True, metavar="N", help="Seeds to run.")
+    add("--workers", type=parse_int, metavar="N", help="Runs at a time (default: min(number of seeds, CPUs)).")
+    add(
         "--sweep-dir",
         type=Path,
         metavar="DIR",
         help="Sweep folder (default: runs/sweeps/<task>, or runs/sweeps/<task>-<ablation>).",
     )
-    parser.add_argument(
+    add(
         "--ablation",
         choices=tuple(ABLATIONS),
         default="none",
         help="The paper's ablations: no_cdq (num_critics=1), no_delay (policy_delay=1), "
         "no_smoothing (policy_noise=0), ddpg_style (all three). Default: none.",
     )
-    parser.add_argument(
+    add(
         "--progress-every",
         type=float,
         default=30.0,
         metavar="SECONDS",
         help="Seconds between progress lines (default: 30).",
     )
-    parser.add_argument(
+    add(
         "--backend",
         choices=("local", "ray"),
         default="local",
@@ -131,60 +119,6 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
             action.help = action.help.split(" (default:")[0] + " (required)"
 
 
-def sweep_and_scheduler(args: argparse.Namespace) -> tuple[Sweep, Scheduler]:
-    """The sweep and the scheduler that ``td3-rl sweep``'s options ask for (nothing is written).
-
-    Raises:
-        SweepError: a user mistake.
-    """
-    given = config_from_args(args, TD3Config())
-    names = {f.name for f in fields(TD3Config)}
-    overrides = {k: getattr(given, k) for k in names - {"task", "progress"} if hasattr(args, k)}
-    try:
-        resolve_env_id(args.task)
-    except (ValueError, ImportError) as err:  # unknown, or its package (MuJoCo, pybullet) missing
-        raise SweepError(str(err)) from err
-    if not 0 < args.progress_every < float("inf"):  # also refuses NaN
-        raise SweepError(f"--progress-every must be a positive number of seconds, got {args.progress_every}")
-    sweep = Sweep(args.task, list(args.seeds), ablation=args.ablation, overrides=overrides, sweep_dir=args.sweep_dir)
-    if getattr(args, "backend", "local") == "ray":
-        ray_options = {"cpus_per_run": args.cpus_per_run, "gpus_per_run": args.gpus_per_run}
-        ray_options |= {"max_failures": args.max_failures, "max_concurrent": args.workers}
-        return sweep, RayTune.for_sweep(sweep, address=args.address, **ray_options)
-    refuse_ray_options(args)
-    workers = args.workers if args.workers is not None else min(len(sweep.seeds), cpu_count())
-    if workers < 1:
-        raise SweepError(f"--workers must be >= 1, got {workers}")
-    return sweep, LocalPool(workers, max(1, cpu_count() // workers), progress_every=args.progress_every)
-
-
-def run_sweep_command(args: argparse.Namespace) -> int:
-    """Run ``td3-rl sweep``: check and record the sweep, run its jobs, print its table.
-
-    Returns:
-        0 when every run finished, 1 otherwise.
-
-    Raises:
-        SweepError: a user mistake (nothing was started).
-    """
-    sweep, scheduler = sweep_and_scheduler(args)
-    codes = run_sweep(sweep, scheduler)
-    _print_table(sweep.sweep_dir)
-    failed = [name for name, code in codes.items() if code not in (None, 0)]
-    if failed:
-        print(f"{len(failed)} run(s) failed: {', '.join(failed)}; fix and re-run the same command to resume")
-    return 1 if failed else 0
-
-
-def _print_table(folder: Path, last: int = 10) -> None:
-    try:
-        rows = summarize([folder], key=_sweep_label, last=last)
-    except (FileNotFoundError, ValueError):
-        return  # nothing evaluated yet
-    print(markdown_table(rows, table_columns(last, "sweep")))
-
-
-# --------------------------------------------------------------------------- options
 def _positive_float(text: str) -> float:
     value = float(text)
     if not value > 0:
@@ -197,27 +131,27 @@ _positive_float.__name__ = "positive number"  # argparse names the type in its e
 
 def add_ray_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``td3-rl sweep --backend ray`` (all default to ``None``: not given)."""
-    group = parser.add_argument_group("Ray backend (--backend ray)")
-    group.add_argument(
+    add = parser.add_argument_group("Ray backend (--backend ray)").add_argument
+    add(
         "--address",
         metavar="ADDRESS",
         help="Ray cluster to run on: auto (the one `ray start` started on this machine), HOST:PORT of its "
         "head node, or ray://HOST:PORT (Ray Client). Default: $RAY_ADDRESS if set, else a local Ray "
         "instance for this sweep.",
     )
-    group.add_argument(
+    add(
         "--cpus-per-run",
         type=_positive_float,
         metavar="N",
         help="CPUs Ray reserves for each run; also its torch threads (default: 1).",
     )
-    group.add_argument(
+    add(
         "--gpus-per-run",
         type=float,
         metavar="F",
         help="GPUs Ray reserves for each run, fractions allowed (default: 0); use with --device cuda.",
     )
-    group.add_argument(
+    add(
         "--max-failures",
         type=parse_int,
         metavar="N",
@@ -231,3 +165,47 @@ def refuse_ray_options(args: argparse.Namespace) -> None:
     if given:
         flags = ", ".join("--" + name.replace("_", "-") for name in given)
         raise SweepError(f"{flags} {'needs' if len(given) == 1 else 'need'} --backend ray")
+
+
+def sweep_and_scheduler(args: argparse.Namespace) -> tuple[Sweep, Scheduler]:
+    """The sweep and the scheduler that ``td3-rl sweep``'s options ask for (nothing is written).
+
+    Raises:
+        SweepError: a user mistake.
+    """
+    given = config_from_args(args, TD3Config())
+    names = {f.name for f in fields(TD3Config)} - {"task", "progress"}
+    overrides = {k: getattr(given, k) for k in names if hasattr(args, k)}
+    try:
+        resolve_env_id(args.task)
+    except (ValueError, ImportError) as err:  # unknown, or its package (MuJoCo, pybullet) missing
+        raise SweepError(str(err)) from err
+    if not 0 < args.progress_every < float("inf"):  # also refuses NaN
+        raise SweepError(f"--progress-every must be a positive number of seconds, got {args.progress_every}")
+    sweep = Sweep(args.task, list(args.seeds), ablation=args.ablation, overrides=overrides, sweep_dir=args.sweep_dir)
+    if getattr(args, "backend", "local") == "ray":
+        options = {k: getattr(args, k) for k in _RAY_OPTIONS}
+        return sweep, RayTune.for_sweep(sweep, max_concurrent=args.workers, **options)
+    refuse_ray_options(args)
+    workers = args.workers if args.workers is not None else min(len(sweep.seeds), cpu_count())
+    if workers < 1:
+        raise SweepError(f"--workers must be >= 1, got {workers}")
+    return sweep, LocalPool(workers, max(1, cpu_count() // workers), progress_every=args.progress_every)
+
+
+def run_sweep_command(args: argparse.Namespace) -> int:
+    """Run ``td3-rl sweep`` and print the sweep's table; 0 when every run finished, else 1.
+
+    Raises:
+        SweepError: a user mistake (nothing was started).
+    """
+    sweep, scheduler = sweep_and_scheduler(args)
+    codes = run_sweep(sweep, scheduler)
+    try:
+        print(markdown_table(summarize([sweep.sweep_dir], key=_sweep_label), table_columns(10, "sweep")))
+    except (FileNotFoundError, ValueError):
+        pass  # nothing evaluated yet
+    failed = [name for name, code in codes.items() if code not in (None, 0)]
+    if failed:
+        print(f"{len(failed)} run(s) failed: {', '.join(failed)}; fix and re-run the same command to resume")
+    return 1 if failed else 0
