@@ -42,16 +42,7 @@ from td3_rl.trainers.resume import RunPlan, clean_run_dir, restore
 from td3_rl.trainers.run import EVAL_SEED_OFFSET, EnvFactory, NetworkBuilder, RunSetupError, TD3Run
 from td3_rl.trainers.schedule import ExtendBuffer, SampleBatch, Schedule, TrainReturn
 
-__all__ = [
-    "Builders",
-    "build",
-    "close_quietly",
-    "save_config_if_changed",
-    "make_collector",
-    "make_logger",
-    "make_envs",
-    "seed_everything",
-]
+__all__ = ["Builders", "build", "close_quietly", "save_config_if_changed", "make_collector", "make_envs"]
 
 
 def seed_everything(seed: int) -> None:

@@ -1,10 +1,7 @@
 """The Trainer hooks of a run: the replay buffer's writes and reads, and the schedule
 of evaluations, checkpoints, health checks, the final video and signal stops, by env step.
-
-:class:`Schedule` runs after every batch (``post_steps``); the evaluations it runs go
-to ``evaluations.csv`` (:func:`append_eval_row`) and, through :meth:`Schedule.log`, to
-the logger. A resumed run drops the rows logged after its checkpoint
-(:func:`truncate_csv`) once training starts.
+Evaluations go to ``evaluations.csv`` and the logger; a resumed run drops the rows logged
+after its checkpoint (:func:`truncate_csv`) once training starts.
 """
 
 from __future__ import annotations
@@ -58,11 +55,8 @@ class ExtendBuffer:
 
 
 class SampleBatch:
-    """``process_optim_batch``: one training batch from the buffer, on the update device.
-
-    Uniform in-memory buffers are read by :class:`~td3_rl._fast.replay_reader.UniformBatchReader`
-    (the same batch as ``buffer.sample()``, cheaper); other buffers by ``sample()``.
-    """
+    """``process_optim_batch``: one training batch from the buffer, on the update device
+    (:class:`~td3_rl._fast.replay_reader.UniformBatchReader`: ``buffer.sample()``'s batch, cheaper)."""
 
     def __init__(self, reader: UniformBatchReader, device: torch.device) -> None:
         self.reader = reader
@@ -87,10 +81,9 @@ class TrainReturn:
 class Schedule:
     """``post_steps`` / ``post_steps_log``: evaluations and checkpoints by env step.
 
-    After the last batch it runs the final evaluation (and video) and writes the
-    final checkpoint, so ``trainer.train()`` alone completes a run. An evaluation
-    that beats the best so far also writes ``checkpoints/best.pt`` (no replay buffer;
-    never rotated), which ``load_policy(run, "best")`` loads.
+    After the last batch it runs the final evaluation (and video) and checkpoint, so
+    ``trainer.train()`` alone completes a run. A new best evaluation also writes
+    ``checkpoints/best.pt`` (without the replay buffer).
     """
 
     def __init__(self, trainer: Trainer, run: TD3Run) -> None:
@@ -260,9 +253,8 @@ def _row_step(line: bytes, fields: int | None) -> int | None:
 def truncate_csv(path: Path, max_step: int, has_header: bool) -> None:
     """Drop rows logged after ``max_step`` (a resumed run logs them again), atomically.
 
-    A last line without its newline was cut short by a kill: it is dropped too, and
-    so is, with a warning, any row that does not read as a whole row of numbers
-    (a byte that is not UTF-8, a torn row).
+    A last line without its newline (cut short by a kill) is dropped too, and so is, with
+    a warning, any row that does not read as a whole row of numbers.
     """
     if not path.is_file():
         return
