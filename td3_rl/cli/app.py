@@ -1,22 +1,11 @@
-"""The ``td3-rl`` command and the command line of the recipes.
+"""The ``td3-rl`` command (``train``, ``eval``, ``export``, ``plot``, ``sweep``, ``table``;
+add one with :func:`register_subcommand`) and the command line of the recipes.
 
-Subcommands (one configure function and one run function each, registered in
-:data:`SUBCOMMANDS`; add one with :func:`register_subcommand`):
-
-* ``td3-rl train [--task hopper --seed 3 ...]`` - every :class:`~td3_rl.trainers.config.TD3Config`
-  field is an option, generated from the dataclass (help text, default, choices);
-  ``td3-rl train --run-dir RUN --resume --total-steps 2e6`` continues a run with its
-  saved settings;
-* ``td3-rl eval RUN_DIR [--checkpoint latest|best|STEP|PATH] [--episodes 10] [--video out.mp4] [--seed S]``;
-* ``td3-rl export RUN_DIR -o actor.pt2 [--checkpoint ...] [--format export|torchscript]``;
-* ``td3-rl plot RUN_DIR [RUN_DIR ...] -o curves.png``.
-
-User mistakes (unknown task, bad value, missing run folder or checkpoint, options
-that clash, a run folder another process writes into) end in one line on stderr
-and exit code 2, without a traceback, before any work starts; argparse's own
-errors too (without the usage block). SIGINT/SIGTERM stop training after the
-batch in flight with a checkpoint (exit 130/143); see docs/reliability.md.
-
+Every :class:`~td3_rl.trainers.config.TD3Config` field is an option of ``train``;
+``td3-rl train --run-dir RUN --resume --total-steps 2e6`` continues a run with its
+saved settings. User mistakes end in one line on stderr and exit code 2, before any
+work starts; SIGINT/SIGTERM stop training with a checkpoint (exit 130/143;
+docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -55,9 +44,13 @@ __all__ = [
 ]
 
 
-def _train_and_report(config: TD3Config, **options: Any) -> dict[str, Any]:
-    """Run :func:`td3_rl.trainers.training.train` and print where the results went."""
+def _check_and_train(config: TD3Config, **options: Any) -> dict[str, Any]:
+    """Check the config, run :func:`td3_rl.trainers.training.train` and print where the results went."""
     from td3_rl.trainers import training
+    from td3_rl.trainers.resume import check_total_steps
+
+    check_total_steps(config, options.get("checkpoint"))  # before check_config: its total_steps checks mislead
+    check_config(config)
 
     # td3_rl's own errors (TD3RLError) reach main() as they are. Of the builtin ones:
     # FileNotFoundError (--resume without a run, --from an unknown checkpoint), FileExistsError
@@ -76,16 +69,8 @@ def _train_and_report(config: TD3Config, **options: Any) -> dict[str, Any]:
 def run_recipe(
     config: TD3Config, argv: Sequence[str] | None = None, *, description: str | None = None
 ) -> dict[str, Any]:
-    """Parse command-line overrides of a recipe's config, validate, and train.
-
-    Args:
-        config: the recipe's settings (also the defaults ``--help`` shows).
-        argv: arguments (default: ``sys.argv[1:]``).
-        description: text shown by ``--help`` (a recipe passes its ``__doc__``).
-
-    Returns:
-        The summary dict of :func:`td3_rl.train.train`.
-    """
+    """Train on a recipe's ``config`` (the defaults ``--help`` shows) changed by the options in
+    ``argv`` (default: ``sys.argv[1:]``); returns :func:`td3_rl.train`'s summary."""
     parser = _Parser(
         description=description or f"Train TD3 on {config.task}.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -96,21 +81,13 @@ def run_recipe(
     restore_default_sigint()
     try:
         with _one_line_warnings(parser.prog):
-            cfg = resolve_config(parser.parse_args(argv), config)
-            from td3_rl.trainers.resume import check_total_steps
-
-            check_total_steps(cfg)
-            check_config(cfg)
-            return _train_and_report(cfg)
+            return _check_and_train(resolve_config(parser.parse_args(argv), config))
     except TD3RLError as err:  # a CommandError or any other error td3_rl reports on purpose
         parser.exit(2, f"{parser.prog}: error: {err}\n")
     except KeyboardInterrupt as err:  # td3_rl.trainers.training.TrainingInterrupted says where it saved
         parser.exit(getattr(err, "exit_code", 130), f"{parser.prog}: {_interrupted(err, 'train')}\n")
 
 
-# --------------------------------------------------------------------------
-# Subcommands
-# --------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Subcommand:
     """One ``td3-rl`` subcommand: ``configure`` adds its arguments, ``run`` does the work."""
@@ -190,11 +167,7 @@ def _run_train(args: argparse.Namespace) -> int:
     task = config_from_args(args, TD3Config()).task  # the option's, or --config's
     # the task's recipe settings, as the recipes and `td3-rl sweep` use, under the options given
     config, options = _train_options(args, resolve_config(args, TD3Config.for_task(task)))
-    from td3_rl.trainers.resume import check_total_steps
-
-    check_total_steps(config, options["checkpoint"])
-    check_config(config)
-    _train_and_report(config, **options)
+    _check_and_train(config, **options)
     return 0
 
 
@@ -242,16 +215,6 @@ def _check_eval_args(args: argparse.Namespace) -> None:
             check_writable_folder(args.video.parent, what="--video's folder")
 
 
-def _writes_into(path: Path | None, folder: Path) -> bool:
-    if path is None:
-        return False
-    try:
-        path.absolute().relative_to(folder.absolute())
-    except ValueError:
-        return False
-    return True
-
-
 def _run_eval(args: argparse.Namespace) -> int:
     from td3_rl.envs.tasks import make_env
     from td3_rl.run_folder.lock import RunLock
@@ -261,7 +224,8 @@ def _run_eval(args: argparse.Namespace) -> int:
 
     _check_eval_args(args)
     # A video written into the run folder is a write: one writer at a time.
-    lock = RunLock(args.run_dir) if _writes_into(args.video, args.run_dir) and args.run_dir.is_dir() else None
+    video_in_run = args.video is not None and args.video.absolute().is_relative_to(args.run_dir.absolute())
+    lock = RunLock(args.run_dir) if video_in_run and args.run_dir.is_dir() else None
     if lock is not None:
         lock.acquire()  # a RunLockedError reaches main() as a one-line error
     try:
@@ -359,29 +323,6 @@ def _run_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-register_subcommand(
-    "train",
-    "Train TD3 (every config field is an option). Defaults are the task's recipe settings "
-    "(init_random_steps 1e4 for halfcheetah, ant, humanoid, 1e3 otherwise).",
-    _configure_train,
-    _run_train,
-)
-register_subcommand(
-    "eval",
-    "Evaluate a run's checkpoint (latest, best or a chosen one); optionally record a video.",
-    _configure_eval,
-    _run_eval,
-)
-register_subcommand(
-    "export",
-    "Export a run's actor (torch.export or TorchScript) for use without td3_rl.",
-    _configure_export,
-    _run_export,
-)
-register_subcommand("plot", "Plot evaluation curves, mean ± std across runs of each task.", _configure_plot, _run_plot)
-
-
-# --------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     """The ``td3-rl`` parser with every registered subcommand."""
     parser = _Parser(prog="td3-rl", description="TD3 on PyBullet tasks with TorchRL.")
@@ -446,17 +387,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return getattr(err, "exit_code", 130)
 
 
-# --------------------------------------------------------------------------
-# Sweeps and tables (td3_rl.cli.sweep_command)
-# --------------------------------------------------------------------------
-def _configure_sweep(p: argparse.ArgumentParser) -> None:
-    sweep_command.add_sweep_arguments(p)
-
-
-def _run_sweep(args: argparse.Namespace) -> int:
-    return sweep_command.run_sweep_command(args)
-
-
 def _configure_table(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "paths",
@@ -515,18 +445,42 @@ def _run_table(args: argparse.Namespace) -> int:
     return 0
 
 
-register_subcommand(
-    "sweep",
-    "Run seeds of one task in parallel processes into a sweep folder (resumable).",
-    _configure_sweep,
-    _run_sweep,
-)
-register_subcommand(
-    "table",
-    "Markdown table of sweeps or runs: the paper's max average return and last-10 return.",
-    _configure_table,
-    _run_table,
-)
+# the subcommands, in --help's order
+for _command in [
+    (
+        "train",
+        "Train TD3 (every config field is an option). Defaults are the task's recipe settings "
+        "(init_random_steps 1e4 for halfcheetah, ant, humanoid, 1e3 otherwise).",
+        _configure_train,
+        _run_train,
+    ),
+    (
+        "eval",
+        "Evaluate a run's checkpoint (latest, best or a chosen one); optionally record a video.",
+        _configure_eval,
+        _run_eval,
+    ),
+    (
+        "export",
+        "Export a run's actor (torch.export or TorchScript) for use without td3_rl.",
+        _configure_export,
+        _run_export,
+    ),
+    ("plot", "Plot evaluation curves, mean ± std across runs of each task.", _configure_plot, _run_plot),
+    (
+        "sweep",
+        "Run seeds of one task in parallel processes into a sweep folder (resumable).",
+        sweep_command.add_sweep_arguments,
+        sweep_command.run_sweep_command,
+    ),
+    (
+        "table",
+        "Markdown table of sweeps or runs: the paper's max average return and last-10 return.",
+        _configure_table,
+        _run_table,
+    ),
+]:
+    register_subcommand(*_command)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import math
 import warnings
 from collections.abc import Collection
@@ -30,7 +29,7 @@ from td3_rl.run_folder.atomic import remove_temp_files
 from td3_rl.run_folder.lock import RunLock
 from td3_rl.run_folder.state import check_writable_folder, clear_outputs, folder_state
 from td3_rl.trainers import checkpoint as ckpt
-from td3_rl.trainers.config import Hyperparameters, RunSettings, TD3Config
+from td3_rl.trainers.config import Hyperparameters, RunSettings, TD3Config, read_config_file
 from td3_rl.trainers.run import EnvFactory, RunSetupError, TD3Run
 
 __all__ = [
@@ -111,10 +110,8 @@ def check_total_steps(cfg: TD3Config, checkpoint: str | Path | int | None = None
     :meth:`TD3Config.validate`, whose own checks against ``total_steps`` (the random
     start steps) would hide the real mistake.
 
-    Args:
-        cfg: the resume's config (nothing is checked without ``cfg.resume``).
-        checkpoint: the checkpoint named to resume from (``None``: the newest).
-        step: the step resumed from, when known (else read from the checkpoint's name).
+    ``checkpoint`` names the checkpoint resumed from (``None``: the newest), ``step`` its
+    step where known (else read from the checkpoint's name); no ``cfg.resume``, no check.
     """
     if not cfg.resume or not isinstance(cfg.total_steps, int):  # a bad value is validate()'s to report
         return
@@ -157,9 +154,7 @@ def run_config(run_dir: str | Path, checkpoint: str | Path | int | None = None) 
     """
     run_dir = Path(run_dir)
     path = run_dir / "config.json"
-    have = TD3Config.load(path).to_dict() if path.is_file() else None
-    if have is not None:  # the fields the file itself holds, not those load() filled in
-        have = {k: v for k, v in have.items() if k in json.loads(path.read_text())}
+    have = _fields_on_file(path)
     found = _checkpoint_config(run_dir, checkpoint) if ckpt.list_checkpoints(run_dir) else None
     if found is None:
         return None if have is None else TD3Config.from_dict(have, source=path)
@@ -169,6 +164,15 @@ def run_config(run_dir: str | Path, checkpoint: str | Path | int | None = None) 
         what = "is missing" if have is None else f"lacks {', '.join(missing)}"
         warnings.warn(f"{path} {what}: taken from the config saved in {source}", stacklevel=2)
     return TD3Config.from_dict({**saved, **(have or {})}, source=path)
+
+
+def _fields_on_file(path: Path) -> dict[str, Any] | None:
+    """The fields a config file itself holds (not those its reading fills in), checked; ``None``: no file."""
+    if not path.is_file():
+        return None
+    data = read_config_file(path)
+    values = TD3Config.from_dict(data, source=path).to_dict()
+    return {k: values[k] for k in data}
 
 
 @dataclass
@@ -198,6 +202,18 @@ def _check_arguments(
     return allowed
 
 
+def _fresh_start(run_dir: Path, state: str, overwrite: bool) -> str | None:
+    """Why a fresh start clears the folder's outputs (``None``: nothing to clear); a saved run needs ``overwrite``."""
+    if state == "saved" and not overwrite:
+        raise FileExistsError(
+            f"run folder {run_dir} already holds a run; pass resume=True (--resume) to continue it, "
+            "overwrite=True (--overwrite) to replace it, or choose another run_dir (nothing was changed)"
+        )
+    if state == "saved":
+        return "overwriting the run it held (overwrite)"
+    return "its earlier run stopped before writing a checkpoint: starting afresh" if state == "unsaved" else None
+
+
 def prepare_run_dir(
     cfg: TD3Config,
     *,
@@ -221,21 +237,11 @@ def prepare_run_dir(
         plan = RunPlan(run_dir, lock, created=created)
         state = folder_state(run_dir)  # again, now that no one else writes here
         if not cfg.resume:
-            if state == "saved" and not overwrite:
-                raise FileExistsError(
-                    f"run folder {run_dir} already holds a run; pass resume=True (--resume) to continue it, "
-                    "overwrite=True (--overwrite) to replace it, or choose another run_dir (nothing was changed)"
-                )
-            if state == "saved":
-                plan.clear = "overwriting the run it held (overwrite)"
-            elif state == "unsaved":
-                plan.clear = "its earlier run stopped before writing a checkpoint: starting afresh"
+            plan.clear = _fresh_start(run_dir, state, overwrite)
             return plan
-        config_file = run_dir / "config.json"
-        if config_file.is_file():  # only the fields it holds: a missing one is the checkpoint's to say
-            on_file = TD3Config.load(config_file)
-            present = set(json.loads(config_file.read_text()))
-            diffs = [d for d in config_diff(on_file, cfg, allowed) if d.split(":")[0] in present]
+        on_file = _fields_on_file(run_dir / "config.json")  # a field it lacks is the checkpoint's to say
+        if on_file is not None:
+            diffs = [d for d in config_diff(TD3Config(**on_file), cfg, allowed) if d.split(":")[0] in on_file]
             if diffs and state == "saved":
                 raise mismatch_error(str(run_dir), diffs)
         if state == "unsaved":
