@@ -102,21 +102,10 @@ def parse_override(text: str) -> tuple[str, Any]:
         raise ValueError(f"--override {text}: {describe_error(err, {name: raw}, TD3Config, name)}") from None
 
 
-def _show(value: Any) -> str:
-    """How a default reads on the command line."""
-    if isinstance(value, tuple):
-        return " ".join(map(str, value))
-    return repr(value) if value == "" else str(value)
-
-
 def add_config_arguments(parser: argparse.ArgumentParser, defaults: TD3Config) -> None:
-    """Add ``--config FILE`` and one ``--kebab-case`` option per :class:`TD3Config` field to ``parser``.
-
-    Help is the field's ``metadata["help"]`` and its value in ``defaults`` (a recipe
-    passes its own config); a ``Literal`` gives choices, a flag ``--flag/--no-flag``, the
-    widths one or more ints. Options not given are absent from the namespace, so
-    :func:`config_from_args` changes only what was given.
-    """
+    """Add ``--config FILE`` and one ``--kebab-case`` option per :class:`TD3Config` field to ``parser``,
+    with its help text and its value in ``defaults`` (a recipe passes its own config). Options
+    not given stay absent from the namespace, so :func:`config_from_args` changes only those."""
     group = parser.add_argument_group("TD3 config (defaults shown are this command's)")
     group.add_argument(
         "--config",
@@ -142,7 +131,14 @@ def add_config_arguments(parser: argparse.ArgumentParser, defaults: TD3Config) -
                 kwargs["type"] = _word_parser(typing.get_args(hint)[0] if many else hint)
                 kwargs["nargs"] = "+" if many else None
                 kwargs["metavar"] = {"int": "N", "float": "X"}.get(kwargs["type"].__name__, f.name.upper())
-            text += f" (default: {_show(default)})"
+            shown = (
+                " ".join(map(str, default))
+                if isinstance(default, tuple)
+                else repr(default)
+                if default == ""
+                else default
+            )
+            text += f" (default: {shown})"
         group.add_argument("--" + f.name.replace("_", "-"), help=text, **kwargs)
 
 
@@ -160,11 +156,7 @@ def _apply_config_file(ns: argparse.Namespace) -> None:
 
 
 def config_from_args(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
-    """``base`` with the config options present in ``ns`` (and ``--config``'s values) applied.
-
-    Raises:
-        CommandError: the ``--config`` file does not exist; ConfigFileError: it is not a valid config.
-    """
+    """``base`` with the config options present in ``ns`` (and ``--config``'s values) applied."""
     _apply_config_file(ns)
     changes = {f.name: getattr(ns, f.name) for f in dataclasses.fields(TD3Config) if hasattr(ns, f.name)}
     return base.replace(**{k: tuple(v) if isinstance(v, list) else v for k, v in changes.items()})
@@ -172,12 +164,7 @@ def config_from_args(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
 
 def resolve_config(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
     """:func:`config_from_args`, except that ``--resume`` of an existing run starts from the
-    run's saved config (:func:`~td3_rl.trainers.resume.run_config`), so only what changes
-    (``--total-steps``) needs giving again.
-
-    Raises:
-        CommandError: the saved config cannot be read.
-    """
+    run's saved config (:func:`~td3_rl.trainers.resume.run_config`): only what changes needs giving."""
     from td3_rl.run_folder.state import check_writable_folder
 
     config = config_from_args(ns, base)
@@ -195,12 +182,8 @@ def resolve_config(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
 
 
 def check_config(config: TD3Config) -> None:
-    """Validate a config, its run folder and its task (its env built last: the dearest check).
-
-    Raises:
-        CommandError: a value is out of range, the run folder cannot be written, the task
-            is unknown, not continuous, or needs a package that is not installed (MuJoCo).
-    """
+    """Validate a config, its run folder and its task (its env built last: the dearest check);
+    a problem is a :class:`CommandError`."""
     from td3_rl.envs.tasks import make_env, resolve_env_id
     from td3_rl.run_folder.state import check_writable_folder
 
