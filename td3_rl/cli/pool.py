@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 
-from td3_rl.cli.run_dirs import LOG_FILE, log_tail, run_progress, stop_children
+from td3_rl.cli.run_dirs import LOG_FILE, log_tail, run_progress, signal_handlers, stop_children
 from td3_rl.cli.sweep import Job, Sweep, announce, threads_each
 from td3_rl.run_folder.lock import RunLockedError
 
@@ -101,13 +101,8 @@ def run_jobs(
 ) -> dict[str, int | None]:
     """Run the jobs' commands, ``workers`` at a time, with a line per running job every
     ``progress_every`` seconds; a failed command does not stop the others, and a job whose
-    folder a live process holds is not started.
-
-    Returns:
-        Job name -> exit code (``None``: finished before, not run).
-
-    Raises:
-        KeyboardInterrupt: Ctrl-C or SIGTERM, once the running commands stopped with a checkpoint.
+    folder a live process holds is not started. Returns job name -> exit code (``None``:
+    finished before); Ctrl-C or SIGTERM raise ``KeyboardInterrupt`` once the commands stopped.
 
     Example:
         >>> import sys, tempfile
@@ -123,24 +118,19 @@ def run_jobs(
         raise ValueError(f"workers must be >= 1, got {workers}")
     codes, pending = announce(jobs, out)
     running: _Running = {}
-    old_handler = None
-    with contextlib.suppress(ValueError):  # only the main thread may set handlers
-        old_handler = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM as Ctrl-C
-    try:
-        _run(pending, running, workers, codes, progress_every, poll_s, out)
-    except KeyboardInterrupt:
-        out(
-            f"interrupted: stopping {len(running)} run(s); each finishes its batch and saves a checkpoint "
-            "(interrupt again to abort them at once, keeping their last checkpoints)"
-        )
-        stop_children(list(running))
-        for job, _ in running.values():
-            out(job.stopped_line())
-        raise KeyboardInterrupt("interrupted; run the same command again to resume") from None
-    except BaseException:  # a bug or a closed stdout: leave no run behind
-        stop_children(list(running))
-        raise
-    finally:
-        if old_handler is not None:
-            signal.signal(signal.SIGTERM, old_handler)
+    with signal_handlers({signal.SIGTERM: signal.default_int_handler}):  # SIGTERM as Ctrl-C
+        try:
+            _run(pending, running, workers, codes, progress_every, poll_s, out)
+        except KeyboardInterrupt:
+            out(
+                f"interrupted: stopping {len(running)} run(s); each finishes its batch and saves a checkpoint "
+                "(interrupt again to abort them at once, keeping their last checkpoints)"
+            )
+            stop_children(list(running))
+            for job, _ in running.values():
+                out(job.stopped_line())
+            raise KeyboardInterrupt("interrupted; run the same command again to resume") from None
+        except BaseException:  # a bug or a closed stdout: leave no run behind
+            stop_children(list(running))
+            raise
     return codes

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from td3_rl.cli.ray_trial import SearchTrials, trial_class, wait_for_runs
+from td3_rl.cli.run_dirs import signal_handlers
 from td3_rl.cli.sweep import Job, Sweep, SweepError, announce
 
 __all__ = ["RayTune", "connect", "import_ray", "run_sweeps", "search_trainable"]
@@ -41,14 +42,9 @@ def import_ray() -> Any:
 
 def connect(ray: Any, address: str | None) -> bool:
     """Connect to the Ray cluster at ``address`` (else ``$RAY_ADDRESS``), or start a local
-    instance; a Ray already initialized in this process is used as it is.
-
-    Returns:
-        Whether this call started or joined Ray (and so should shut it down).
-
-    Raises:
-        SweepError: no cluster answers at the address, or Ray Client is missing.
-    """
+    instance; a Ray already initialized in this process is used as it is. Returns whether
+    this call started or joined Ray (and so should shut it down); :class:`SweepError` when
+    no cluster answers at the address."""
     if ray.is_initialized():
         return False
     address = address or os.environ.get("RAY_ADDRESS") or None
@@ -193,18 +189,10 @@ def _stop_on_signals(stop_file: Path, out: Callable[[str], None]) -> Iterator[No
         stop_file.touch()
         out("interrupted: every run writes a checkpoint and stops (Ctrl-C again to leave at once)")
 
-    old: dict[int, Any] = {}
-    try:
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(ValueError):  # only the main thread may set handlers
-                old[signum] = signal.signal(signum, handler)
-        if old and hasattr(signal, "SIGUSR1"):  # Tune sets its own and leaves it behind
-            old[signal.SIGUSR1] = signal.getsignal(signal.SIGUSR1)
+    # Tune sets its own SIGUSR1 handler and leaves it behind.
+    with signal_handlers({signal.SIGINT: handler, signal.SIGTERM: handler, signal.SIGUSR1: None}):
         with _env("TUNE_DISABLE_SIGINT_HANDLER", "1"):
             yield
-    finally:
-        for signum, previous in old.items():
-            signal.signal(signum, previous)
 
 
 # --------------------------------------------------------------------------- the scheduler
@@ -223,11 +211,8 @@ class RayTune:
 
     @classmethod
     def for_sweep(cls, sweep: Sweep, **options: Any) -> RayTune:
-        """A scheduler for ``sweep`` with checked options (``None`` values take the defaults).
-
-        Raises:
-            SweepError: an option is out of range or does not fit the sweep's device.
-        """
+        """A scheduler for ``sweep`` with checked options (``None`` values take the defaults);
+        :class:`SweepError` for an option out of range or one that does not fit the sweep's device."""
         scheduler = cls(**{k: v for k, v in options.items() if v is not None})
         gpus, device = scheduler.gpus_per_run, sweep.template.device
         if scheduler.max_failures < 0:
@@ -249,29 +234,24 @@ class RayTune:
 
     @contextlib.contextmanager
     def session(self) -> Iterator[None]:
-        """Connected to Ray while the sweep runs (a Ray this call started is shut down after).
-
-        Raises:
-            SweepError: Ray is missing, the address does not answer, or a run needs more
-                than this machine has (nothing was written).
-        """
+        """Connected to Ray while the sweep runs (a Ray this call started is shut down after);
+        :class:`SweepError` when Ray is missing, the address does not answer, or a run needs
+        more than this machine has."""
         ray = import_ray()
-        sigterm = signal.getsignal(signal.SIGTERM)  # ray.init sets its own and leaves it behind
-        started = connect(ray, self.address)
-        try:
-            self.available = dict(ray.cluster_resources())
-            cpus, gpus = self.available.get("CPU", 0), self.available.get("GPU", 0)
-            if started and (self.cpus_per_run > cpus or self.gpus_per_run > gpus):
-                raise SweepError(
-                    f"a run needs {self.cpus_per_run:g} CPU(s) and {self.gpus_per_run:g} GPU(s), "
-                    f"but this machine has {cpus:g} and {gpus:g}"
-                )
-            yield
-        finally:
-            if started:
-                ray.shutdown()
-                with contextlib.suppress(ValueError, TypeError):  # not the main thread
-                    signal.signal(signal.SIGTERM, sigterm)
+        with signal_handlers({signal.SIGTERM: None}):  # ray.init sets its own and leaves it behind
+            started = connect(ray, self.address)
+            try:
+                self.available = dict(ray.cluster_resources())
+                cpus, gpus = self.available.get("CPU", 0), self.available.get("GPU", 0)
+                if started and (self.cpus_per_run > cpus or self.gpus_per_run > gpus):
+                    raise SweepError(
+                        f"a run needs {self.cpus_per_run:g} CPU(s) and {self.gpus_per_run:g} GPU(s), "
+                        f"but this machine has {cpus:g} and {gpus:g}"
+                    )
+                yield
+            finally:
+                if started:
+                    ray.shutdown()
 
     def describe(self, jobs: Sequence[Job]) -> str:
         cpus, gpus = self.available.get("CPU", 0), self.available.get("GPU", 0)

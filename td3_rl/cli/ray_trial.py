@@ -129,9 +129,11 @@ class ChildRun:
 
     def _release(self) -> None:
         lock, self._lock = self._lock, None
-        if lock is not None and self.proc is None:
+        if lock is None:
+            return
+        if self.proc is None:
             lock.release()
-        elif lock is not None:  # the training holds the lock until it exits: drop only this process's copy
+        else:  # the training holds the lock until it exits: drop only this process's copy
             lock.hand_over()
 
 

@@ -72,11 +72,8 @@ class Curve:
 def find_runs(paths: Iterable[str | Path]) -> list[Path]:
     """Expand paths into runs: a folder with ``evaluations.csv`` is a run; any other folder
     stands for the runs below it or, holding none, for its ``seed*.csv`` files (the published
-    layout of ``docs/results/``); a CSV file is a run of its own.
-
-    Raises:
-        FileNotFoundError: a path does not exist, or holds no run at all.
-    """
+    layout of ``docs/results/``); a CSV file is a run of its own. ``FileNotFoundError`` for a
+    path that does not exist or holds no run."""
     runs: list[Path] = []
     for p in map(Path, paths):
         if (p.is_file() and p.suffix == ".csv") or (p / EVALUATIONS_FILE).is_file():
@@ -95,11 +92,7 @@ def find_runs(paths: Iterable[str | Path]) -> list[Path]:
 
 def load_curve(run_dir: str | Path) -> Curve:
     """Read one run folder, or one evaluations CSV file such as ``docs/results/hopper500k/seed0.csv``
-    (its task is the folder name, its seed the number in the file name).
-
-    Raises:
-        FileNotFoundError: the folder or its ``evaluations.csv`` is missing.
-    """
+    (its task is the folder name, its seed the number in the file name)."""
     run_dir = Path(run_dir)
     if run_dir.is_file():
         path, config = run_dir, {"task": run_dir.parent.name}
@@ -144,11 +137,8 @@ def aggregate(curves: Sequence[Curve]) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
     Runs on the same evaluation steps there are used as they are (a run still in progress
     only shortens the range); runs on different steps are interpolated linearly onto every
-    step any of them evaluated at in the range.
-
-    Raises:
-        ValueError: no curves, or curves that do not overlap at all.
-    """
+    step any of them evaluated at in the range. ``ValueError`` for no curves or curves that
+    do not overlap."""
     if not curves:
         raise ValueError("no curves to aggregate")
     lo, hi = max(c.steps[0] for c in curves), min(c.steps[-1] for c in curves)
@@ -188,12 +178,8 @@ def summarize(
     run_dirs: Iterable[str | Path], key: str | Callable[[Curve], str] = "task", last: int = 10
 ) -> list[dict[str, Any]]:
     """One row per group: ``task`` (the group), ``runs``, ``steps`` (last common step),
-    ``max_mean``, ``max_std``, ``max_step`` (Table 1) and ``last_mean``, ``last_std`` (Table 2).
-
-    Raises:
-        FileNotFoundError: see :func:`find_runs`.
-        ValueError: no run has evaluated yet.
-    """
+    ``max_mean``, ``max_std``, ``max_step`` (Table 1) and ``last_mean``, ``last_std`` (Table 2);
+    ``ValueError`` when no run has evaluated yet."""
     rows = []
     for name, curves in _groups(run_dirs, key).items():
         row = {"task": name, "runs": len(curves), "steps": int(aggregate(curves)[0][-1])}
@@ -319,12 +305,7 @@ def make_figure(
     run_dirs: Iterable[str | Path], *, key: str | Callable[[Curve], str] = "task", title: str | None = None
 ) -> Any:
     """A matplotlib ``Figure`` of evaluation return vs env steps, one panel per group
-    (:func:`draw_group`), on the Agg canvas: headless, and pyplot's backend stays as it is.
-
-    Raises:
-        FileNotFoundError: see :func:`find_runs`.
-        ValueError: no run has evaluated yet.
-    """
+    (:func:`draw_group`), on the Agg canvas: headless, and pyplot's backend stays as it is."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.ticker import FuncFormatter

@@ -105,11 +105,8 @@ def cpu_count() -> int:
 
 @contextlib.contextmanager
 def sweep_lock(folder: str | Path) -> Iterator[None]:
-    """Hold ``<folder>/.lock`` so that two sweeps never run in one folder at once.
-
-    Raises:
-        SweepError: another process holds the lock (the message names its PID).
-    """
+    """Hold ``<folder>/.lock`` so that two sweeps never run in one folder at once
+    (:class:`SweepError` naming the PID of another process that holds it)."""
     folder = Path(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
@@ -256,11 +253,8 @@ class Sweep:
         ]
 
     def record(self) -> None:
-        """Check ``sweep.json`` against this sweep, then write it (seeds joined).
-
-        Raises:
-            SweepError: the folder holds a sweep of another task, ablation or config.
-        """
+        """Check ``sweep.json`` against this sweep, then write it (seeds joined);
+        :class:`SweepError` when the folder holds a sweep of another task, ablation or config."""
         path = self.sweep_dir / SWEEP_FILE
         seeds = list(self.seeds)
         if path.is_file():
@@ -333,11 +327,8 @@ class Scheduler(Protocol):
 
 
 def run_sweep(sweep: Sweep, scheduler: Scheduler, out: Callable[[str], None] = print) -> dict[str, int | None]:
-    """Lock and record the sweep folder, work out the jobs, print the header line and run them.
-
-    Raises:
-        SweepError: another sweep holds the folder, or it holds another experiment.
-    """
+    """Lock and record the sweep folder, work out the jobs, print the header line and run them
+    (:class:`SweepError`: another sweep holds the folder, or it holds another experiment)."""
     with scheduler.session(), sweep_lock(sweep.sweep_dir):
         sweep.record()
         jobs = sweep.jobs(scheduler.threads)

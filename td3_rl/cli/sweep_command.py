@@ -168,11 +168,8 @@ def refuse_ray_options(args: argparse.Namespace) -> None:
 
 
 def sweep_and_scheduler(args: argparse.Namespace) -> tuple[Sweep, Scheduler]:
-    """The sweep and the scheduler that ``td3-rl sweep``'s options ask for (nothing is written).
-
-    Raises:
-        SweepError: a user mistake.
-    """
+    """The sweep and the scheduler that ``td3-rl sweep``'s options ask for (nothing is written);
+    :class:`SweepError` for a user mistake."""
     given = config_from_args(args, TD3Config())
     names = {f.name for f in fields(TD3Config)} - {"task", "progress"}
     overrides = {k: getattr(given, k) for k in names if hasattr(args, k)}
@@ -194,11 +191,8 @@ def sweep_and_scheduler(args: argparse.Namespace) -> tuple[Sweep, Scheduler]:
 
 
 def run_sweep_command(args: argparse.Namespace) -> int:
-    """Run ``td3-rl sweep`` and print the sweep's table; 0 when every run finished, else 1.
-
-    Raises:
-        SweepError: a user mistake (nothing was started).
-    """
+    """Run ``td3-rl sweep`` and print the sweep's table; 0 when every run finished, else 1
+    (:class:`SweepError` for a user mistake: nothing was started)."""
     sweep, scheduler = sweep_and_scheduler(args)
     codes = run_sweep(sweep, scheduler)
     try:
