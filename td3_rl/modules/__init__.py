@@ -2,15 +2,8 @@
 
 from td3_rl._lazy import lazy_exports
 
-_NETWORKS = [
-    "make_actor",
-    "make_critic",
-    "make_critic_ensemble",
-    "action_bounds",
-    "MLP",
-    "EnsembleMLP",
-    "ScaleToBounds",
-]
-_EXPORTS = {**dict.fromkeys(_NETWORKS, ".networks"), "AdditiveGaussianExploration": ".exploration"}
+_BUILDERS = ["make_actor", "make_critic", "make_critic_ensemble", "action_bounds"]
+_LAYERS = ["MLP", "EnsembleMLP", "ScaleToBounds"]
+_EXPORTS = {**dict.fromkeys(_BUILDERS + _LAYERS, ".networks"), "AdditiveGaussianExploration": ".exploration"}
 __all__ = list(_EXPORTS)
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
