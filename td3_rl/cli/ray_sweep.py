@@ -27,8 +27,6 @@ from td3_rl.cli.sweep import Job, Sweep, SweepError, announce
 
 __all__ = ["RayTune", "connect", "import_ray", "run_sweeps", "search_trainable"]
 
-TUNE_DIR = "tune"
-
 
 def import_ray() -> Any:
     """``import ray`` (with Tune), or :class:`SweepError` saying how to install it."""
@@ -130,9 +128,9 @@ def run_sweeps(sweeps: Sequence[Sweep], out: Callable[[str], None] = print, **op
     """Run the seeds of ``sweeps`` (e.g. tasks x ablations) in one Tune experiment; Ray must be
     initialized (:func:`connect`) and each sweep recorded (:meth:`Sweep.record`).
 
-    Runs are named ``<sweep folder>-seed<k>``; ``options`` are :class:`RayTune`'s
-    (``cpus_per_run``, ``gpus_per_run``, ``max_failures``, ``max_concurrent``, ``storage_path``).
-    Returns run name -> ``None`` (finished before, skipped), ``0`` (finished now) or ``1`` (failed).
+    ``options`` are :class:`RayTune`'s (``cpus_per_run``, ``max_failures``, ...). Returns run name
+    (``<sweep folder>-seed<k>``, ``seed <k>`` for one sweep) -> ``None`` (finished before), ``0``
+    (finished now) or ``1`` (failed).
     """
     scheduler = RayTune(out=out, **options)
     return scheduler.run_all([(s, s.jobs(scheduler.threads)) for s in map(_resolved, sweeps)])
@@ -302,7 +300,7 @@ class RayTune:
         runs = {job.name: runs[job.name] for job in pending}
         if not runs:
             return codes
-        storage = Path(self.storage_path or planned[0][0].sweep_dir / TUNE_DIR).resolve()
+        storage = Path(self.storage_path or planned[0][0].sweep_dir / "tune").resolve()
         name = time.strftime("%Y%m%d-%H%M%S")
         stop_file = storage / f"{name}.stop"
         tuner = self._tuner(runs, storage, name, _progress_callback(jobs, self.out))

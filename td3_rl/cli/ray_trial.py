@@ -89,10 +89,8 @@ class ChildRun:
         """Block until the next evaluation (or the end) and return it as Tune metrics.
 
         The last one has ``done=True``: the training exited and its run is finished, or
-        ``should_stop()`` turned true and the training stopped with a checkpoint.
-
-        Raises:
-            RuntimeError: the training exited before its last step.
+        ``should_stop()`` turned true and the training stopped with a checkpoint. A training
+        that exited before its last step raises ``RuntimeError``.
         """
         while True:
             code = 0 if self.proc is None else self.proc.poll()

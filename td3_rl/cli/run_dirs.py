@@ -169,11 +169,9 @@ def is_stale(run_dir: Path) -> bool:
 
 
 def clear_stale_run(run_dir: str | Path) -> None:
-    """Clear a run that stopped before its first checkpoint, holding the run folder's lock;
-    the lock files and ``stdout.log`` stay.
-
-    Raises:
-        RunLockedError: a live process (a training started by hand) holds the folder; nothing was deleted.
+    """Clear a run that stopped before its first checkpoint, holding the run folder's lock
+    (``RunLockedError``, nothing deleted, when a live training holds it); the lock files and
+    ``stdout.log`` stay.
 
     Example:
         >>> import tempfile
