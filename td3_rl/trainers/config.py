@@ -1,15 +1,9 @@
-"""One typed, documented configuration for a TD3 run, in three groups.
+"""One typed, documented configuration for a TD3 run: :class:`TD3Config`, the fields of
+:class:`RunIdentity`, :class:`Hyperparameters` and :class:`RunSettings` joined flat.
 
-:class:`RunIdentity` holds what a run's networks, buffer and random streams are
-built from, :class:`Hyperparameters` what a resume may change when asked, and
-:class:`RunSettings` what it may change freely; :class:`TD3Config` joins them flat.
-Each field's type says what it takes (pydantic checks it, ranges included) and its
-``metadata["help"]`` what it means: ``td3-rl train --help`` and ``help(TD3Config)``
-are generated from both. Defaults follow the TD3 paper (Fujimoto et al., 2018).
-
-Config files (JSON, or YAML by the suffix ``.yaml``/``.yml``) are read strictly:
-no ``"64"`` for a list of widths, no ``"false"`` for a flag, no ``16.7`` for an
-integer (``1e6`` is one), no unknown keys; each error names the file:
+Each field's type says what it takes (pydantic checks it, ranges included), its
+``metadata["help"]`` what it means; ``--help`` and ``help(TD3Config)`` show both.
+Defaults follow the TD3 paper. Config files (JSON or YAML) are read strictly:
 
     >>> from td3_rl.trainers.config import TD3Config
     >>> TD3Config(task="Pendulum-v1", total_steps=2_000, init_random_steps=500).validate()
@@ -236,12 +230,8 @@ class TD3Config(RunSettings, Hyperparameters, RunIdentity):
 
     @classmethod
     def for_task(cls, task: str, **changes: Any) -> TD3Config:
-        """The recipe settings of ``task``: the paper's defaults with the task's random start steps.
-
-        The task table (:data:`td3_rl.envs.TASKS`) is the one place a task's own settings
-        live; the recipes, ``td3-rl train --task`` and sweeps all start from here. A table
-        task's gymnasium id gets that task's settings; any other id gets 1e3 random steps,
-        the paper's value for every task but HalfCheetah and Ant.
+        """The recipe settings of ``task``: the paper's defaults with the random start steps of
+        the task table (:data:`td3_rl.envs.TASKS`; 1e3 for a gymnasium id outside it).
 
         Example:
             >>> TD3Config.for_task("halfcheetah").init_random_steps, TD3Config.for_task("walker2d").init_random_steps
