@@ -357,10 +357,9 @@ def load_policy(
     Raises:
         TypeError: ``run`` is not a path, or ``env`` not a TorchRL env.
         FileNotFoundError: no such run folder or checkpoint.
-        ValueError: ``env`` transforms the observation in a way that cannot be carried, or
-            has observations of another size than the actor's.
-        td3_rl.trainers.checkpoint.CheckpointError: the checkpoint is damaged, foreign, or
-            its actor does not fit its config.
+        ValueError: ``env``'s observation transforms cannot be carried, or its size is not the actor's.
+        td3_rl.trainers.checkpoint.CheckpointError: a damaged or foreign checkpoint, or an actor
+            that does not fit its config.
     """
     if not isinstance(run, (str, os.PathLike)):
         raise TypeError(
