@@ -95,7 +95,7 @@ def describe_error(err: ValidationError, values: dict[str, Any], cls: type, fiel
     name, kind = str(loc[0]), error["type"]
     value, ctx = values.get(name, error["input"]), error.get("ctx") or {}
     meta = cls.__dataclass_fields__[name].metadata
-    want = _TYPE_WORDS.get(kind.split("_")[0]) if kind.endswith(("_type", "_parsing", "_from_float")) else None
+    want = _TYPE_WORDS.get(kind.split("_")[0]) if kind.rsplit("_", 1)[-1] in ("type", "parsing", "float") else None
     if want is not None:
         want = "a list of integers" if len(loc) > 1 or not want else want
         return f"{name} must be {want}, got {value!r}"
