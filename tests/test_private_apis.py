@@ -854,6 +854,26 @@ def _argparse_actions():
     _expect(action in p._actions and action.dest == "x", "_actions does not list the added arguments")
 
 
+@guard("ExportedProgram.module() without example_inputs", "td3_rl/trainers/export.py", names=("example_inputs",))
+def _exported_module_without_example_inputs_checks_shapes_in_a_pre_hook():
+    import io
+
+    batch = torch.export.Dim("batch", min=1)
+    program = torch.export.export(torch.nn.Linear(3, 2), (torch.zeros(2, 3),), dynamic_shapes=({0: batch},))
+    program.example_inputs = None
+    f = io.BytesIO()
+    torch.export.save(program, f)
+    f.seek(0)
+    module = torch.export.load(f).module()
+    _expect(not hasattr(module, "_guards_fn"), "a program without example inputs still gets a generated guard")
+    try:
+        module(torch.zeros(3))
+    except RuntimeError as err:
+        _expect(str(err).startswith("Unexpected number of dimensions"), f"an unbatched input now reads: {err}")
+    else:
+        raise AssertionError("an unbatched input is no longer refused")
+
+
 # ==================================================================== tests
 @pytest.mark.parametrize("api", list(GUARDS))
 def test_private_api(api, request):

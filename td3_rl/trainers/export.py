@@ -27,6 +27,10 @@ Example:
     3
     >>> program(torch.from_numpy(obs.astype(np.float64))).dtype  # float64 in: cast first
     torch.float32
+    >>> program(torch.from_numpy(obs[0]))  # one observation: obs[None]
+    Traceback (most recent call last):
+    ...
+    RuntimeError: Unexpected number of dimensions in input at *args[0].shape (expected torch.Size([s...
 """
 
 from __future__ import annotations
@@ -109,6 +113,10 @@ def export_policy(policy: Policy, path: str | Path, *, format: str = "export") -
     if format == "export":
         batch = torch.export.Dim("batch", min=1)
         program = torch.export.export(net, (example,), dynamic_shapes=({0: batch},))
+        # Without example inputs, the loaded module checks each call's shape in a pre-hook that
+        # names the expected and the given shape; with them, it runs a generated guard that
+        # fails on an unbatched [obs_dim] observation with a bare IndexError.
+        program.example_inputs = None
         with atomic_write(path) as f:
             torch.export.save(program, f, extra_files={METADATA: note})
     else:

@@ -287,6 +287,20 @@ def test_the_exported_program_takes_float64_and_one_observation_as_a_batch_of_on
     assert "one observation: obs[None]" in read_metadata(tmp_path / "actor.pt2")["input"]
 
 
+def test_the_exported_program_refuses_an_unbatched_observation_in_one_line(run, tmp_path):
+    """A program written by `td3-rl export` and loaded as torch documents, called with one [obs_dim] row."""
+    out = tmp_path / "actor.pt2"
+    assert main(["export", str(run), "--output", str(out)]) == 0
+    program = torch.export.load(str(out)).module()
+    with pytest.raises(RuntimeError) as err:
+        program(torch.zeros(3))
+    message = str(err.value)
+    assert message.startswith("Unexpected number of dimensions in input") and "\n" not in message
+    assert "got torch.Size([3])" in message
+    with pytest.raises(RuntimeError, match=r"shape\[1\] to be equal to 3, but got 4"):
+        program(torch.zeros(2, 4))  # another env's observations
+
+
 @pytest.mark.parametrize("bad", [123, None, 1.5])
 def test_load_policy_of_something_that_is_no_path_is_a_one_line_type_error(bad):
     with pytest.raises(TypeError) as err:
