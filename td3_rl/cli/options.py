@@ -143,9 +143,10 @@ def add_config_arguments(parser: argparse.ArgumentParser, defaults: TD3Config) -
 
 
 def _apply_config_file(ns: argparse.Namespace) -> None:
-    """Put the values of ``--config FILE`` into ``ns`` where the command line gave none."""
+    """Put the values of ``--config FILE`` into ``ns`` where the command line gave none, reading
+    the file once per namespace (a command may build its config more than once from ``ns``)."""
     path = getattr(ns, "config", None)
-    if path is None:
+    if path is None or getattr(ns, "config_applied", None) is path:
         return
     with user_errors(FileNotFoundError):
         data = read_config_file(path)
@@ -153,6 +154,7 @@ def _apply_config_file(ns: argparse.Namespace) -> None:
     for name in data:
         if not hasattr(ns, name):
             setattr(ns, name, getattr(config, name))
+    ns.config_applied = path  # not a TD3Config field: config_from_args ignores it
 
 
 def config_from_args(ns: argparse.Namespace, base: TD3Config) -> TD3Config:

@@ -9,7 +9,7 @@ import json
 import pytest
 
 from td3_rl.cli import main
-from td3_rl.trainers.config import Hyperparameters, RunIdentity, RunSettings, TD3Config
+from td3_rl.trainers.config import Hyperparameters, RunIdentity, RunSettings, TD3Config, read_config_file
 from td3_rl.trainers.config_types import ConfigFileError
 from td3_rl.trainers.resume import OVERRIDABLE_FIELDS, RUNTIME_FIELDS
 
@@ -78,6 +78,37 @@ def test_a_recipe_takes_a_config_file(fake_train, tmp_path):
     (tmp_path / "c.yaml").write_text("seed: 4\nbatch_size: 64\n")
     run_recipe(TD3Config(task="hopper", init_random_steps=1000), ["--config", str(tmp_path / "c.yaml"), "--seed", "5"])
     assert (fake_train[-1].seed, fake_train[-1].batch_size) == (5, 64)
+
+
+@pytest.fixture
+def file_reads(monkeypatch):
+    """The paths ``--config`` read, one entry per read of a file."""
+    from td3_rl.cli import options
+
+    reads: list[str] = []
+
+    def read(path):
+        reads.append(str(path))
+        return read_config_file(path)
+
+    monkeypatch.setattr(options, "read_config_file", read)
+    return reads
+
+
+def test_each_route_reads_the_file_once(fake_train, file_reads, tmp_path, capsys):
+    from td3_rl.cli import build_parser, run_recipe
+    from td3_rl.cli.sweep_command import sweep_and_scheduler
+
+    path = tmp_path / "c.yaml"
+    path.write_text("task: hopper\ntau: 0.01\n")
+    assert main(["train", "--config", str(path), "--run-dir", str(tmp_path / "run")]) == 0
+    run_recipe(TD3Config(task="hopper"), ["--config", str(path), "--run-dir", str(tmp_path / "recipe")])
+    sweep_and_scheduler(build_parser().parse_args(["sweep", "--task", "hopper", "--seeds", "0", "--config", str(path)]))
+    (tmp_path / "old").mkdir()
+    TD3Config(task="hopper").save(tmp_path / "old" / "config.json")
+    assert main(["train", "--config", str(path), "--resume", "--run-dir", str(tmp_path / "old")]) == 2
+    assert "--config and --resume clash" in capsys.readouterr().err
+    assert file_reads == [str(path)] * 4
 
 
 @pytest.mark.parametrize("suffix", [".json", ".yaml"])
