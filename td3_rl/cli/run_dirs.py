@@ -14,12 +14,12 @@ import subprocess
 import sys
 import time
 import warnings
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
 
 from td3_rl.run_folder.atomic import write_text_atomic
 from td3_rl.run_folder.lock import LOCK_FILE, RunLock
+from td3_rl.run_folder.signals import signal_handlers
 
 __all__ = [
     "EVALUATIONS_FILE",
@@ -224,23 +224,6 @@ def _signal(procs: Sequence[subprocess.Popen], sig: int) -> None:
         if proc.poll() is None:
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(proc.pid, sig)
-
-
-@contextlib.contextmanager
-def signal_handlers(handlers: Mapping[int, Callable[..., Any] | None]) -> Iterator[None]:
-    """Set these signal handlers for the block (``None``: restore the current one after it),
-    then restore them; outside the main thread, where none can be set, it does nothing."""
-    old = {signum: signal.getsignal(signum) for signum in handlers}
-    try:
-        for signum, handler in handlers.items():
-            with contextlib.suppress(ValueError):  # only the main thread may set handlers
-                if handler is not None:
-                    signal.signal(signum, handler)
-        yield
-    finally:
-        for signum, previous in old.items():
-            with contextlib.suppress(ValueError, TypeError):  # TypeError: not set from Python
-                signal.signal(signum, previous)
 
 
 def stop_children(procs: Sequence[subprocess.Popen], grace_s: float = 60.0) -> None:

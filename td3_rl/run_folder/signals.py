@@ -18,12 +18,14 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 import threading
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
-__all__ = ["GracefulStop", "restore_default_sigint", "exit_code"]
+__all__ = ["GracefulStop", "restore_default_sigint", "exit_code", "signal_handlers"]
 
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -39,6 +41,34 @@ def restore_default_sigint() -> None:
         signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
+@contextlib.contextmanager
+def signal_handlers(handlers: Mapping[int, Callable[..., Any] | None]) -> Iterator[None]:
+    """Set these signal handlers for the block (``None``: restore the current one after it),
+    then restore them; outside the main thread, where none can be set, it does nothing.
+
+    A handler installed from C (``signal.getsignal`` gives ``None``) cannot be put back from
+    Python: whatever is set when the block ends stays.
+
+    Example:
+        >>> with signal_handlers({signal.SIGUSR1: signal.SIG_IGN}):
+        ...     signal.getsignal(signal.SIGUSR1) == signal.SIG_IGN
+        True
+        >>> signal.getsignal(signal.SIGUSR1) == signal.SIG_IGN
+        False
+    """
+    old = {signum: signal.getsignal(signum) for signum in handlers}
+    try:
+        for signum, handler in handlers.items():
+            with contextlib.suppress(ValueError):  # only the main thread may set handlers
+                if handler is not None:
+                    signal.signal(signum, handler)
+        yield
+    finally:
+        for signum, previous in old.items():
+            with contextlib.suppress(ValueError, TypeError):  # TypeError: not set from Python
+                signal.signal(signum, previous)
+
+
 class GracefulStop:
     """Turn SIGINT/SIGTERM into a stop request (:attr:`requested`, :attr:`signum`); a second aborts.
 
@@ -49,7 +79,7 @@ class GracefulStop:
         self.announce = announce
         self.requested = False
         self.signum: int | None = None
-        self._previous: dict[int, Any] = {}
+        self._handlers = contextlib.ExitStack()
 
     @property
     def name(self) -> str | None:
@@ -69,13 +99,12 @@ class GracefulStop:
             )
 
     def __enter__(self) -> GracefulStop:
-        if threading.current_thread() is threading.main_thread():
-            for sig in _SIGNALS:
-                self._previous[sig] = signal.signal(sig, self._handle)
+        self._handlers.enter_context(signal_handlers(dict.fromkeys(_SIGNALS, self._handle)))
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        for sig, handler in self._previous.items():
-            # A handler installed from C (None) cannot be put back from Python: use the default.
-            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
-        self._previous.clear()
+        self._handlers.close()
+        for sig in _SIGNALS:
+            # Still this handler: the one before was installed from C and cannot be put back.
+            if signal.getsignal(sig) == self._handle:
+                signal.signal(sig, signal.SIG_DFL)
