@@ -805,23 +805,17 @@ def _trainer_modules(trainer, built):
     _expect(trainer._modules.get("private_api_probe") is marker, "register_module does not add to _modules")
 
 
-@guard(
-    "GymWrapper._env",
-    "td3_rl/_fast/collector.py",
-    "td3_rl/envs/state.py",
-    "td3_rl/envs/tasks.py",
-    names=("_env",),
-)
+@guard("GymWrapper._env", "td3_rl/envs/unwrap.py", names=("_env",))
 def _gym_env():
     import gymnasium as gym
 
-    from td3_rl._fast.collector import gym_env_of
     from td3_rl.envs.tasks import make_env
+    from td3_rl.envs.unwrap import raw_gym_env
 
     env = make_env("Pendulum-v1", seed=0)
     try:
         inner = env.base_env._env
-        _expect(isinstance(inner, gym.Env) and gym_env_of(env) is inner, f"_env is {type(inner).__name__}")
+        _expect(isinstance(inner, gym.Env) and raw_gym_env(env) is inner, f"_env is {type(inner).__name__}")
         inner.reset(seed=0)
         obs, *_ = inner.step(np.zeros(1, np.float32))
         _expect(obs.shape == (3,), "the wrapped env does not step as a gymnasium env")

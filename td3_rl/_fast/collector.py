@@ -28,9 +28,10 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, InitTracker, RewardSum, StepCounter, TransformedEnv
+from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, InitTracker, RewardSum, StepCounter
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from td3_rl.envs.unwrap import raw_gym_env, unwrap_transforms
 from td3_rl.modules.networks import action_bounds
 
 __all__ = ["TransitionCollector", "collector_carrier", "gym_env_of", "lean_collector_fits", "unwrap_transforms"]
@@ -67,20 +68,11 @@ def lean_collector_fits(env: EnvBase) -> bool:
     return True
 
 
-def unwrap_transforms(env: EnvBase) -> tuple[EnvBase, list[Any]]:
-    """The env under every ``TransformedEnv`` around ``env``, and their transforms, outermost first."""
-    transforms: list[Any] = []
-    while isinstance(env, TransformedEnv):
-        transforms += list(env.transform)
-        env = env.base_env
-    return env, transforms
-
-
 def gym_env_of(env: EnvBase) -> Any:
     """The gymnasium env underneath a TorchRL GymEnv/GymWrapper (or TransformedEnvs of one)."""
-    base, _ = unwrap_transforms(env)
-    gym_env = getattr(base, "_env", None)
+    gym_env = raw_gym_env(env)
     if gym_env is None or not hasattr(gym_env, "step"):
+        base, _ = unwrap_transforms(env)
         raise TypeError(f"TransitionCollector needs a gymnasium-backed TorchRL env, got {type(base).__name__}")
     return gym_env
 

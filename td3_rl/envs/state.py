@@ -22,20 +22,14 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.envs import EnvBase, GymWrapper
+from torchrl.envs import EnvBase
 
-from td3_rl._fast.collector import unwrap_transforms
+from td3_rl.envs.unwrap import raw_gym_env
 
 __all__ = ["env_state", "restore_env_state"]
 
 # Envs whose whole state is plain Python/numpy attributes (no physics engine).
 _PLAIN_STATE_MODULES = ("gymnasium.envs.classic_control.", "gymnasium.envs.toy_text.")
-
-
-def _gym_env(env: EnvBase) -> Any | None:
-    """The gymnasium env under a TorchRL GymWrapper, however many TransformedEnvs wrap it (else None)."""
-    base, _ = unwrap_transforms(env)
-    return getattr(base, "_env", None) if isinstance(base, GymWrapper) else None
 
 
 def _layers(gym_env: Any) -> list[Any]:
@@ -68,7 +62,7 @@ def _unplain(value: Any, current: Any) -> Any:
 def env_state(env: EnvBase, carrier: TensorDict | None = None) -> dict[str, Any] | None:
     """What is needed to continue ``env`` where it is (with ``carrier``, the collector's pending
     input, for an exact state), or ``None`` for a non-gymnasium env."""
-    gym_env = _gym_env(env)
+    gym_env = raw_gym_env(env)
     if gym_env is None:
         return None
     unwrapped = gym_env.unwrapped
@@ -88,7 +82,7 @@ def restore_env_state(env: EnvBase, state: dict[str, Any] | None, carrier: Tenso
     Returns ``True`` when the env continues exactly; ``False`` when only its RNG was
     restored and the caller must start a fresh episode.
     """
-    gym_env = _gym_env(env)
+    gym_env = raw_gym_env(env)
     if state is None or gym_env is None:
         return False
     if not state.get("exact"):

@@ -50,6 +50,8 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
+from td3_rl.envs.unwrap import raw_gym_env
+
 __all__ = [
     "TaskSpec",
     "TASKS",
@@ -455,8 +457,7 @@ def render_frame(env: EnvBase) -> np.ndarray:
         (240, 320, 3)
         >>> env.close()
     """
-    base = env.base_env if isinstance(env, TransformedEnv) else env
-    gym_env = getattr(base, "_env", None)
+    gym_env = raw_gym_env(env)
     if gym_env is None or getattr(gym_env, "render_mode", None) != "rgb_array":
         raise ValueError("render_frame needs an env made with make_env(..., render=True)")
     try:
