@@ -59,12 +59,16 @@ How a rate is measured (``--method``):
 - ``in-process`` (the default without peer rows): inside the child process, over the
   training steps only, as described above;
 - ``two-run`` (the default when ``cleanrl`` or ``leanrl`` is among the rows, for every
-  row then): the peers' scripts cannot be timed from inside, so each row runs as two
-  whole processes, ``--random`` + ``--short-steps`` and ``--random`` + ``--steps`` steps,
-  and the rate is ``(steps - short_steps) / (t_long - t_short)`` over the processes' wall
-  times: start-up, the random phase and LeanRL's compilation (each run compiles from an
-  empty inductor cache) cancel. The two runs swap order every other repeat. The
-  td3_rl and SB3 rows print their in-process rate of the long run beside it.
+  row then): each row runs as two whole processes, ``--random`` + ``--short-steps`` and
+  ``--random`` + ``--steps`` steps, and the rate is ``(steps - short_steps) / (t_long -
+  t_short)`` over the processes' wall times: start-up, the random phase and LeanRL's
+  compilation (each run compiles from an empty inductor cache) cancel, as far as they
+  take the same time in both runs. The two runs swap order every other repeat. Every
+  row also prints the in-process rate of its long run: td3_rl and SB3 time their
+  training steps; the peers' scripts, which cannot be edited, are timed by
+  ``peer_runner.py --time-from`` over the steps after ``--random`` + ``--short-steps``,
+  past LeanRL's compilation, whose length varies by seconds from run to run and so does
+  not quite cancel in the difference. The pairing is printed both ways.
 
 The header names the CPU (model, logical CPUs, whether AVX2, AVX-512F and AMX are
 present), and ``td3_rl / this`` is the ratio against each row.
@@ -546,10 +550,19 @@ def peer_missing(name: str, peers: Path) -> str | None:
     return None
 
 
-def peer_command(name: str, peers: Path, total: int, random_steps: int, buffer: int, threads: int = 2) -> list[str]:
+def peer_command(
+    name: str,
+    peers: Path,
+    total: int,
+    random_steps: int,
+    buffer: int,
+    threads: int = 2,
+    time_from: int | None = None,
+) -> list[str]:
     peer = PEERS[name]
     script = peers / peer.path
     hidden = [str(h) for h in HIDDEN]
+    timing = ["--time-from", str(time_from)] if time_from is not None else []
     return [
         sys.executable,
         str(PEER_RUNNER),
@@ -558,6 +571,7 @@ def peer_command(name: str, peers: Path, total: int, random_steps: int, buffer: 
         str(threads),
         "--hidden",
         *hidden,
+        *timing,
         "--",
         *peer.args(total, random_steps, buffer),
     ]
@@ -582,7 +596,10 @@ def run_whole(impl: str, args: argparse.Namespace, steps: int, buffer: int) -> t
         # The script writes (CleanRL's TensorBoard runs/) under its working directory, and
         # every run compiles from an empty inductor cache so that compilation cancels.
         env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(Path(tmp) / "inductor")}
-        cmd = peer_command(impl, args.peers, args.random + steps, args.random, buffer)
+        # Past the short run's steps the compilation is over: the long run times itself from there.
+        cmd = peer_command(
+            impl, args.peers, args.random + steps, args.random, buffer, time_from=args.random + args.short_steps
+        )
         return timed_process(cmd, impl, "PEER_RESULT", cwd=tmp, env=env)
 
 
@@ -918,6 +935,14 @@ def main(argv: list[str] | None = None) -> dict[tuple[str, int], float] | None:
         print(
             "Pairing: "
             + ", ".join(f"{ref[0]} / {impl} = {med[ref] / med[(impl, buf)]:.2f}" for impl, buf in pairing)
+            + " (ratio of medians)"
+        )
+    in_pairing = [v for v in pairing if v in in_proc and ref in in_proc]
+    if in_pairing:
+        print(
+            "Pairing, in-process rates (peers timed after their first "
+            f"{args.short_steps} training steps): "
+            + ", ".join(f"{ref[0]} / {impl} = {in_proc[ref] / in_proc[(impl, buf)]:.2f}" for impl, buf in in_pairing)
             + " (ratio of medians)"
         )
     if args.internals:

@@ -32,8 +32,13 @@ Before the script runs (``runpy.run_path(SCRIPT, run_name="__main__")`` with
    ``from_module(actor).data.to_module(actor_detach)`` gives a policy whose actions
    require gradients, and its ``actions.cpu().numpy()`` raises.
 
+With ``--time-from N``, the vector env's ``step`` also keeps a :class:`StepClock`: the
+rate of the env steps after the N-th, timed inside the process, so that start-up, the
+random phase and LeanRL's compilation (at its first updates, before N when N is past
+them) stay out of it, as they do of td3_rl's own in-process rate.
+
 The last line on stdout is ``PEER_RESULT {json}``: the layers built (peer sizes and
-built sizes) and the process's peak RSS.
+built sizes), the process's peak RSS and, with ``--time-from``, ``steps_per_s``.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ import json
 import resource
 import runpy
 import sys
+import time
 import types
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -159,8 +165,40 @@ def legacy_final_infos(infos: dict, num_envs: int) -> dict:
     return infos
 
 
-def legacy_vector_api():
-    """Make ``gymnasium.vector.SyncVectorEnv`` behave as in gymnasium 0.29 (see the module doc)."""
+class StepClock:
+    """Counts env steps and times those after the ``start``-th, inside the process.
+
+    Example:
+        >>> clock = StepClock(start=2)
+        >>> for now in (0.0, 1.0, 1.5, 2.0, 2.5):
+        ...     clock.tick(1, now)
+        >>> clock.steps, clock.rate()
+        (5, 2.0)
+    """
+
+    def __init__(self, start: int) -> None:
+        self.start, self.steps = start, 0
+        self.marked: tuple[int, float] | None = None  # (steps, time) at the first tick past start
+        self.last = 0.0
+
+    def tick(self, n: int, now: float | None = None) -> None:
+        """``n`` env steps have just ended (``now``: ``time.perf_counter()`` unless given)."""
+        now = time.perf_counter() if now is None else now
+        self.steps += n
+        if self.marked is None and self.steps >= self.start:
+            self.marked = (self.steps, now)
+        self.last = now
+
+    def rate(self) -> float | None:
+        """Env steps per second after the mark; None before two ticks past it."""
+        if self.marked is None or self.steps <= self.marked[0]:
+            return None
+        return (self.steps - self.marked[0]) / (self.last - self.marked[1])
+
+
+def legacy_vector_api(clock: StepClock | None = None):
+    """Make ``gymnasium.vector.SyncVectorEnv`` behave as in gymnasium 0.29 (see the module doc);
+    each ``step`` ticks ``clock`` when one is given."""
     import gymnasium as gym
 
     base = gym.vector.SyncVectorEnv
@@ -176,6 +214,8 @@ def legacy_vector_api():
             obs, rewards, terminations, truncations, infos = super().step(actions)
             if "final_obs" in infos:
                 infos = legacy_final_infos(infos, self.num_envs)
+            if clock is not None:
+                clock.tick(self.num_envs)
             return obs, rewards, terminations, truncations, infos
 
     gym.vector.SyncVectorEnv = LegacySyncVectorEnv
@@ -203,7 +243,9 @@ def historical_to_module():
     return original
 
 
-def run(script: str | Path, script_args: list[str], *, threads: int, hidden: tuple[int, int]) -> dict:
+def run(
+    script: str | Path, script_args: list[str], *, threads: int, hidden: tuple[int, int], time_from: int | None = None
+) -> dict:
     """Run ``script`` as ``__main__`` under the protocol; return what ``PEER_RESULT`` prints."""
     import torch
 
@@ -211,7 +253,8 @@ def run(script: str | Path, script_args: list[str], *, threads: int, hidden: tup
     import pybullet_envs_gymnasium  # noqa: F401  (registers the Bullet tasks)
 
     stub_wandb()
-    legacy_vector_api()
+    clock = StepClock(time_from) if time_from is not None else None
+    legacy_vector_api(clock)
     historical_to_module()
     saved_argv = sys.argv
     sys.argv = [str(script), *script_args]
@@ -221,7 +264,10 @@ def run(script: str | Path, script_args: list[str], *, threads: int, hidden: tup
     finally:
         sys.argv = saved_argv
     check_resized(built, hidden)
-    return {"layers": built, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    out = {"layers": built, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    if clock is not None and clock.rate() is not None:
+        out.update(steps_per_s=clock.rate(), timed_steps=clock.steps - clock.marked[0])
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -231,8 +277,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("script", help="the peer's script")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
     p.add_argument("--hidden", type=int, nargs=2, default=[400, 300], help="hidden sizes (default 400 300)")
+    p.add_argument(
+        "--time-from",
+        type=int,
+        default=None,
+        metavar="N",
+        help="also time the env steps after the N-th inside the process (steps_per_s in PEER_RESULT)",
+    )
     args = p.parse_args(ours)
-    out = run(args.script, script_args, threads=args.threads, hidden=tuple(args.hidden))
+    out = run(args.script, script_args, threads=args.threads, hidden=tuple(args.hidden), time_from=args.time_from)
     print("PEER_RESULT " + json.dumps(out), flush=True)
 
 

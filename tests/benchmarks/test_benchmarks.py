@@ -475,6 +475,24 @@ def test_peer_runner_gives_the_scripts_gymnasium_029s_final_observation(monkeypa
     assert int(info["episode"]["l"]) == 3
 
 
+def test_peer_runner_times_the_env_steps_after_the_mark_inside_the_process(monkeypatch):
+    import gymnasium as gym
+
+    monkeypatch.setattr(gym.vector, "SyncVectorEnv", gym.vector.SyncVectorEnv)  # restored after the test
+    clock = peer_runner.StepClock(start=3)
+    peer_runner.legacy_vector_api(clock)
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make("Pendulum-v1")])
+    envs.reset(seed=0)
+    envs.step(envs.action_space.sample())
+    envs.step(envs.action_space.sample())
+    assert clock.steps == 2 and clock.rate() is None  # nothing timed before the mark
+    for _ in range(4):
+        envs.step(envs.action_space.sample())
+    envs.close()
+    assert clock.steps == 6 and clock.marked[0] == 3 and clock.rate() > 0
+    assert clock.rate() == pytest.approx(3 / (clock.last - clock.marked[1]))
+
+
 _INTEL = (
     "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum 8480C\nflags\t\t: fpu avx2 avx512f amx_tile amx_bf16\n"
 )
@@ -508,8 +526,8 @@ def test_bench_train_peer_rows_are_two_run_differences_for_every_row(tmp_path, m
     def fake_whole(impl, args, steps, buffer):
         calls.append((impl, steps))
         result = {"peak_rss_mib": 1.0}
-        if impl in ("td3_rl", "sb3"):
-            result["steps_per_s"] = 99.0
+        if steps == 2000:  # every long run times itself too
+            result["steps_per_s"] = {"td3_rl": 99.0, "sb3": 66.0, "cleanrl": 90.0, "leanrl": 45.0}[impl]
         return 7.0 + steps / rates[impl], result  # a fixed start-up cost, then the rate
 
     monkeypatch.setattr(bench_train, "run_whole", fake_whole)
@@ -523,9 +541,11 @@ def test_bench_train_peer_rows_are_two_run_differences_for_every_row(tmp_path, m
     assert calls[8:10] == [("sb3", 2000), ("sb3", 500)]  # the next repeat starts one row later, long first
     text = out.getvalue()
     assert text.startswith("CPU: ") and "two-run difference of whole processes" in text
-    assert "| cleanrl | 1,000,000 | 25.0 | 1 | 1.20 | 1.20 | - |" in text
-    assert "| sb3 | 1,000,000 | 20.0 | 1 | 1.50 | 1.50 | 99.0 |" in text
+    assert "| cleanrl | 1,000,000 | 25.0 | 1 | 1.20 | 1.20 | 90.0 |" in text
+    assert "| sb3 | 1,000,000 | 20.0 | 1 | 1.50 | 1.50 | 66.0 |" in text
     assert "Pairing: td3_rl / sb3 = 1.50, td3_rl / cleanrl = 1.20, td3_rl / leanrl = 1.25" in text
+    assert "in-process rates (peers timed after their first 500 training steps): td3_rl / sb3 = 1.50, " in text
+    assert "td3_rl / cleanrl = 1.10, td3_rl / leanrl = 2.20 (ratio of medians)" in text
     with pytest.raises(SystemExit):
         bench_train.main([*argv, "--method", "in-process"])
 
@@ -548,6 +568,8 @@ def test_bench_train_peer_command_runs_the_script_through_the_runner_with_the_pr
     )
     ours, theirs = cmd[: cmd.index("--")], cmd[cmd.index("--") + 1 :]
     assert ours[3:] == ["--threads", "2", "--hidden", "400", "300"]
+    timed = bench_train.peer_command("leanrl", tmp_path, total=3000, random_steps=1000, buffer=10_000, time_from=1500)
+    assert timed[3 : timed.index("--")] == ["--threads", "2", "--hidden", "400", "300", "--time-from", "1500"]
     pairs = dict(zip(theirs[::2], theirs[1::2]))
     assert pairs["--env-id"] == "HalfCheetahBulletEnv-v0" and pairs["--total-timesteps"] == "3000"
     assert (
