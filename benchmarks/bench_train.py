@@ -939,11 +939,19 @@ def main(argv: list[str] | None = None) -> dict[tuple[str, int], float] | None:
         )
     in_pairing = [v for v in pairing if v in in_proc and ref in in_proc]
     if in_pairing:
+
+        def in_per_repeat(v: tuple[str, int]) -> float:
+            pairs = zip(results[ref], results[v])
+            return statistics.median(a["in_process_steps_per_s"] / b["in_process_steps_per_s"] for a, b in pairs)
+
         print(
             "Pairing, in-process rates (peers timed after their first "
             f"{args.short_steps} training steps): "
-            + ", ".join(f"{ref[0]} / {impl} = {in_proc[ref] / in_proc[(impl, buf)]:.2f}" for impl, buf in in_pairing)
-            + " (ratio of medians)"
+            + ", ".join(
+                f"{ref[0]} / {v[0]} = {in_proc[ref] / in_proc[v]:.2f} (per repeat {in_per_repeat(v):.2f})"
+                for v in in_pairing
+            )
+            + " (ratio of medians, median of per-repeat ratios)"
         )
     if args.internals:
         _print_internals({impl: [x["steps_per_s"] for x in rs] for (impl, _), rs in results.items()})

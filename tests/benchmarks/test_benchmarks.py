@@ -544,8 +544,8 @@ def test_bench_train_peer_rows_are_two_run_differences_for_every_row(tmp_path, m
     assert "| cleanrl | 1,000,000 | 25.0 | 1 | 1.20 | 1.20 | 90.0 |" in text
     assert "| sb3 | 1,000,000 | 20.0 | 1 | 1.50 | 1.50 | 66.0 |" in text
     assert "Pairing: td3_rl / sb3 = 1.50, td3_rl / cleanrl = 1.20, td3_rl / leanrl = 1.25" in text
-    assert "in-process rates (peers timed after their first 500 training steps): td3_rl / sb3 = 1.50, " in text
-    assert "td3_rl / cleanrl = 1.10, td3_rl / leanrl = 2.20 (ratio of medians)" in text
+    assert "in-process rates (peers timed after their first 500 training steps): td3_rl / sb3 = 1.50 " in text
+    assert "td3_rl / cleanrl = 1.10 (per repeat 1.10), td3_rl / leanrl = 2.20 (per repeat 2.20) (ratio of" in text
     with pytest.raises(SystemExit):
         bench_train.main([*argv, "--method", "in-process"])
 
