@@ -700,9 +700,10 @@ def _child(args: argparse.Namespace) -> None:
     print("RESULT " + json.dumps(out), flush=True)
 
 
-def child_result(cmd: list[str], what: str) -> dict:
-    """Run a measurement subprocess and return the JSON of its ``RESULT`` line."""
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+def child_result(cmd: list[str], what: str, env: dict[str, str] | None = None) -> dict:
+    """Run a measurement subprocess (in ``env``, else this process's environment) and return
+    the JSON of its ``RESULT`` line."""
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     for line in proc.stdout.splitlines():
         if line.startswith("RESULT "):
             return json.loads(line[len("RESULT ") :])

@@ -23,8 +23,10 @@ are printed (ratios within one run, as every figure on docs/benchmarks.md). Run:
     .venv/bin/python benchmarks/profile_train.py --steps 6000 --compare-flush   # both, alternating
     .venv/bin/python benchmarks/profile_train.py --autograd                    # manual_grads=False
     .venv/bin/python benchmarks/profile_train.py --compare-grads --repeats 3    # hand-written vs autograd
+    .venv/bin/python benchmarks/profile_train.py --compare-omp-wait --repeats 3 # libgomp's wait policies
     .venv/bin/python benchmarks/profile_train.py --steps 6000 --interleave-grads   # both in one run, batch by batch
     .venv/bin/python benchmarks/profile_train.py --steps 6000 --interleave-sample  # the two replay readers, likewise
+    .venv/bin/python benchmarks/profile_train.py --steps 6000 --interleave-adam    # LeanAdam and stock fused Adam
 
 ``--interleave-grads`` switches the hook between hand-written gradients and autograd
 at every collected batch of one training run (both give the same parameters, so the
@@ -36,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -95,6 +98,7 @@ def profile(
     manual_grads: bool = True,
     interleave_grads: bool = False,
     interleave_sample: bool = False,
+    interleave_adam: bool = False,
 ) -> tuple[PhaseTimer, float, int]:
     """Train once; return the timer, the timed window's seconds and its env steps."""
     from td3_rl import TD3Config
@@ -153,8 +157,20 @@ def profile(
                     getattr(fn, "__wrapped_by_profile__", fn),
                 ),
             )
-        hook.critic_optimizer.step = timer.wrap("update: critic Adam", hook.critic_optimizer.step)
-        hook.actor_optimizer.step = timer.wrap("update: actor Adam", hook.actor_optimizer.step)
+        adam = {"path": "LeanAdam"}
+        for opt, name in ((hook.critic_optimizer, "critic"), (hook.actor_optimizer, "actor")):
+            if interleave_adam:  # both optimizers' steps of each path under its own name
+                # Adam.step wrapped as torch wraps an optimizer class's step (hooks, profiler
+                # range): what Adam(fused=True) runs. It updates the same state tensors, so
+                # both paths give the same parameters.
+                stock = torch.optim.Optimizer.profile_hook_step(torch.optim.Adam.step).__get__(opt)
+                paths = {
+                    "LeanAdam": timer.wrap("Adam, LeanAdam", opt.step),
+                    "stock fused Adam": timer.wrap("Adam, stock fused Adam", stock),
+                }
+                opt.step = lambda *a, _paths=paths, **k: _paths[adam["path"]](*a, **k)
+            else:
+                opt.step = timer.wrap(f"update: {name} Adam", opt.step)
         hook.target_updater.step = timer.wrap("update: soft update", hook.target_updater.step)
 
         def mark(batch: Any) -> None:  # after a batch is collected, before its updates
@@ -165,6 +181,8 @@ def profile(
                 hook.manual_grads = None if hook.manual_grads is False else False
             if interleave_sample:  # and the other reader
                 use["reader"] = "sample()" if use["reader"] == "UniformBatchReader" else "UniformBatchReader"
+            if interleave_adam:  # and the other optimizer path
+                adam["path"] = "stock fused Adam" if adam["path"] == "LeanAdam" else "LeanAdam"
             if frames > random_steps and not timer.active and "start" not in window:
                 timer.active, window["start"], window["frames"] = True, now, frames
             elif frames >= random_steps + steps and timer.active:
@@ -187,14 +205,21 @@ def phase_ms(timer: PhaseTimer, elapsed: float, steps: int) -> dict[str, float]:
     return {k: 1e3 * v / steps for k, v in {**top, **parts, "total": elapsed}.items()}
 
 
-# The settings --compare-* alternate: (child flag, label) for the default and the other.
+# The settings --compare-* alternate: (child flag, label, environment) for the default first.
+# libgomp reads OMP_WAIT_POLICY once, at start-up: how its idle threads wait between parallel
+# regions (spin a while, the default; spin always; sleep at once).
 COMPARISONS = {
-    "flush": (("", "flushed"), ("--no-flush", "computed (PyTorch's default)")),
-    "grads": (("", "hand-written gradients"), ("--autograd", "autograd")),
+    "flush": (("", "flushed", {}), ("--no-flush", "computed (PyTorch's default)", {})),
+    "grads": (("", "hand-written gradients", {}), ("--autograd", "autograd", {})),
+    "omp-wait": (
+        ("", "libgomp's default wait", {}),
+        ("", "OMP_WAIT_POLICY=ACTIVE", {"OMP_WAIT_POLICY": "ACTIVE"}),
+        ("", "OMP_WAIT_POLICY=PASSIVE", {"OMP_WAIT_POLICY": "PASSIVE"}),
+    ),
 }
 
 
-def _child_ms(args: argparse.Namespace, flag: str) -> dict[str, float]:
+def _child_ms(args: argparse.Namespace, flag: str, env: dict[str, str]) -> dict[str, float]:
     cmd = [
         sys.executable,
         __file__,
@@ -208,30 +233,46 @@ def _child_ms(args: argparse.Namespace, flag: str) -> dict[str, float]:
         "--threads",
         str(args.threads),
     ] + ([flag] if flag else [])
-    return child_result(cmd, "profile child")
+    return child_result(cmd, "profile child", env={**os.environ, **env})
 
 
 def compare(args: argparse.Namespace, what: str) -> None:
-    """Both settings of ``what`` in fresh processes, alternating, ``--repeats`` times; medians and ratios."""
+    """Each setting of ``what`` in fresh processes, in turn (reversed every other repeat),
+    ``--repeats`` times; medians, and ratios to the first setting."""
     settings = COMPARISONS[what]
-    runs: dict[int, list[dict[str, float]]] = {0: [], 1: []}
+    runs: dict[int, list[dict[str, float]]] = {i: [] for i in range(len(settings))}
     for r in range(args.repeats):
-        for i in (0, 1) if r % 2 == 0 else (1, 0):
-            ms = _child_ms(args, settings[i][0])
-            runs[i].append(ms)
-            print(f"  repeat {r + 1}, {settings[i][1]}: {1e3 / ms['total']:.1f} steps/s", flush=True)
-    names = list(dict.fromkeys([*runs[0][0], *runs[1][0]]))  # phases of either setting
+        for i in runs if r % 2 == 0 else reversed(runs):
+            flag, label, env = settings[i]
+            runs[i].append(_child_ms(args, flag, env))
+            print(f"  repeat {r + 1}, {label}: {1e3 / runs[i][-1]['total']:.1f} steps/s", flush=True)
+    names = list(dict.fromkeys(n for ms in runs.values() for n in ms[0]))  # phases of any setting
     med = {i: {n: statistics.median(m.get(n, 0.0) for m in ms) for n in names} for i, ms in runs.items()}
+    labels = [label for _, label, _ in settings]
     print(
         f"HalfCheetahBulletEnv-v0, hidden {HIDDEN}, batch {BATCH}, {args.threads} threads, "
         f"{args.steps} steps after {args.random} random; median of {args.repeats}"
     )
-    print(f"| phase | ms / env step, {settings[0][1]} | {settings[1][1]} | {settings[1][1]} / {settings[0][1]} |")
-    print("|---|---:|---:|---:|")
+    print(
+        "| phase | "
+        + " | ".join(f"ms / env step, {x}" for x in labels)
+        + "".join(f" | {x} / first" for x in labels[1:])
+        + " |"
+    )
+    print("|---|" + "---:|" * (2 * len(labels) - 1))
     for name in names:
-        a, b = med[0][name], med[1][name]
-        ratio = f"{b / a:.2f}" if a > 0 and b > 0 else "-"
-        print(f"| {name} | {a:.3f} | {b:.3f} | {ratio} |")
+        a = med[0][name]
+        ratios = [f"{med[i][name] / a:.2f}" if a > 0 and med[i][name] > 0 else "-" for i in range(1, len(labels))]
+        print(
+            f"| {name} | " + " | ".join(f"{med[i][name]:.3f}" for i in runs) + "".join(f" | {x}" for x in ratios) + " |"
+        )
+    for i in range(1, len(labels)):  # whole steps: the per-repeat ratios of the rates, this / first
+        per = [first["total"] / this["total"] for this, first in zip(runs[i], runs[0])]
+        print(
+            f"steps/s, {labels[i]} / {labels[0]}: per repeat "
+            + ", ".join(f"{x:.3f}" for x in per)
+            + f"; median {statistics.median(per):.3f}"
+        )
 
 
 # What --interleave-* alternates batch by batch: (profile() keyword, what switches, the two timed names).
@@ -241,6 +282,11 @@ INTERLEAVED = {
         "interleave_sample",
         "the replay reader (both draw the same batch)",
         ("replay sample, UniformBatchReader", "replay sample, sample()"),
+    ),
+    "adam": (
+        "interleave_adam",
+        "the optimizer step (both update the same state)",
+        ("Adam, LeanAdam", "Adam, stock fused Adam"),
     ),
 }
 
@@ -301,6 +347,11 @@ def main(argv: list[str] | None = None) -> None:
         help="the same for hand-written gradients (the default) against autograd",
     )
     p.add_argument(
+        "--compare-omp-wait",
+        action="store_true",
+        help="the same for libgomp's wait policy: its default, OMP_WAIT_POLICY=ACTIVE and PASSIVE",
+    )
+    p.add_argument(
         "--interleave-grads",
         action="store_true",
         help="one run, switching between hand-written gradients and autograd at every batch; "
@@ -312,15 +363,27 @@ def main(argv: list[str] | None = None) -> None:
         help="one run, switching between td3_rl's UniformBatchReader and the buffer's sample() at "
         "every batch (the same batches); prints the µs per batch of each",
     )
-    p.add_argument("--repeats", type=int, default=3, help="repeats of --compare-flush / --compare-grads (default 3)")
+    p.add_argument(
+        "--interleave-adam",
+        action="store_true",
+        help="one run, switching both optimizers between LeanAdam's short path and stock fused Adam's "
+        "step at every batch; prints the ms per optimizer step of each",
+    )
+    p.add_argument("--repeats", type=int, default=3, help="repeats of a --compare-* (default 3)")
     p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.steps < 100:
         p.error("--steps must be at least 100 (two collection batches of 50)")
-    if args.compare_flush or args.compare_grads:
-        return compare(args, "flush" if args.compare_flush else "grads")
-    if args.interleave_grads or args.interleave_sample:
-        return interleave(args, "grads" if args.interleave_grads else "sample")
+    compared = [w for w in COMPARISONS if getattr(args, f"compare_{w.replace('-', '_')}")]
+    if len(compared) > 1:
+        p.error("choose one --compare-* at a time")
+    if compared:
+        return compare(args, compared[0])
+    chosen = [w for w in INTERLEAVED if getattr(args, f"interleave_{w}")]
+    if len(chosen) > 1:
+        p.error("choose one --interleave-* at a time")
+    if chosen:
+        return interleave(args, chosen[0])
     torch.manual_seed(0)
     timer, elapsed, n = profile(
         args.random,

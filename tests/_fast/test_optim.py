@@ -48,6 +48,20 @@ def test_bit_identical_to_fused_adam_with_scheduler_and_reload(kw):
     assert opt.param_groups[0]["lr"] == ref_opt.param_groups[0]["lr"]
 
 
+def test_stock_steps_between_short_path_steps_keep_the_numbers():
+    # profile_train.py --interleave-adam alternates the two paths on one optimizer's state.
+    net, opt, ref, ref_opt = _pair()
+    stock = torch.optim.Optimizer.profile_hook_step(torch.optim.Adam.step).__get__(opt)
+    for i in range(8):
+        x = torch.randn(16, 5)
+        opt.zero_grad()
+        net(x).pow(2).mean().backward()
+        (opt.step if i % 2 == 0 else stock)()
+        _step(ref, ref_opt, x)
+    assert all(torch.equal(a, b) for a, b in zip(net.parameters(), ref.parameters()))
+    assert _steps(opt) == _steps(ref_opt) == [8.0] * 4
+
+
 def test_falls_back_when_a_gradient_is_missing_and_when_hooked():
     net, opt, ref, ref_opt = _pair()
     calls = []

@@ -177,7 +177,21 @@ def test_profile_train_interleaves_the_replay_readers_batch_by_batch():
     assert "replay sample" not in timer.calls
 
 
-@pytest.mark.parametrize("flag", ["--interleave-grads", "--interleave-sample"])
+def test_profile_train_interleaves_the_optimizer_paths_batch_by_batch():
+    timer = _interleaved_profile(interleave_adam=True)
+    # 200 timed updates in 4 batches of 50: 200 critic and 100 actor steps, half per path
+    assert timer.calls["Adam, LeanAdam"] == 150 and timer.calls["Adam, stock fused Adam"] == 150
+    assert "update: critic Adam" not in timer.calls
+
+
+def test_profile_train_refuses_two_interleaves_at_once():
+    profile_train = _load("profile_train")
+    with pytest.raises(SystemExit) as err, contextlib.redirect_stderr(io.StringIO()):
+        profile_train.main(["--interleave-grads", "--interleave-adam"])
+    assert err.value.code == 2
+
+
+@pytest.mark.parametrize("flag", ["--interleave-grads", "--interleave-sample", "--interleave-adam"])
 def test_profile_train_interleave_prints_both_settings_and_their_ratio(flag):
     profile_train = _load("profile_train")
     out, threads = io.StringIO(), torch.get_num_threads()
@@ -188,6 +202,27 @@ def test_profile_train_interleave_prints_both_settings_and_their_ratio(flag):
         torch.set_num_threads(threads)
     text = out.getvalue()
     assert "switched at every batch" in text and "% of a training step" in text and text.count("| ") >= 3
+
+
+def test_profile_train_compare_alternates_settings_with_their_environments(monkeypatch):
+    profile_train = _load("profile_train")
+    seen = []
+
+    def fake_child(cmd, what, env=None):
+        seen.append(env.get("OMP_WAIT_POLICY", "default"))
+        total = {"default": 10.0, "ACTIVE": 8.0, "PASSIVE": 12.5}[seen[-1]]
+        return {"collection": total / 2, "total": total}
+
+    monkeypatch.setattr(profile_train, "child_result", fake_child)
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        profile_train.main(["--compare-omp-wait", "--repeats", "2"])
+    # in turn, reversed in the second repeat, each child in its own environment
+    assert seen == ["default", "ACTIVE", "PASSIVE", "PASSIVE", "ACTIVE", "default"]
+    text = out.getvalue()
+    assert "| collection | 5.000 | 4.000 | 6.250 | 0.80 | 1.25 |" in text
+    assert "OMP_WAIT_POLICY=ACTIVE / libgomp's default wait: per repeat 1.250, 1.250; median 1.250" in text
+    assert "OMP_WAIT_POLICY=PASSIVE / libgomp's default wait: per repeat 0.800, 0.800; median 0.800" in text
 
 
 def test_bench_sample_compares_the_readers_on_the_same_batches():
