@@ -897,12 +897,13 @@ def main(argv: list[str] | None = None) -> dict[tuple[str, int], float] | None:
     med = {v: statistics.median(x["steps_per_s"] for x in rs) for v, rs in results.items()}
     rss = {v: max(x["peak_rss_mib"] for x in rs) for v, rs in results.items()}
     ref = ("td3_rl", args.buffer) if ("td3_rl", args.buffer) in results else next(iter(results))
+
     # The VM's speed drifts within a run; a ratio inside one repeat (all rows back to back)
     # cancels most of it, so the median of those is printed next to the ratio of medians.
-    per_repeat = {
-        v: statistics.median(a["steps_per_s"] / b["steps_per_s"] for a, b in zip(results[ref], rs))
-        for v, rs in results.items()
-    }
+    def per_repeat_ratio(v: tuple[str, int], key: str = "steps_per_s") -> float:
+        return statistics.median(a[key] / b[key] for a, b in zip(results[ref], results[v]))
+
+    per_repeat = {v: per_repeat_ratio(v) for v in results}
     print()
     steps = (
         f"{args.random} random + {args.short_steps} / {args.steps} steps"
@@ -940,16 +941,11 @@ def main(argv: list[str] | None = None) -> dict[tuple[str, int], float] | None:
         )
     in_pairing = [v for v in pairing if v in in_proc and ref in in_proc]
     if in_pairing:
-
-        def in_per_repeat(v: tuple[str, int]) -> float:
-            pairs = zip(results[ref], results[v])
-            return statistics.median(a["in_process_steps_per_s"] / b["in_process_steps_per_s"] for a, b in pairs)
-
         print(
             "Pairing, in-process rates (peers timed after their first "
             f"{args.short_steps} training steps): "
             + ", ".join(
-                f"{ref[0]} / {v[0]} = {in_proc[ref] / in_proc[v]:.2f} (per repeat {in_per_repeat(v):.2f})"
+                f"{ref[0]} / {v[0]} = {in_proc[ref] / in_proc[v]:.2f} (per repeat {per_repeat_ratio(v, 'in_process_steps_per_s'):.2f})"
                 for v in in_pairing
             )
             + " (ratio of medians, median of per-repeat ratios)"
