@@ -160,10 +160,11 @@ def profile(
         adam = {"path": "LeanAdam"}
         for opt, name in ((hook.critic_optimizer, "critic"), (hook.actor_optimizer, "actor")):
             if interleave_adam:  # both optimizers' steps of each path under its own name
-                # Adam.step wrapped as torch wraps an optimizer class's step (hooks, profiler
-                # range): what Adam(fused=True) runs. It updates the same state tensors, so
-                # both paths give the same parameters.
-                stock = torch.optim.Optimizer.profile_hook_step(torch.optim.Adam.step).__get__(opt)
+                # Adam.step as torch wraps it (hooks, profiler range) when the first Adam is
+                # built: what Adam(fused=True) runs. It updates the same state tensors, so both
+                # paths give the same parameters.
+                torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+                stock = torch.optim.Adam.step.__get__(opt)
                 paths = {
                     "LeanAdam": timer.wrap("Adam, LeanAdam", opt.step),
                     "stock fused Adam": timer.wrap("Adam, stock fused Adam", stock),

@@ -51,7 +51,7 @@ def test_bit_identical_to_fused_adam_with_scheduler_and_reload(kw):
 def test_stock_steps_between_short_path_steps_keep_the_numbers():
     # profile_train.py --interleave-adam alternates the two paths on one optimizer's state.
     net, opt, ref, ref_opt = _pair()
-    stock = torch.optim.Optimizer.profile_hook_step(torch.optim.Adam.step).__get__(opt)
+    stock = torch.optim.Adam.step.__get__(opt)  # _pair built an Adam: torch wrapped its step
     for i in range(8):
         x = torch.randn(16, 5)
         opt.zero_grad()
