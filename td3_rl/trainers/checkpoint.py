@@ -66,7 +66,6 @@ __all__ = [
     "load_latest",
     "find_checkpoint",
     "set_aside_newer",
-    "load_policy",
     "env_builder_of",
     "make_payload",
     "rng_state",
@@ -466,15 +465,6 @@ def make_payload(
         "env": env,
         "rng": rng_state(),
     }
-
-
-def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> tuple[TensorDictModule, Any]:
-    """``(actor, config)`` of a run folder's newest checkpoint, the actor in eval mode on ``device``
-    (:func:`td3_rl.trainers.policy.load_policy` gives a :class:`~td3_rl.trainers.policy.Policy`)."""
-    from td3_rl.trainers.policy import actor_from_payload
-
-    actor, config = actor_from_payload(load_latest(run_dir))
-    return actor.to(device).eval(), config
 
 
 def env_builder_of(payload: dict[str, Any]) -> str:

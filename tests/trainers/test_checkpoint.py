@@ -19,6 +19,7 @@ from td3_rl.envs.state import env_state, restore_env_state
 from td3_rl.envs.tasks import make_env
 from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.hook import DelayedUpdateHook
+from td3_rl.trainers.policy import load_policy
 
 
 def _tiny(step: int) -> dict:
@@ -83,7 +84,7 @@ def test_missing_folder_or_checkpoint(tmp_path):
     with pytest.raises(FileNotFoundError, match="holds no checkpoint"):
         ck.load_latest(tmp_path)
     with pytest.raises(FileNotFoundError, match="holds no checkpoint"):
-        ck.load_policy(tmp_path)
+        load_policy(tmp_path)
 
 
 def test_rng_state_round_trip_through_a_file(tmp_path):
@@ -156,7 +157,7 @@ def test_load_policy_rebuilds_the_actor(tmp_path):
         obs_dim=3,
     )
     ck.save_checkpoint(tmp_path, payload, 5)
-    policy, loaded_cfg = ck.load_policy(tmp_path)
+    policy, loaded_cfg = load_policy(tmp_path)
     assert loaded_cfg == cfg
     obs = TensorDict({"observation": torch.randn(6, 3)}, [6])
     assert torch.equal(policy(obs.clone())["action"], actor(obs.clone())["action"])
@@ -178,7 +179,7 @@ def test_load_policy_with_mismatched_actor(tmp_path):
     }
     ck.save_checkpoint(tmp_path, payload, 1)
     with pytest.raises(ck.CheckpointError, match="cannot rebuild the actor"):
-        ck.load_policy(tmp_path)
+        load_policy(tmp_path)
 
 
 @pytest.mark.parametrize("storage", ["memory", "memmap"])
