@@ -30,6 +30,7 @@ from typing import Any
 
 from td3_rl.cli import run_dirs
 from td3_rl.cli.sweep import Sweep
+from td3_rl.run_folder.checkpoint_files import newest_step
 from td3_rl.run_folder.lock import RunLock, RunLockedError
 
 __all__ = ["LOCK_FILE", "ChildRun", "SearchTrials", "trial_class", "trial_lock", "wait_for_runs"]
@@ -75,7 +76,7 @@ class ChildRun:
         try:
             self.job = sweep.job(seed, threads)  # from the folder as the lock's last holder left it
             self.status = self.job.status
-            resumed = run_dirs.checkpoint_step(self.run_dir)
+            resumed = newest_step(self.run_dir)
             self._reported = -1 if resumed is None else resumed
             if self.job.argv is not None:
                 if resumed is not None:  # a dead training's rows after its checkpoint

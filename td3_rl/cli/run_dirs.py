@@ -25,7 +25,6 @@ __all__ = [
     "EVALUATIONS_FILE",
     "LOG_FILE",
     "TRIAL_LOCK_FILE",
-    "checkpoint_step",
     "child_setup",
     "clear_run_dir",
     "clear_stale_run",
@@ -46,27 +45,6 @@ _NOT_OUTPUTS = (LOG_FILE, LOCK_FILE, TRIAL_LOCK_FILE)  # what a run folder holds
 
 
 # --------------------------------------------------------------------------- reading
-def checkpoint_step(run_dir: str | Path) -> int | None:
-    """Step of a run's newest checkpoint, from the file names ``td3_rl.trainers.checkpoint``
-    writes (without importing torch); ``None`` without one.
-
-    Example:
-        >>> import tempfile
-        >>> run = Path(tempfile.mkdtemp())
-        >>> (run / "checkpoints").mkdir()
-        >>> for name in ("step_000000300.pt", "interrupt_step_000001250.pt", ".step_000001500.pt.tmp-1"):
-        ...     _ = (run / "checkpoints" / name).write_bytes(b"")
-        >>> checkpoint_step(run), checkpoint_step(run / "elsewhere")
-        (1250, None)
-    """
-    steps = []
-    for pattern in ("step_*.pt", "interrupt_step_*.pt"):
-        for p in (Path(run_dir) / "checkpoints").glob(pattern):
-            with contextlib.suppress(ValueError):
-                steps.append(int(p.stem.rsplit("step_", 1)[1]))
-    return max(steps) if steps else None
-
-
 def read_evaluations(path: Path, warn: bool = False) -> list[tuple[int, float, float]]:
     """``(step, mean_return, std_return)`` of the whole rows of an ``evaluations.csv``; a last
     line without its newline is still being written. With ``warn``, damaged rows (torn, or

@@ -30,9 +30,10 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Protocol
 
-from td3_rl.cli.run_dirs import checkpoint_step, clear_run_dir, clear_stale_run, is_stale, start_training
+from td3_rl.cli.run_dirs import clear_run_dir, clear_stale_run, is_stale, start_training
 from td3_rl.errors import TD3RLError
 from td3_rl.run_folder.atomic import write_json_atomic
+from td3_rl.run_folder.checkpoint_files import newest_step
 from td3_rl.run_folder.lock import RunLock, RunLockedError
 from td3_rl.trainers.config import TD3Config
 
@@ -151,7 +152,7 @@ class Job:
 
     def stopped_line(self) -> str:
         """``"<name>: stopped; checkpoint at step <k>"`` (or ``no checkpoint yet``)."""
-        step = checkpoint_step(self.run_dir)
+        step = newest_step(self.run_dir)
         return f"{self.name}: stopped; {'no checkpoint yet' if step is None else f'checkpoint at step {step}'}"
 
 
@@ -175,7 +176,7 @@ def threads_each(jobs: Sequence[Job], default: int) -> str:
 
 
 def _reached(run_dir: Path, total: int) -> bool:
-    return (checkpoint_step(run_dir) or 0) >= total
+    return (newest_step(run_dir) or 0) >= total
 
 
 def _saved_threads(run_dir: Path) -> int | None:
@@ -280,7 +281,7 @@ class Sweep:
         """The :class:`Job` of one seed from the state of its run folder: skip a finished run,
         resume one with a checkpoint, start one without (clearing what a dead run left)."""
         total, run_dir = self.template.total_steps, self.run_dir(seed)
-        step = checkpoint_step(run_dir)
+        step = newest_step(run_dir)
         train = [sys.executable, "-m", "td3_rl.cli", "train"]
         argv, before = None, None
         if step is not None and step >= total:

@@ -3,7 +3,8 @@
 * :mod:`~td3_rl.run_folder.lock` - :class:`RunLock`, the one lock of a run or sweep folder;
 * :mod:`~td3_rl.run_folder.atomic` - :func:`atomic_write`, files replaced whole or not at all;
 * :mod:`~td3_rl.run_folder.signals` - :class:`GracefulStop`, SIGINT/SIGTERM at a batch boundary;
-* :mod:`~td3_rl.run_folder.state` - what a run folder holds, and clearing it for a fresh start.
+* :mod:`~td3_rl.run_folder.state` - what a run folder holds, and clearing it for a fresh start;
+* :mod:`~td3_rl.run_folder.checkpoint_files` - the checkpoint files' names, found without importing torch.
 """
 
 from td3_rl._lazy import lazy_exports

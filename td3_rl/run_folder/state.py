@@ -30,7 +30,7 @@ import shutil
 from pathlib import Path
 
 from td3_rl.errors import TD3RLError
-from td3_rl.trainers.checkpoint import list_checkpoints
+from td3_rl.run_folder.checkpoint_files import list_checkpoints
 
 __all__ = ["OUTPUTS", "RunFolderError", "folder_state", "clear_outputs", "check_writable_folder"]
 

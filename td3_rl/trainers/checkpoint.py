@@ -46,6 +46,15 @@ from tensordict.nn import TensorDictModule
 
 from td3_rl.errors import TD3RLError
 from td3_rl.run_folder.atomic import atomic_write
+from td3_rl.run_folder.checkpoint_files import (
+    ABANDONED,
+    BEST,
+    KINDS,
+    checkpoint_dir,
+    checkpoint_name,
+    checkpoint_step_of,
+    list_checkpoints,
+)
 
 __all__ = [
     "FORMAT",
@@ -77,13 +86,8 @@ __all__ = [
 # The payload tag of every checkpoint, as the first release wrote it: older runs still load.
 FORMAT = "td3_rl.checkpoint"
 VERSION = 1
-KINDS = ("periodic", "interrupt")
-BEST = "best.pt"  # not a step_*.pt name, so rotation never deletes it
-ABANDONED = "abandoned"  # checkpoints/abandoned/: newer checkpoints set aside by a resume from an older one
 DEFAULT_ACTOR_BUILDER = "td3_rl.make_actor"  # the payload's "actor_builder" when td3_rl built the actor
 DEFAULT_ENV_BUILDER = "td3_rl.make_env"  # its "env_builder" when the run trained on make_env(config.task)
-_PREFIX = {"periodic": "step_", "interrupt": "interrupt_step_"}
-_NAME = re.compile(r"^(interrupt_)?step_(\d+)\.pt$")
 
 
 class CheckpointError(TD3RLError, RuntimeError):
@@ -99,39 +103,6 @@ class CheckpointWarning(UserWarning):
 
 
 # --------------------------------------------------------------------------- files
-def checkpoint_dir(run_dir: str | Path) -> Path:
-    """``<run_dir>/checkpoints``."""
-    return Path(run_dir) / "checkpoints"
-
-
-def checkpoint_name(step: int, kind: str = "periodic") -> str:
-    """The file name of a checkpoint (``step_000000300.pt``, ``interrupt_step_000000350.pt``)."""
-    if kind not in KINDS:
-        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
-    return f"{_PREFIX[kind]}{int(step):09d}.pt"
-
-
-def checkpoint_step_of(path: str | Path) -> int | None:
-    """The step in a checkpoint's file name, ``None`` for any other name."""
-    m = _NAME.match(Path(path).name)
-    return int(m.group(2)) if m else None
-
-
-def list_checkpoints(run_dir: str | Path, kind: str | None = None) -> list[Path]:
-    """The run's checkpoints of ``kind`` (``None``: both), lowest step first; at one step a
-    periodic checkpoint sorts before an interrupt one. Temp files are ignored."""
-    folder = checkpoint_dir(run_dir)
-    if not folder.is_dir():
-        return []
-    found = []
-    for p in folder.iterdir():
-        m = _NAME.match(p.name)
-        this = "interrupt" if m and m.group(1) else "periodic"
-        if m and p.is_file() and kind in (None, this):
-            found.append((int(m.group(2)), this == "interrupt", p))
-    return [p for *_, p in sorted(found)]
-
-
 def _write(path: Path, payload: dict[str, Any], what: str, kept: str) -> None:
     """``torch.save`` to ``path`` atomically, or raise :class:`CheckpointWriteError` saying why."""
     try:

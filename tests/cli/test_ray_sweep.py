@@ -23,8 +23,8 @@ import pytest
 
 from td3_rl.cli import main
 from td3_rl.cli.ray_trial import LOCK_FILE, ChildRun, wait_for_runs
-from td3_rl.cli.run_dirs import checkpoint_step
 from td3_rl.cli.sweep import Sweep
+from td3_rl.run_folder.checkpoint_files import newest_step
 
 ROOT = Path(__file__).resolve().parents[2]
 # 600 steps of Pendulum: 200 random, 400 updates; checkpoints and evaluations at 300 and 600.
@@ -246,7 +246,7 @@ def test_ctrl_c_stops_every_run_with_a_checkpoint(tmp_path):
         assert _training_pid(run_dir) is None  # no training left behind
         log = (run_dir / "stdout.log").read_text()
         assert "SIGINT" in log and "written" in log.splitlines()[-1]
-        assert checkpoint_step(run_dir) is not None  # a re-run resumes from it
+        assert newest_step(run_dir) is not None  # a re-run resumes from it
 
 
 @pytest.mark.slow
