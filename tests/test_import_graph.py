@@ -1,5 +1,6 @@
-"""td3_rl's modules import each other without a cycle, lazy imports included, and no module
-imports another's private name.
+"""td3_rl's modules import each other without a cycle, lazy imports included, no module
+imports another's private name, and each tier imports only what docs/design.md's tier table
+says.
 
 The graph is read from the source (every ``import`` statement, those inside functions
 too), so an import hidden in a function to dodge a cycle shows up here. Imports under
@@ -9,6 +10,7 @@ too), so an import hidden in a function to dodge a cycle shows up here. Imports 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,3 +122,39 @@ def test_no_module_imports_a_private_name_of_another():
         if imported and imported.startswith("_") and not imported.startswith("__") and base != name
     ]
     assert not private, "private names imported from another module:\n" + "\n".join(private)
+
+
+# docs/design.md's tier table, "imports from td3_rl"; the top-level errors and _lazy are open to all.
+TIER_IMPORTS = {
+    "objectives": {"modules", "_fast"},
+    "modules": {"_fast"},
+    "trainers": {"objectives", "modules", "envs", "data", "run_folder", "_fast"},
+    "run_folder": set(),
+    "envs": set(),
+    "data": set(),
+    "cli": {"trainers", "envs", "run_folder"},
+    "_fast": {"modules", "envs"},
+}
+
+
+def _tier(module: str) -> str | None:
+    """The tier of a module (``td3_rl.cli.app`` -> ``cli``), None for the top level."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 2 or (len(parts) == 2 and MODULES[module].name == "__init__.py") else None
+
+
+def test_each_tier_imports_only_what_the_design_table_says():
+    assert set(TIER_IMPORTS) == {_tier(m) for m in MODULES} - {None}, "a tier is missing from TIER_IMPORTS"
+    text = (ROOT / "docs" / "design.md").read_text()
+    for tier, allowed in TIER_IMPORTS.items():
+        row = re.search(rf"^\| `td3_rl/{tier}/` \|.*\| (.*) \|$", text, re.MULTILINE)
+        assert row, f"docs/design.md's tier table has no row for {tier}"
+        named = set(re.findall(r"`(\w+)`", row.group(1)))
+        assert allowed <= named, f"docs/design.md's row for {tier} does not name {sorted(allowed - named)}"
+    beyond = sorted(
+        f"{v} -> {w}"
+        for v, ws in _edges().items()
+        for w in ws
+        if _tier(v) and _tier(w) and _tier(w) != _tier(v) and _tier(w) not in TIER_IMPORTS[_tier(v)]
+    )
+    assert not beyond, "imports across tiers that docs/design.md's tier table does not allow:\n" + "\n".join(beyond)
