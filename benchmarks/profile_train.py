@@ -158,12 +158,13 @@ def profile(
                 ),
             )
         adam = {"path": "LeanAdam"}
+        if interleave_adam:
+            # Torch wraps Adam.step with the step hooks and a profiler range when the first Adam
+            # is built: then Adam.step is what Adam(fused=True) runs.
+            torch.optim.Adam([torch.zeros(1, requires_grad=True)])
         for opt, name in ((hook.critic_optimizer, "critic"), (hook.actor_optimizer, "actor")):
             if interleave_adam:  # both optimizers' steps of each path under its own name
-                # Adam.step as torch wraps it (hooks, profiler range) when the first Adam is
-                # built: what Adam(fused=True) runs. It updates the same state tensors, so both
-                # paths give the same parameters.
-                torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+                # The stock step updates the same state tensors, so both paths give the same parameters.
                 stock = torch.optim.Adam.step.__get__(opt)
                 paths = {
                     "LeanAdam": timer.wrap("Adam, LeanAdam", opt.step),
