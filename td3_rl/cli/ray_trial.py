@@ -31,6 +31,7 @@ from typing import Any
 from td3_rl.cli import run_dirs
 from td3_rl.cli.sweep import Sweep
 from td3_rl.run_folder.checkpoint_files import newest_step
+from td3_rl.run_folder.csv_rows import truncate_csv
 from td3_rl.run_folder.lock import RunLock, RunLockedError
 
 __all__ = ["LOCK_FILE", "ChildRun", "SearchTrials", "trial_class", "trial_lock", "wait_for_runs"]
@@ -80,7 +81,7 @@ class ChildRun:
             self._reported = -1 if resumed is None else resumed
             if self.job.argv is not None:
                 if resumed is not None:  # a dead training's rows after its checkpoint
-                    run_dirs.drop_rows_after(self._evaluations, resumed)
+                    truncate_csv(self._evaluations, resumed, has_header=True)
                 self.proc = self.job.start(pass_fds=(self._lock.fd,))
         except BaseException:
             self._release()

@@ -17,7 +17,6 @@ import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from td3_rl.run_folder.atomic import write_text_atomic
 from td3_rl.run_folder.lock import LOCK_FILE, RunLock
 from td3_rl.run_folder.signals import signal_handlers
 
@@ -28,7 +27,6 @@ __all__ = [
     "child_setup",
     "clear_run_dir",
     "clear_stale_run",
-    "drop_rows_after",
     "is_stale",
     "log_tail",
     "read_evaluations",
@@ -105,18 +103,6 @@ def run_progress(run_dir: str | Path) -> tuple[int | None, float | None]:
         with contextlib.suppress(ValueError, AttributeError):
             step = max(step or 0, int(float(_last_line(scalars).split(",", 1)[0])))
     return step, eval_return
-
-
-def drop_rows_after(path: Path, step: int) -> None:
-    """Drop evaluation rows past ``step`` (a dead training's rows after its last checkpoint),
-    so that the resumed training's rows are the only ones reported."""
-    try:
-        lines = path.read_text().splitlines(keepends=True)
-    except OSError:
-        return
-    keep = [line for line in lines if not line[:1].isdigit() or int(float(line.split(",")[0])) <= step]
-    if len(keep) != len(lines):
-        write_text_atomic(path, "".join(keep))
 
 
 def log_tail(run_dir: Path, lines: int = 3) -> list[str]:

@@ -1,14 +1,13 @@
 """The Trainer hooks of a run: the replay buffer's writes and reads, and the schedule
 of evaluations, checkpoints, health checks, the final video and signal stops, by env step.
 Evaluations go to ``evaluations.csv`` and the logger; a resumed run drops the rows logged
-after its checkpoint (:func:`truncate_csv`) once training starts.
+after its checkpoint (:func:`~td3_rl.run_folder.csv_rows.truncate_csv`) once training starts.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +20,7 @@ from td3_rl._fast.denormal import set_flush_denormal
 from td3_rl._fast.replay_reader import UniformBatchReader
 from td3_rl.envs.state import env_state
 from td3_rl.envs.tasks import make_env
-from td3_rl.run_folder.atomic import atomic_write
+from td3_rl.run_folder.csv_rows import truncate_csv
 from td3_rl.trainers import checkpoint as ckpt
 from td3_rl.trainers.evaluate import evaluate_policy
 from td3_rl.trainers.health import DivergenceError, find_divergence
@@ -35,7 +34,6 @@ __all__ = [
     "TrainReturn",
     "Schedule",
     "append_eval_row",
-    "truncate_csv",
 ]
 
 EVAL_COLUMNS = ("step", "mean_return", "std_return")
@@ -237,43 +235,3 @@ def append_eval_row(path: Path, row: dict[str, float]) -> None:
     writer.writerow(row)
     with open(path, "a", newline="") as f:
         f.write(text.getvalue())
-
-
-def _row_step(line: bytes, fields: int | None) -> int | None:
-    """The step of a whole CSV row of numbers (``None``: undecodable, torn or not numbers)."""
-    try:
-        values = [float(v) for v in line.decode("utf-8").strip().split(",")]
-    except (UnicodeDecodeError, ValueError):
-        return None
-    if not values or (fields is not None and len(values) != fields):
-        return None
-    return int(values[0])
-
-
-def truncate_csv(path: Path, max_step: int, has_header: bool) -> None:
-    """Drop rows logged after ``max_step`` (a resumed run logs them again), atomically.
-
-    A last line without its newline (cut short by a kill) is dropped too, and so is, with
-    a warning, any row that does not read as a whole row of numbers.
-    """
-    if not path.is_file():
-        return
-    original = path.read_bytes()  # as bytes: one bad byte must not block the resume
-    lines = original.splitlines(keepends=True)
-    if lines and not lines[-1].endswith(b"\n"):
-        lines.pop()
-    head, body = (lines[:1], lines[1:]) if has_header else ([], lines)
-    fields = len(head[0].split(b",")) if head else None
-    keep, bad = [], 0
-    for line in body:
-        step = _row_step(line, fields)
-        if step is None:
-            bad += 1
-        elif step <= max_step:
-            keep.append(line)
-    if bad:
-        warnings.warn(f"{path}: dropped {bad} row(s) that are not whole rows of numbers (damaged)", stacklevel=2)
-    data = b"".join(head + keep)
-    if data != original:
-        with atomic_write(path, "wb") as f:
-            f.write(data)

@@ -12,9 +12,9 @@ from tiny_runs import config_factory, restore_threads_fixture, tiny_pendulum
 
 import td3_rl.trainers.checkpoint as ck
 from td3_rl.run_folder import atomic
+from td3_rl.run_folder.csv_rows import truncate_csv
 from td3_rl.run_folder.state import RunFolderError, check_writable_folder, folder_state
 from td3_rl.trainers.config import TD3Config
-from td3_rl.trainers.schedule import truncate_csv
 from td3_rl.trainers.training import train
 
 BASE = tiny_pendulum(
