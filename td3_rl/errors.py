@@ -9,12 +9,20 @@ Example:
     >>> from td3_rl.run_folder.state import RunFolderError
     >>> issubclass(RunFolderError, TD3RLError), issubclass(RunFolderError, ValueError)
     (True, True)
+    >>> first_line(RuntimeError("CUDA error\\nmore detail")), first_line(MemoryError())
+    ('CUDA error', 'MemoryError')
 """
 
 from __future__ import annotations
 
-__all__ = ["TD3RLError"]
+__all__ = ["TD3RLError", "first_line"]
 
 
 class TD3RLError(Exception):
     """An error td3_rl raises on purpose; its message says what to do."""
+
+
+def first_line(err: BaseException) -> str:
+    """The first line of ``err``'s message, for a one-line report; its type's name if it has none."""
+    lines = str(err).strip().splitlines()
+    return lines[0] if lines else type(err).__name__

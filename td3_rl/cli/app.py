@@ -348,12 +348,9 @@ def _one_line_warnings(prefix: str) -> Iterator[None]:
     def show(message, category, filename, lineno, file=None, line=None):
         print(f"{prefix}: warning: {message}", file=sys.stderr if file is None else file)
 
-    previous = warnings.showwarning
-    warnings.showwarning = show
-    try:
+    with warnings.catch_warnings():  # restores showwarning on the way out
+        warnings.showwarning = show
         yield
-    finally:
-        warnings.showwarning = previous
 
 
 def _interrupted(err: KeyboardInterrupt, command: str) -> str:

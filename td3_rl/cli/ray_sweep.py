@@ -24,6 +24,7 @@ from typing import Any
 from td3_rl.cli.ray_trial import SearchTrials, trial_class, wait_for_runs
 from td3_rl.cli.run_dirs import signal_handlers
 from td3_rl.cli.sweep import Job, Sweep, SweepError, announce
+from td3_rl.errors import first_line
 
 __all__ = ["RayTune", "connect", "import_ray", "run_sweeps", "search_trainable"]
 
@@ -61,8 +62,7 @@ def connect(ray: Any, address: str | None) -> bool:
         else:
             ray.init(address="local", include_dashboard=False, **kwargs)
     except (ConnectionError, ValueError, RuntimeError, TimeoutError, SystemExit) as err:
-        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
-        raise SweepError(f"cannot connect to {where}: {first}") from None
+        raise SweepError(f"cannot connect to {where}: {first_line(err)}") from None
     return True
 
 

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 from tensordict.nn import TensorDictModule
 
-from td3_rl.errors import TD3RLError
+from td3_rl.errors import TD3RLError, first_line
 from td3_rl.run_folder.atomic import atomic_write
 from td3_rl.run_folder.checkpoint_files import (
     ABANDONED,
@@ -125,7 +125,7 @@ def _write_failure(err: BaseException, folder: Path) -> str:
             if free < 64 * 2**20:
                 return f"no space left on device in {folder}: {free // 2**10} KiB free"
         return "the write stopped part-way (a full disk or quota is the usual cause)"
-    return text.splitlines()[0] if text else type(err).__name__
+    return first_line(err)
 
 
 def save_checkpoint(

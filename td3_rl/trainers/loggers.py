@@ -30,6 +30,7 @@ from urllib.parse import urlparse
 
 from torchrl.record.loggers import Logger
 
+from td3_rl.errors import first_line
 from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.run import RunSetupError
 
@@ -100,8 +101,7 @@ def make_logger(cfg: TD3Config, run_dir: Path) -> Logger:
     try:
         return loggers.WandbLogger(exp_name=name, save_dir=str(run_dir), project=project, config=cfg.to_dict())
     except Exception as err:  # W&B's errors (login, network, settings) share no base class
-        detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise RunSetupError(
-            f"logger='wandb' could not start ({type(err).__name__}: {detail}): run `wandb login`, set "
+            f"logger='wandb' could not start ({type(err).__name__}: {first_line(err)}): run `wandb login`, set "
             "WANDB_API_KEY, or set WANDB_MODE=offline to log locally (or use logger='csv')"
         ) from err

@@ -31,6 +31,7 @@ from torchrl.envs import EnvBase
 from torchrl.trainers import Trainer
 
 from td3_rl.envs.tasks import resolve_env_id
+from td3_rl.errors import first_line
 from td3_rl.run_folder.signals import GracefulStop, exit_code
 from td3_rl.trainers import checkpoint as ckpt
 from td3_rl.trainers.assembly import Builders, build
@@ -246,9 +247,8 @@ def _where_it_stopped(trainer: Trainer, run: TD3Run, stop: GracefulStop) -> Iter
         text = str(err)
         if not isinstance(err, MemoryError) and "allocate" not in text and "out of memory" not in text:
             raise
-        detail = text.strip().splitlines()[0] if text.strip() else type(err).__name__
         raise MemoryError(
-            f"out of memory at env step {trainer.collected_frames} ({detail}); the last checkpoint is "
+            f"out of memory at env step {trainer.collected_frames} ({first_line(err)}); the last checkpoint is "
             f"{_newest_checkpoint(run.run_dir)}: resume with a smaller buffer_size, batch_size or network"
         ) from err
     except TrainingInterrupted:
