@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 
-def _check_and_train(config: TD3Config, **options: Any) -> dict[str, Any]:
+def _check_and_train(config: TD3Config, options: dict[str, Any]) -> dict[str, Any]:
     """Check the config, run :func:`td3_rl.trainers.training.train` and print where the results went."""
     from td3_rl.trainers import training
     from td3_rl.trainers.resume import check_total_steps
@@ -75,13 +75,15 @@ def run_recipe(
         description=description or f"Train TD3 on {config.task}.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    _add_run_options(parser)  # the same run options as `td3-rl train`
     add_config_arguments(parser, config)
     from td3_rl.run_folder.signals import restore_default_sigint
 
     restore_default_sigint()
     try:
         with _one_line_warnings(parser.prog):
-            return _check_and_train(resolve_config(parser.parse_args(argv), config))
+            args = parser.parse_args(argv)
+            return _check_and_train(*_train_options(args, resolve_config(args, config)))
     except TD3RLError as err:  # a CommandError or any other error td3_rl reports on purpose
         parser.exit(2, f"{parser.prog}: error: {err}\n")
     except KeyboardInterrupt as err:  # td3_rl.trainers.training.TrainingInterrupted says where it saved
@@ -111,7 +113,8 @@ def register_subcommand(
     SUBCOMMANDS[name] = Subcommand(name, help, configure, run)
 
 
-def _configure_train(p: argparse.ArgumentParser) -> None:
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    """The options of a training that are not config fields: ``--overwrite``, ``--from``, ``--override``."""
     p.add_argument(
         "--overwrite",
         action="store_true",
@@ -135,6 +138,10 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
         "repeatable). Resume refuses other changes of the algorithm; runtime settings (threads, device, "
         "eval and checkpoint intervals, total_steps, logger, progress) change freely.",
     )
+
+
+def _configure_train(p: argparse.ArgumentParser) -> None:
+    _add_run_options(p)
     add_config_arguments(p, TD3Config())
 
 
@@ -167,7 +174,7 @@ def _run_train(args: argparse.Namespace) -> int:
     task = config_from_args(args, TD3Config()).task  # the option's, or --config's
     # the task's recipe settings, as the recipes and `td3-rl sweep` use, under the options given
     config, options = _train_options(args, resolve_config(args, TD3Config.for_task(task)))
-    _check_and_train(config, **options)
+    _check_and_train(config, options)
     return 0
 
 
@@ -194,7 +201,6 @@ def _add_checkpoint_argument(p: argparse.ArgumentParser) -> None:
 
 def _check_eval_args(args: argparse.Namespace) -> None:
     """Every ``td3-rl eval`` argument checked before a checkpoint is read or an env built."""
-    from td3_rl.run_folder.state import check_writable_folder
     from td3_rl.trainers.config import device_problem
 
     if not 1 <= args.episodes <= MAX_COUNT:
@@ -209,10 +215,17 @@ def _check_eval_args(args: argparse.Namespace) -> None:
     if args.video is not None:
         if args.video.suffix.lower() != ".mp4":
             raise CommandError(f"--video must name an .mp4 file, got {args.video}")
-        if args.video.is_dir():
-            raise CommandError(f"--video {args.video} is a folder, not a file")
-        with user_errors(ValueError):
-            check_writable_folder(args.video.parent, what="--video's folder")
+        _check_output_file(args.video, "--video")
+
+
+def _check_output_file(path: Path, what: str) -> None:
+    """Refuse an output file that is a folder or cannot be created, before any work is done."""
+    from td3_rl.run_folder.state import check_writable_folder
+
+    if path.is_dir():
+        raise CommandError(f"{what} {path} is a folder, not a file")
+    with user_errors(ValueError):
+        check_writable_folder(path.parent, what=f"{what}'s folder")
 
 
 def _run_eval(args: argparse.Namespace) -> int:
@@ -281,6 +294,8 @@ def _run_export(args: argparse.Namespace) -> int:
     from td3_rl.trainers import policy as policies
     from td3_rl.trainers.export import export_policy
 
+    if args.output is not None:
+        _check_output_file(args.output, "--output")
     with user_errors(FileNotFoundError, ValueError, OSError):
         policy = policies.load_policy(args.run_dir, args.checkpoint)
         folder = args.run_dir if args.run_dir.is_dir() else args.run_dir.parent
@@ -316,6 +331,7 @@ def _configure_plot(p: argparse.ArgumentParser) -> None:
 def _run_plot(args: argparse.Namespace) -> int:
     from td3_rl.cli.results import plot_runs
 
+    _check_output_file(args.output, "--output")
     with user_errors(FileNotFoundError, ValueError):
         key = sweep_command.group_key(args.by)
         out = plot_runs(args.run_dirs, args.output, key=key, title=args.title)
@@ -331,11 +347,16 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help)
         cmd.configure(p)
         p.set_defaults(_run=cmd.run)
+        parser.commands[cmd.name] = p
     return parser
 
 
 class _Parser(argparse.ArgumentParser):
     """argparse's errors as one line (``td3-rl train: error: ...``), without the usage block."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.commands: dict[str, argparse.ArgumentParser] = {}  # the subcommands' parsers, by name
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
@@ -371,7 +392,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     restore_default_sigint()  # started with SIGINT ignored (`cmd &` in a script): Ctrl-C works all the same
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # argparse would blame `td3-rl`, not the subcommand whose --help lists the options
+        parser.commands[args.command].error(f"unrecognized arguments: {' '.join(unknown)}")
     prog = f"{parser.prog} {args.command}"
     try:
         with _one_line_warnings(prog):

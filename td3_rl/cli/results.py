@@ -143,7 +143,11 @@ def aggregate(curves: Sequence[Curve]) -> tuple[np.ndarray, np.ndarray, np.ndarr
         raise ValueError("no curves to aggregate")
     lo, hi = max(c.steps[0] for c in curves), min(c.steps[-1] for c in curves)
     if lo > hi:
-        raise ValueError("the runs' evaluation steps do not overlap")
+        first, last = max(curves, key=lambda c: c.steps[0]), min(curves, key=lambda c: c.steps[-1])
+        raise ValueError(
+            f"the runs' evaluation steps do not overlap: {last.run_dir} ends at step {last.steps[-1]}, before "
+            f"{first.run_dir} starts at {first.steps[0]} (td3-rl table --per-seed shows each run alone)"
+        )
     grids = [c.steps[(c.steps >= lo) & (c.steps <= hi)] for c in curves]
     if all(np.array_equal(g, grids[0]) for g in grids[1:]):
         common = grids[0]
@@ -282,9 +286,11 @@ def plot_runs(
     key: str | Callable[[Curve], str] = "task",
     title: str | None = None,
 ) -> Path:
-    """Save :func:`make_figure` as a PNG at ``out_png``; return its path."""
+    """Save :func:`make_figure` at ``out_png`` (a PNG; ``.png`` is added to a name without a
+    suffix, matplotlib's other formats go by theirs); return the path written."""
     fig = make_figure(run_dirs, key=key, title=title)
     out = Path(out_png)
+    out = out if out.suffix else out.with_suffix(".png")
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     return out

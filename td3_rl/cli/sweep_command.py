@@ -14,6 +14,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import difflib
 from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path
@@ -50,8 +51,24 @@ def _sweep_label(curve: Any) -> str:
 
 
 def group_key(name: str) -> str | Callable[[Any], str]:
-    """A ``results.summarize`` key: ``"sweep"`` groups by sweep folder, anything else is a config field."""
-    return _sweep_label if name == "sweep" else name
+    """A ``results.summarize`` key: ``"sweep"`` groups by sweep folder, anything else is a config field.
+
+    Example:
+        >>> group_key("task")
+        'task'
+        >>> group_key("tsak")
+        Traceback (most recent call last):
+        ...
+        ValueError: cannot group runs by 'tsak': not a config field (did you mean 'task'?); 'sweep' groups by sweep folder
+    """
+    if name == "sweep":
+        return _sweep_label
+    known = TD3Config.fill_defaults({})
+    if name not in known:
+        near = difflib.get_close_matches(name, known, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else " (e.g. task, seed, lr_critic)"
+        raise ValueError(f"cannot group runs by {name!r}: not a config field{hint}; 'sweep' groups by sweep folder")
+    return name
 
 
 def table_columns(last: int = 10, group: str = "task") -> list[tuple[str, str | tuple[str, str]]]:

@@ -160,6 +160,28 @@ def test_plot_writes_the_png(tmp_path, capsys):
     assert out.read_bytes()[:4] == b"\x89PNG" and f"wrote {out}" in capsys.readouterr().out
 
 
+def test_plot_names_the_file_it_wrote_when_the_name_has_no_suffix(tmp_path, capsys):
+    run = tmp_path / "runs" / "seed0"
+    run.mkdir(parents=True)
+    (run / "evaluations.csv").write_text("step,mean_return,std_return\n5000,1.0,0.1\n10000,2.0,0.1\n")
+    assert main(["plot", str(run), "-o", str(tmp_path / "curves")]) == 0
+    png = tmp_path / "curves.png"
+    assert png.read_bytes()[:4] == b"\x89PNG" and f"wrote {png}\n" == capsys.readouterr().out
+
+
+def test_run_recipe_takes_the_run_options_of_train(monkeypatch, capsys):
+    from td3_rl.trainers import training
+
+    calls: list[dict] = []
+    monkeypatch.setattr(training, "train", lambda config, **options: calls.append(options) or {})
+    recipe = TD3Config(task="hopper", init_random_steps=1000)
+    run_recipe(recipe, ["--overwrite"])
+    assert calls[-1]["overwrite"] is True and calls[-1]["checkpoint"] is None
+    with pytest.raises(SystemExit) as exc:
+        run_recipe(recipe, ["--from", "5"])
+    assert exc.value.code == 2 and "--from names the checkpoint to resume from: it needs --resume" in capsys.readouterr().err
+
+
 def test_subcommands_are_registered():
     choices = build_parser()._subparsers._group_actions[0].choices  # type: ignore[union-attr]
     assert {"train", "eval", "plot"} <= set(choices)

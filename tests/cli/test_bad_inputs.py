@@ -210,6 +210,13 @@ for argv, message in [
     (["table", "{saved}", "--per-seed", "--reach", "nan"], "--reach needs --per-seed and a finite"),
     (["table", "{tmp}/cwd/nothing"], "not found"),
     (["plot", "{tmp}/cwd/nothing"], "not found"),
+    (["plot", "{saved}", "-o", "{file}/curves.png"], "--output's folder"),
+    (["plot", "{saved}", "-o", "{tmp}"], "is a folder, not a file"),
+    (["plot", "{saved}", "--by", "tsak"], "cannot group runs by 'tsak': not a config field (did you mean 'task'?)"),
+    (["table", "{saved}", "--group-by", "nosuchfield"], "cannot group runs by 'nosuchfield'"),
+    (["export", "{saved}", "-o", "{file}/actor.pt2"], "--output's folder"),
+    ([*TRAIN, "--bogus", "3"], "td3-rl train: error: unrecognized arguments: --bogus 3"),
+    ([*EVAL, "--bogus"], "td3-rl eval: error: unrecognized arguments: --bogus"),
 ]:
     case(" ".join(argv).replace(" ".join(SWEEP[1:]), "SWEEP"), argv, message)
 
