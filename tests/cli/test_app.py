@@ -179,7 +179,10 @@ def test_run_recipe_takes_the_run_options_of_train(monkeypatch, capsys):
     assert calls[-1]["overwrite"] is True and calls[-1]["checkpoint"] is None
     with pytest.raises(SystemExit) as exc:
         run_recipe(recipe, ["--from", "5"])
-    assert exc.value.code == 2 and "--from names the checkpoint to resume from: it needs --resume" in capsys.readouterr().err
+    assert (
+        exc.value.code == 2
+        and "--from names the checkpoint to resume from: it needs --resume" in capsys.readouterr().err
+    )
 
 
 def test_subcommands_are_registered():
