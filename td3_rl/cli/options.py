@@ -184,13 +184,15 @@ def resolve_config(ns: argparse.Namespace, base: TD3Config) -> TD3Config:
 
 
 def check_config(config: TD3Config) -> None:
-    """Validate a config, its run folder and its task (its env built last: the dearest check);
-    a problem is a :class:`CommandError`."""
+    """Validate a config's task, its values and its run folder (the env built last: the dearest
+    check); a problem is a :class:`CommandError`. The task comes first: a misspelt one also
+    missed its recipe's settings, and the values' complaints would hide the real mistake."""
     from td3_rl.envs.tasks import make_env, resolve_env_id
     from td3_rl.run_folder.state import check_writable_folder
 
     with user_errors(ValueError, ImportError):
+        if config.task.strip():  # an empty name is validate()'s to report
+            resolve_env_id(config.task)
         config.validate()
         check_writable_folder(config.resolved_run_dir)
-        resolve_env_id(config.task)
         make_env(config.task).close()

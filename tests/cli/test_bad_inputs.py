@@ -202,6 +202,7 @@ for argv, message in [
     ([*SWEEP, "--tau", "inf"], "tau must be a finite number"),
     (["sweep", "--seeds", "0"], "the following arguments are required: --task"),
     (["sweep", "--task", "NoSuchTask-v0", "--seeds", "0"], "unknown task"),
+    (["train", "--task", "hoper", "--total-steps", "1000", "--run-dir", NEW], "did you mean 'hopper'?"),
     ([*SWEEP[:-1], "{file}"], "is a file, not a folder"),
     ([*SWEEP[:-1], "{file}/sweep"], "cannot create sweep folder"),
     (["table", "{saved}", "--last", "0"], "--last must lie in"),
