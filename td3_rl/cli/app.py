@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import math
+import os
 import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -80,6 +82,7 @@ def run_recipe(
     from td3_rl.run_folder.signals import restore_default_sigint
 
     restore_default_sigint()
+    _quiet_torchrl()
     try:
         with _one_line_warnings(parser.prog):
             args = parser.parse_args(argv)
@@ -374,6 +377,14 @@ def _one_line_warnings(prefix: str) -> Iterator[None]:
         yield
 
 
+def _quiet_torchrl() -> None:
+    """Drop TorchRL's INFO lines (storage sizes, ANSI-coloured even in a log file) from the command
+    line's output, sweep children included; an ``RL_LOGGING_LEVEL`` the user set decides instead."""
+    if "RL_LOGGING_LEVEL" not in os.environ:
+        os.environ["RL_LOGGING_LEVEL"] = "WARNING"  # read by torchrl when it is first imported
+        logging.getLogger("torchrl").setLevel(logging.WARNING)  # in case it already was
+
+
 def _interrupted(err: KeyboardInterrupt, command: str) -> str:
     """What an interrupt stopped: training says so itself; a bare Ctrl-C came before it began."""
     if str(err):
@@ -391,6 +402,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from td3_rl.run_folder.signals import restore_default_sigint
 
     restore_default_sigint()  # started with SIGINT ignored (`cmd &` in a script): Ctrl-C works all the same
+    _quiet_torchrl()
     parser = build_parser()
     args, unknown = parser.parse_known_args(argv)
     if unknown:  # argparse would blame `td3-rl`, not the subcommand whose --help lists the options

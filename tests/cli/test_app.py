@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import runpy
 import sys
 from pathlib import Path
@@ -347,3 +348,17 @@ def test_plot_by_sweep_draws_one_panel_per_sweep_folder(tmp_path, monkeypatch):
         == 0
     )
     assert list(groups) == ["ip-none", "ip-no_cdq"]  # by task, both would share one panel
+
+
+def test_the_command_line_drops_torchrls_info_lines_unless_the_user_sets_the_level(monkeypatch):
+    import logging
+
+    torchrl_logger = logging.getLogger("torchrl")
+    monkeypatch.setattr(torchrl_logger, "level", logging.INFO)
+    monkeypatch.delenv("RL_LOGGING_LEVEL", raising=False)
+    main(["plot", "/no/such/run"])
+    assert os.environ["RL_LOGGING_LEVEL"] == "WARNING" and torchrl_logger.level == logging.WARNING
+    monkeypatch.setenv("RL_LOGGING_LEVEL", "DEBUG")
+    torchrl_logger.setLevel(logging.DEBUG)
+    main(["plot", "/no/such/run"])
+    assert torchrl_logger.level == logging.DEBUG
