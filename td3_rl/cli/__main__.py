@@ -2,6 +2,6 @@
 
 import sys
 
-from td3_rl.cli.app import main
+from td3_rl.cli.entry import main
 
 sys.exit(main())

@@ -362,3 +362,20 @@ def test_the_command_line_drops_torchrls_info_lines_unless_the_user_sets_the_lev
     torchrl_logger.setLevel(logging.DEBUG)
     main(["plot", "/no/such/run"])
     assert torchrl_logger.level == logging.DEBUG
+
+
+def test_ctrl_c_while_the_command_loads_ends_in_one_line_and_exit_130(monkeypatch, capsys):
+    import importlib.abc
+
+    from td3_rl.cli import entry
+
+    class InterruptedLoad(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name == "td3_rl.cli.app":
+                raise KeyboardInterrupt
+            return None
+
+    monkeypatch.delitem(sys.modules, "td3_rl.cli.app")
+    monkeypatch.setattr(sys, "meta_path", [InterruptedLoad(), *sys.meta_path])
+    assert entry.main() == 130
+    assert capsys.readouterr().err == "td3-rl: interrupted while starting; nothing was written\n"
