@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import inspect
+import warnings
 from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
 from typing import Any
@@ -190,8 +191,14 @@ def train(config: TD3Config, **options: Any) -> dict[str, Any]:
             run.stop = stop
             try:
                 with _where_it_stopped(trainer, run, stop):
-                    if trainer.collected_frames < trainer.total_frames:  # a resumed run may be done
+                    if trainer.collected_frames < trainer.total_frames:
                         trainer.train()
+                    else:  # a resumed run that was already done
+                        warnings.warn(
+                            f"run {run.run_dir} is already at total_steps ({trainer.total_frames}): nothing was "
+                            "trained; give a larger total_steps (--total-steps) to continue it",
+                            stacklevel=2,
+                        )
             finally:
                 run.close()
         finally:

@@ -56,6 +56,15 @@ def test_a_resume_below_the_runs_step_is_refused_and_changes_nothing(run, total,
     assert (run / "config.json").read_bytes() == before
 
 
+def test_resuming_a_finished_run_says_that_nothing_was_trained(run, capsys):
+    before = (run / "evaluations.csv").read_bytes()
+    capsys.readouterr()
+    assert _resume(run) == 0
+    err = capsys.readouterr().err
+    assert "is already at total_steps (300): nothing was trained; give a larger total_steps" in err, err
+    assert (run / "evaluations.csv").read_bytes() == before
+
+
 def test_an_override_on_a_finished_run_leaves_config_json_with_the_checkpoint(run, capsys):
     """A resume that ends before a checkpoint holds the new value must not desynchronise the run."""
     assert _resume(run, "--override", "lr_critic=3e-4") == 0
