@@ -38,6 +38,7 @@ __all__ = [
     "config_from_args",
     "resolve_config",
     "check_config",
+    "check_output_file",
 ]
 
 
@@ -196,3 +197,13 @@ def check_config(config: TD3Config) -> None:
         config.validate()
         check_writable_folder(config.resolved_run_dir)
         make_env(config.task).close()
+
+
+def check_output_file(path: Path, what: str) -> None:
+    """Refuse an output file that is a folder or cannot be created, before any work is done."""
+    from td3_rl.run_folder.state import check_writable_folder
+
+    if path.is_dir():
+        raise CommandError(f"{what} {path} is a folder, not a file")
+    with user_errors(ValueError):
+        check_writable_folder(path.parent, what=f"{what}'s folder")
