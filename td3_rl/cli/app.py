@@ -339,7 +339,8 @@ def _run_table(args: argparse.Namespace) -> int:
             raise ValueError("--reach needs --per-seed and a finite return")
         if args.per_seed:
             rows = per_seed_rows(args.paths, last=args.last, reach=args.reach)
-            columns = per_seed_columns(args.last, args.reach)
+            repeated = len({(r["task"], r["seed"]) for r in rows}) < len(rows)  # say which run is which
+            columns = per_seed_columns(args.last, args.reach, runs=repeated)
         else:
             rows = summarize(args.paths, key=sweep_command.group_key(args.group_by), last=args.last)
             columns = sweep_command.table_columns(args.last, args.group_by)

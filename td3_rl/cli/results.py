@@ -194,7 +194,7 @@ def summarize(
 
 
 def per_seed_rows(run_dirs: Iterable[str | Path], last: int = 10, reach: float | None = None) -> list[dict[str, Any]]:
-    """One row per run: ``task``, ``seed``, ``steps`` (last evaluation), ``max`` and ``max_step``
+    """One row per run: ``run`` (its folder or CSV file), ``task``, ``seed``, ``steps`` (last evaluation), ``max`` and ``max_step``
     (its best evaluation), ``last_mean`` (mean of its last ``last``), ``final`` (its last) and,
     given ``reach``, ``reached``: the first step evaluated at ``reach`` or more, or ``"never"``.
 
@@ -214,6 +214,7 @@ def per_seed_rows(run_dirs: Iterable[str | Path], last: int = 10, reach: float |
         for c in curves:
             best = int(np.argmax(c.returns))
             row: dict[str, Any] = {
+                "run": str(c.run_dir),
                 "task": c.task,
                 "seed": c.config.get("seed", c.run_dir.name),
                 "steps": int(c.steps[-1]),
@@ -229,9 +230,11 @@ def per_seed_rows(run_dirs: Iterable[str | Path], last: int = 10, reach: float |
     return rows
 
 
-def per_seed_columns(last: int = 10, reach: float | None = None) -> Columns:
-    """:func:`markdown_table` columns for :func:`per_seed_rows`."""
-    columns = [
+def per_seed_columns(last: int = 10, reach: float | None = None, runs: bool = False) -> Columns:
+    """:func:`markdown_table` columns for :func:`per_seed_rows`; ``runs``: a first column naming
+    each run (for rows that share a task and seed)."""
+    columns = [("run", "run")] if runs else []
+    columns += [
         ("task", "task"),
         ("seed", "seed"),
         ("steps", "steps"),

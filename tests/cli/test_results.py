@@ -173,6 +173,7 @@ def test_per_seed_rows_give_each_runs_best_last_final_and_first_step_reaching(ru
     make_run(root, "ant", 7, [1.0, 9.0, 4.0, 6.0])
     rows = per_seed_rows([root / "ant", *hop], last=2, reach=5.0)
     assert rows[0] == {
+        "run": str(root / "ant" / "seed7"),
         "task": "ant",
         "seed": 7,
         "steps": 20000,
@@ -188,6 +189,18 @@ def test_per_seed_rows_give_each_runs_best_last_final_and_first_step_reaching(ru
         assert row["max"] == r.max() and row["final"] == r[-1] and row["last_mean"] == pytest.approx(r[-2:].mean())
     assert per_seed_rows([root / "ant"], reach=10.0)[0]["reached"] == "never"
     assert "reached" not in per_seed_rows([root / "ant"])[0]
+
+
+def test_the_per_seed_table_names_the_runs_when_a_task_and_seed_repeat(tmp_path, capsys):
+    from td3_rl.cli import main
+
+    make_run(tmp_path / "a", "ant", 0, [1.0, 2.0])
+    assert main(["table", str(tmp_path), "--per-seed"]) == 0
+    assert capsys.readouterr().out.startswith("| task | seed |")
+    make_run(tmp_path / "b", "ant", 0, [3.0, 4.0])
+    assert main(["table", str(tmp_path), "--per-seed"]) == 0
+    table = capsys.readouterr().out
+    assert table.startswith("| run | task | seed |") and str(tmp_path / "b") in table
 
 
 def test_published_seed_csv_folders_read_like_runs(runs, tmp_path):
