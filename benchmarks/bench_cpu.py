@@ -143,12 +143,10 @@ def seconds_per_call(fn: Callable[[], object], min_time: float = 0.05) -> float:
 def set_threads(n: int) -> None:
     """The thread count of torch's kernels and of numpy's OpenBLAS, together."""
     torch.set_num_threads(n)
-    try:
-        from threadpoolctl import threadpool_limits
+    # Without threadpoolctl OpenBLAS keeps every core, and its "1 thread" column would be false.
+    from threadpoolctl import threadpool_limits
 
-        threadpool_limits(n, user_api="blas")
-    except ImportError:  # numpy then keeps its own default (all cores)
-        pass
+    threadpool_limits(n, user_api="blas")
 
 
 def ceiling(threads: int, size: int = 2048) -> float:
@@ -167,6 +165,10 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="thread counts to time (default 1 2)")
     args = p.parse_args(argv)
+    try:
+        import threadpoolctl  # noqa: F401 - checked before minutes of timing
+    except ImportError:
+        p.error("the OpenBLAS columns need threadpoolctl to set its thread count: pip install -e '.[bench]'")
     print(f"CPU: {cpu_description()}; torch {torch.__version__}, numpy {np.__version__}")
     peak = {n: ceiling(n) for n in args.threads}
     print("ceiling (2048^3 float32 MKL GEMM): " + ", ".join(f"{n} thread(s) {g:.0f} GFLOP/s" for n, g in peak.items()))

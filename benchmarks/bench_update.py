@@ -14,6 +14,7 @@ afresh). Run:
     .venv/bin/python benchmarks/bench_update.py                 # defaults below
     .venv/bin/python benchmarks/bench_update.py --repeats 9 --updates 200
     .venv/bin/python benchmarks/bench_update.py --isolate       # each measurement in a fresh process
+    .venv/bin/python benchmarks/bench_update.py --openblas --threads 1   # GEMMs on numpy's OpenBLAS too
 """
 
 from __future__ import annotations
@@ -158,6 +159,13 @@ def td3_rl_out_of_place_backward_update(hidden: tuple[int, ...], lr: float) -> C
         return mg._tanh_backward(g, out)
 
     return _patched_during(step, (mg, "_threshold_backward_into", relu_fresh), (mg, "_tanh_backward_into", tanh_fresh))
+
+
+def td3_rl_openblas_update(hidden: tuple[int, ...], lr: float) -> Callable[[TensorDict], None]:
+    """Probe: td3_rl with its GEMMs through numpy's OpenBLAS (``openblas_gemms.py``), everything else on torch."""
+    import openblas_gemms
+
+    return _patched_during(td3_rl_update(hidden, lr), *openblas_gemms.patches())
 
 
 def _patched_during(
@@ -338,6 +346,8 @@ def implementations(args: argparse.Namespace, hidden: tuple[int, ...]) -> dict[s
         rows["td3_rl, out-of-place activation backward (probe)"] = lambda: td3_rl_out_of_place_backward_update(
             hidden, 1e-3
         )
+    if args.openblas:
+        rows["td3_rl, GEMMs on numpy's OpenBLAS (probe)"] = lambda: td3_rl_openblas_update(hidden, 1e-3)
     return rows
 
 
@@ -371,7 +381,7 @@ def _isolated(args: argparse.Namespace, name: str) -> tuple[float, float]:
         "--warmup",
         str(args.warmup),
     ]
-    cmd += ["--bf16"] * args.bf16 + ["--probes"] * args.probes
+    cmd += ["--bf16"] * args.bf16 + ["--probes"] * args.probes + ["--openblas"] * args.openblas
     out = child_result(cmd, name)
     return out["ms"], out["faults"]
 
@@ -397,6 +407,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "and with torch.compile'd losses (which run on autograd): the alternatives",
     )
     p.add_argument(
+        "--openblas",
+        action="store_true",
+        help="also time td3_rl with its GEMMs on numpy's OpenBLAS, at --threads OpenBLAS threads "
+        "(needs threadpoolctl, in the bench extra)",
+    )
+    p.add_argument(
         "--isolate",
         action="store_true",
         help="run every measurement in its own process (each row with its own heap), still alternating",
@@ -404,6 +420,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     hidden = tuple(args.hidden)
+    if args.openblas:
+        import openblas_gemms
+
+        openblas_gemms.limit_openblas(args.threads)
     factories = implementations(args, hidden)
     if args.child:
         return _child(args, factories[args.child])

@@ -82,6 +82,15 @@ def test_out_of_place_backward_probe_runs_the_same_update_and_restores_the_kerne
     assert (mg._threshold_backward_into, mg._tanh_backward_into) == kept
 
 
+def test_openblas_probe_runs_the_same_update_and_restores_the_gemms():
+    import td3_rl._fast.fused_mlp as fused
+    import td3_rl._fast.manual_grad as mg
+
+    kept = (mg.F, fused.F, mg.ensemble_linear, fused.ensemble_linear, mg._linear_param_grads, mg._linear_input_grad)
+    _run_beside_td3_rl(bench_update.td3_rl_openblas_update, exact=False)  # another BLAS: equal up to rounding
+    assert (mg.F, fused.F, mg.ensemble_linear, fused.ensemble_linear, mg._linear_param_grads, mg._linear_input_grad) == kept
+
+
 def test_batched_linear_matches_autograd_bmm_with_contiguous_weight_grads():
     """What the autograd-bmm probe swaps out: the same gradients, in the weights' own layout."""
     from td3_rl._fast.batched_linear import batched_linear, ensemble_linear
