@@ -88,7 +88,14 @@ def test_openblas_probe_runs_the_same_update_and_restores_the_gemms():
 
     kept = (mg.F, fused.F, mg.ensemble_linear, fused.ensemble_linear, mg._linear_param_grads, mg._linear_input_grad)
     _run_beside_td3_rl(bench_update.td3_rl_openblas_update, exact=False)  # another BLAS: equal up to rounding
-    assert (mg.F, fused.F, mg.ensemble_linear, fused.ensemble_linear, mg._linear_param_grads, mg._linear_input_grad) == kept
+    assert (
+        mg.F,
+        fused.F,
+        mg.ensemble_linear,
+        fused.ensemble_linear,
+        mg._linear_param_grads,
+        mg._linear_input_grad,
+    ) == kept
 
 
 def test_batched_linear_matches_autograd_bmm_with_contiguous_weight_grads():
