@@ -17,6 +17,10 @@ Implementations:
 5. ``td3_rl_bf16`` (only with ``--only``): 1. with ``matmul_dtype='bfloat16'``;
 6. ``td3_rl_compile`` (only with ``--only``): 1. with ``TD3Loss.compile_losses()``
    (the compilation, at the first updates, is not in the timed steps);
+   ``td3_rl_mkl_own`` (only with ``--only``): 1. on MKL's own kernels
+   (``TD3_RL_MKL_AVX2=off``), where 1. runs MKL's AVX2 kernels on an AVX2 CPU that is not
+   Intel's, as the ``td3-rl`` command does (``td3_rl/_fast/mkl_kernels.py``);
+   ``sb3_avx2`` (only with ``--only``): 2. given those AVX2 kernels too;
 7. the internals rows (with ``--only`` or, all of them, ``--internals``): 1. with
    exactly one of td3_rl's speed internals (``td3_rl._fast``) undone, so that the
    ratio to 1. is what that internal buys a training run:
@@ -183,6 +187,7 @@ _AUTOGRAD = Variant(
 TD3_RL_ROWS: dict[str, Variant] = {
     "td3_rl": Variant("as the recipes run it (threads=0: the count chosen while training)"),
     "td3_rl_2_threads": Variant("threads=2, fixed", config={"threads": 2}),
+    "td3_rl_mkl_own": Variant("MKL's own kernels (TD3_RL_MKL_AVX2=off)"),
     "td3_rl_bf16": Variant("matmul_dtype='bfloat16'", config={"matmul_dtype": "bfloat16"}),
     "td3_rl_compile": Variant("TD3Loss.compile_losses()", patch=_compile_losses),
     "td3_rl_no_flush": _NO_FLUSH,
@@ -455,7 +460,7 @@ def run_plain(random_steps: int, steps: int, buffer: int, frames_per_batch: int)
     return {"steps_per_s": steps / (t1 - t0), "peak_rss_mib": _peak_rss_mib()}
 
 
-RUNNERS = {"sb3": run_sb3, "torchrl": run_torchrl, "plain": run_plain}
+RUNNERS = {"sb3": run_sb3, "torchrl": run_torchrl, "plain": run_plain, "sb3_avx2": run_sb3}
 
 
 # ----------------------------------------------------------------- peers
@@ -685,10 +690,29 @@ def cpu_description(cpuinfo: str | None = None, lscpu: str | None = None) -> str
 
 
 IMPLS = ("td3_rl", *RUNNERS, *PEERS, *(name for name in TD3_RL_ROWS if name != "td3_rl"))
-DEFAULT_IMPLS = IMPLS[:4]  # the others on request (--only, --internals): bf16 is not an fp32 figure
+DEFAULT_IMPLS = (
+    "td3_rl",
+    "sb3",
+    "torchrl",
+    "plain",
+)  # the others on request (--only, --internals): bf16 is not an fp32 figure
+
+
+def _choose_mkl_kernels(impl: str) -> str | None:
+    """Before torch loads in a child: MKL's kernels as ``td3-rl`` picks them for the td3_rl rows
+    (``td3_rl._fast.mkl_kernels``), MKL's own for ``td3_rl_mkl_own``, the AVX2 kernels for
+    ``sb3_avx2``; the other peers run as they ship. Returns the status, None where untouched."""
+    from td3_rl._fast.mkl_kernels import ENV, use_avx2_kernels
+
+    if impl == "td3_rl_mkl_own":
+        os.environ[ENV] = "off"
+    if impl in TD3_RL_ROWS or impl == "sb3_avx2":
+        return use_avx2_kernels()
+    return None
 
 
 def _child(args: argparse.Namespace) -> None:
+    kernels = _choose_mkl_kernels(args.child)
     import torch
 
     torch.set_num_threads(2)
@@ -697,6 +721,8 @@ def _child(args: argparse.Namespace) -> None:
         out = run_td3_rl(args.random, args.steps, args.buffer, args.frames_per_batch, variant=args.child)
     else:
         out = RUNNERS[args.child](args.random, args.steps, args.buffer, args.frames_per_batch)
+    if kernels is not None:
+        out["mkl_kernels"] = kernels
     print("RESULT " + json.dumps(out), flush=True)
 
 

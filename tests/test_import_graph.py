@@ -132,7 +132,7 @@ TIER_IMPORTS = {
     "run_folder": set(),
     "envs": set(),
     "data": set(),
-    "cli": {"trainers", "envs", "run_folder"},
+    "cli": {"trainers", "envs", "run_folder", "_fast"},
     "_fast": {"modules", "envs"},
 }
 

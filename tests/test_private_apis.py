@@ -841,6 +841,22 @@ def _gomp_parallel():
         torch.set_num_threads(threads)
 
 
+@guard("mkl_serv_intel_cpu_true", "td3_rl/_fast/mkl_kernels.py", names=("mkl_serv_intel_cpu_true",))
+def _mkl_vendor_check():
+    import ctypes
+    import platform
+
+    if not sys.platform.startswith("linux") or platform.machine() != "x86_64":
+        pytest.skip("torch's wheels carry MKL on Linux x86-64 only here")
+    libtorch = Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"
+    check = ctypes.CDLL(str(libtorch)).mkl_serv_intel_cpu_true  # AttributeError: no longer exported
+    check.restype = ctypes.c_int
+    intel = "GenuineIntel" in Path("/proc/cpuinfo").read_text(errors="replace")
+    _expect(
+        check() == int(intel), f"MKL's vendor check answers {check()} on a{'n Intel' if intel else ' non-Intel'} CPU"
+    )
+
+
 @guard("argparse.ArgumentParser._actions", "td3_rl/cli/sweep_command.py", names=("_actions",))
 def _argparse_actions():
     p = argparse.ArgumentParser()

@@ -1,7 +1,11 @@
 """The ``td3-rl`` command and experiment tooling: recipes' command line, sweeps,
 tables and plots."""
 
+from td3_rl._fast.mkl_kernels import use_avx2_kernels
 from td3_rl._lazy import lazy_exports
+
+# Before anything here imports torch: the choice of MKL's kernels is made as MKL loads.
+use_avx2_kernels()
 
 _EXPORTS = {
     "main": ".app",
