@@ -16,9 +16,8 @@ Results differ from MKL's own path by float rounding, so a run reproduces byte f
 the same setting.
 
 Example:
-    >>> import sys
-    >>> status = use_avx2_kernels()  # a no-op once torch is loaded, as in this doctest
-    >>> "torch" not in sys.modules or not active()
+    >>> said = use_avx2_kernels()  # where td3_rl.cli loaded first, the AVX2 kernels are in place
+    >>> said == status() and active() == said.startswith("MKL's AVX2 kernels")
     True
 """
 
