@@ -30,11 +30,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import torch
-import torch.nn.functional as F
-from tensordict import TensorDict
-from torch import nn
-from torchrl.data import Bounded
+from td3_rl._fast.mkl_kernels import use_avx2_kernels
+
+use_avx2_kernels()  # before torch loads, as td3-rl does (TD3_RL_MKL_AVX2=off: MKL's own kernels)
+
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from torch import nn  # noqa: E402
+from torchrl.data import Bounded  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_train import child_result  # noqa: E402 - the same RESULT-line reader as the other benchmarks

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from tensordict.nn import TensorDictModule
 
+from td3_rl._fast import mkl_kernels
 from td3_rl.errors import TD3RLError, first_line
 from td3_rl.run_folder.atomic import atomic_write
 from td3_rl.run_folder.checkpoint_files import (
@@ -435,6 +436,7 @@ def make_payload(
         "replay_buffer": None if replay_buffer is None else buffer_state(replay_buffer),
         "env": env,
         "rng": rng_state(),
+        "mkl_avx2": mkl_kernels.active(),  # the GEMMs' kernels shape the floats: resume checks them
     }
 
 

@@ -22,6 +22,7 @@ from typing import Any
 import torch
 from torchrl.trainers import Trainer
 
+from td3_rl._fast import mkl_kernels
 from td3_rl._fast.collector import collector_carrier
 from td3_rl.envs.state import restore_env_state
 from td3_rl.errors import TD3RLError
@@ -360,6 +361,7 @@ def restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any], changed: Col
             )
     except (KeyError, RuntimeError, ValueError, TypeError) as err:
         raise ckpt.CheckpointError(f"checkpoint {payload.get('path')} does not fit this run: {err}") from err
+    _warn_if_kernels_changed(payload)
     carrier = collector_carrier(run.collector)
     run.exact_resume = restore_env_state(run.env, payload.get("env"), carrier)
     if not run.exact_resume:
@@ -373,3 +375,18 @@ def restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any], changed: Col
     run.resumed_from, run.resume_step = payload["path"], int(payload["step"])
     apply_changes(run, trainer, changed)
     ckpt.set_rng_state(payload["rng"])
+
+
+def _warn_if_kernels_changed(payload: dict[str, Any]) -> None:
+    """A resume on other MKL kernels than the checkpoint's continues, with other float rounding."""
+    saved = bool(payload.get("mkl_avx2", False))  # checkpoints without the record predate the AVX2 kernels
+    if saved != mkl_kernels.active():
+        then, now = (
+            ("MKL's AVX2 kernels", "MKL's own kernels") if saved else ("MKL's own kernels", "MKL's AVX2 kernels")
+        )
+        warnings.warn(
+            f"{payload.get('path')} was written with {then} and this process runs {now}: training continues, "
+            f"but its floats no longer match an uninterrupted run's; set {mkl_kernels.ENV}="
+            f"{'auto' if saved else 'off'} before starting for an exact resume",
+            stacklevel=4,
+        )

@@ -84,3 +84,22 @@ def test_too_late_once_torch_is_loaded(monkeypatch):
     monkeypatch.setattr(mkl_kernels, "wanted", lambda: None)
     assert mkl_kernels.use_avx2_kernels() == "MKL's own kernels: torch was imported first"
     assert not mkl_kernels.active()
+
+
+def test_a_resume_on_other_kernels_warns_and_the_same_kernels_do_not(monkeypatch):
+    from td3_rl._fast import mkl_kernels
+    from td3_rl.trainers import resume
+
+    monkeypatch.setattr(mkl_kernels, "active", lambda: True)
+    with pytest.warns(UserWarning, match="written with MKL's own kernels and this process runs MKL's AVX2"):
+        resume._warn_if_kernels_changed({"path": "step_100.pt"})  # a checkpoint from before the record
+    with pytest.warns(UserWarning, match=f"{ENV}=off before starting"):
+        resume._warn_if_kernels_changed({"path": "step_100.pt", "mkl_avx2": False})
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        resume._warn_if_kernels_changed({"path": "step_100.pt", "mkl_avx2": True})
+    monkeypatch.setattr(mkl_kernels, "active", lambda: False)
+    with pytest.warns(UserWarning, match=f"{ENV}=auto before starting"):
+        resume._warn_if_kernels_changed({"path": "step_100.pt", "mkl_avx2": True})
