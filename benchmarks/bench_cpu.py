@@ -6,7 +6,8 @@ obs 26, act 6), then each shape is timed alone with every CPU matrix-product
 backend this install offers:
 
 * ``mkl``: torch's ``addmm``/``bmm``, which its x86 wheels route to Intel MKL for
-  float32 (what td3_rl and every peer runs);
+  float32 (what td3_rl and every peer runs), on the kernels ``td3-rl`` chooses
+  (``td3_rl/_fast/mkl_kernels.py``; ``TD3_RL_MKL_AVX2=off`` for MKL's own);
 * ``onednn``: the same product through oneDNN (``torch.ops.mkldnn._linear_pointwise``,
   the kernel ``torch.compile``'s CPU backend calls);
 * ``openblas``: numpy's ``matmul``, which numpy's wheels route to OpenBLAS.
@@ -32,9 +33,13 @@ from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-import torch
-from torch.profiler import ProfilerActivity, profile
+from td3_rl._fast.mkl_kernels import status, use_avx2_kernels
+
+use_avx2_kernels()  # before torch loads, as td3-rl does (TD3_RL_MKL_AVX2=off: MKL's own kernels)
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torch.profiler import ProfilerActivity, profile  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_update import make_batches, td3_rl_update  # noqa: E402
@@ -170,6 +175,7 @@ def main(argv: list[str] | None = None) -> None:
     except ImportError:
         p.error("the OpenBLAS columns need threadpoolctl to set its thread count: pip install -e '.[bench]'")
     print(f"CPU: {cpu_description()}; torch {torch.__version__}, numpy {np.__version__}")
+    print(f"the mkl columns: {status()}")
     peak = {n: ceiling(n) for n in args.threads}
     print("ceiling (2048^3 float32 MKL GEMM): " + ", ".join(f"{n} thread(s) {g:.0f} GFLOP/s" for n, g in peak.items()))
     top = max(peak.values())

@@ -48,9 +48,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import torch
+from td3_rl._fast.mkl_kernels import use_avx2_kernels
 
-from td3_rl._fast import manual_update
+use_avx2_kernels()  # before torch loads, as td3-rl does (TD3_RL_MKL_AVX2=off: MKL's own kernels)
+
+import torch  # noqa: E402
+
+from td3_rl._fast import manual_update  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_train import child_result  # noqa: E402
