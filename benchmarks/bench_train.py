@@ -876,7 +876,7 @@ def main(argv: list[str] | None = None) -> dict[tuple[str, int], float] | None:
         variants = [(impl, args.buffer) for impl in ("td3_rl", *INTERNAL_ROWS)]
     else:
         variants = [(impl, args.buffer) for impl in dict.fromkeys(args.only)]
-    args.peers = args.peers or default_peers_dir()
+    args.peers = (args.peers or default_peers_dir()).resolve()  # the peers run in a temporary working folder
     two_run = (args.method or ("two-run" if any(impl in PEERS for impl, _ in variants) else "in-process")) == "two-run"
     if not two_run and any(impl in PEERS for impl, _ in variants):
         p.error("the cleanrl and leanrl rows are measured with --method two-run (whole processes)")
