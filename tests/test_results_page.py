@@ -78,3 +78,11 @@ def test_mujoco_hopper_figures_rebuild_from_the_csvs():
     assert cells[1].startswith(f"{_mean_std(summary, 'max')} at {summary['max_step'] // 1000}k")
     assert cells[2].startswith(_mean_std(summary, "last"))
     assert f"to {summary['steps'] // 1000}k" in cells[1]
+
+
+def test_mujoco_halfcheetah_figures_rebuild_from_the_csv():
+    cells = _row("HalfCheetah-v5", "| task | paper (v1, 1M): max avg return |")
+    (summary,) = summarize([RESULTS / "mujoco_halfcheetah1m"])
+    assert summary["runs"] == 1 and f"1 seed, to {summary['steps'] // 1000}k" in cells[1]
+    assert cells[1].startswith(f"{summary['max_mean']:.1f} at {summary['max_step'] // 1000}k")
+    assert cells[2].startswith(f"{summary['last_mean']:.1f}")
