@@ -381,12 +381,10 @@ def _warn_if_kernels_changed(payload: dict[str, Any]) -> None:
     """A resume on other MKL kernels than the checkpoint's continues, with other float rounding."""
     saved = bool(payload.get("mkl_avx2", False))  # checkpoints without the record predate the AVX2 kernels
     if saved != mkl_kernels.active():
-        then, now = (
-            ("MKL's AVX2 kernels", "MKL's own kernels") if saved else ("MKL's own kernels", "MKL's AVX2 kernels")
-        )
+        name = {True: "MKL's AVX2 kernels", False: "MKL's own kernels"}
         warnings.warn(
-            f"{payload.get('path')} was written with {then} and this process runs {now}: training continues, "
-            f"but its floats no longer match an uninterrupted run's; set {mkl_kernels.ENV}="
+            f"{payload.get('path')} was written with {name[saved]} and this process runs {name[not saved]}: "
+            f"training continues, but its floats no longer match an uninterrupted run's; set {mkl_kernels.ENV}="
             f"{'auto' if saved else 'off'} before starting for an exact resume",
-            stacklevel=4,
+            stacklevel=5,  # build_trainer, as restore()'s own warnings
         )
