@@ -33,7 +33,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["ENV", "SYMBOL", "active", "status", "use_avx2_kernels", "wanted"]
+__all__ = ["ENV", "SYMBOL", "active", "setting_problem", "status", "use_avx2_kernels", "wanted"]
 
 ENV = "TD3_RL_MKL_AVX2"  # "auto" (the default) or "off"
 SYMBOL = "mkl_serv_intel_cpu_true"  # private to MKL; tests/test_private_apis.py checks torch still exports it
@@ -51,10 +51,8 @@ def wanted(cpuinfo: str | None = None, machine: str | None = None, setting: str 
         'an Intel CPU: MKL picks its own kernels'
     """
     setting = (os.environ.get(ENV, "auto") if setting is None else setting).strip().lower()
-    if setting == "off":
-        return f"{ENV}=off"
     if setting != "auto":
-        return f"{ENV}={setting!r} is neither 'auto' nor 'off'"
+        return f"{ENV}=off" if setting == "off" else _bad_setting(setting)
     if not sys.platform.startswith("linux") or (machine or platform.machine()) != "x86_64":
         return "not Linux on x86-64"
     if cpuinfo is None:
@@ -70,6 +68,23 @@ def wanted(cpuinfo: str | None = None, machine: str | None = None, setting: str 
     if not {"avx2", "fma"} <= set(fields.get("flags", "").split()):
         return "the CPU lacks AVX2 or FMA"
     return None
+
+
+def setting_problem() -> str | None:
+    """Why :data:`ENV`'s value is not one this module knows (None: unset, ``auto`` or ``off``).
+
+    Example:
+        >>> os.environ[ENV] = "of"
+        >>> setting_problem()
+        "TD3_RL_MKL_AVX2='of' must be 'auto' (the default) or 'off'"
+        >>> del os.environ[ENV]
+    """
+    setting = os.environ.get(ENV, "auto").strip().lower()
+    return None if setting in ("auto", "off") else _bad_setting(setting)
+
+
+def _bad_setting(setting: str) -> str:
+    return f"{ENV}={setting!r} must be 'auto' (the default) or 'off'"
 
 
 def _library() -> Path | None:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from td3_rl._fast import mkl_kernels
 from td3_rl.cli import policy_commands, sweep_command
 from td3_rl.cli.options import (
     CommandError,
@@ -87,6 +88,7 @@ def run_recipe(
     try:
         with _one_line_warnings(parser.prog):
             args = parser.parse_args(argv)
+            _refuse_bad_environment()
             return _check_and_train(*_train_options(args, resolve_config(args, config)))
     except TD3RLError as err:  # a CommandError or any other error td3_rl reports on purpose
         parser.exit(2, f"{parser.prog}: error: {err}\n")
@@ -255,6 +257,13 @@ def _quiet_torchrl() -> None:
         logging.getLogger("torchrl").setLevel(logging.WARNING)  # in case it already was
 
 
+def _refuse_bad_environment() -> None:
+    """Refuse a misspelt kernel setting, which would otherwise leave MKL's own kernels in place unsaid."""
+    problem = mkl_kernels.setting_problem()
+    if problem:
+        raise CommandError(problem)
+
+
 def _interrupted(err: KeyboardInterrupt, command: str) -> str:
     """What an interrupt stopped: training says so itself; a bare Ctrl-C came before it began."""
     if str(err):
@@ -280,6 +289,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     prog = f"{parser.prog} {args.command}"
     try:
         with _one_line_warnings(prog):
+            _refuse_bad_environment()
             return int(args._run(args) or 0)
     except TD3RLError as err:  # a CommandError or any other error td3_rl reports on purpose
         print(f"{prog}: error: {err}", file=sys.stderr)

@@ -28,7 +28,7 @@ def test_chosen_on_a_non_intel_avx2_cpu_only():
 
 def test_the_setting_turns_it_off_and_refuses_other_words():
     assert wanted(AMD, "x86_64", "off") == f"{ENV}=off"
-    assert "neither 'auto' nor 'off'" in wanted(AMD, "x86_64", "on")
+    assert "must be 'auto' (the default) or 'off'" in wanted(AMD, "x86_64", "on")
 
 
 _PROBE = """

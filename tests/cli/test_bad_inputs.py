@@ -340,3 +340,23 @@ def test_bad_input_is_one_line_exit_2_and_touches_nothing(name, argv, message, p
     assert message in lines[0] and "Traceback" not in err
     assert _snapshot(saved) == before
     assert list((Path(places["tmp"]) / "cwd").iterdir()) == []
+
+
+@pytest.mark.parametrize("argv", [TRAIN, SWEEP, "recipe"], ids=["train", "sweep", "recipe"])
+def test_a_misspelt_kernel_setting_is_refused(argv, places, tripwires, monkeypatch, capsys):
+    from td3_rl._fast.mkl_kernels import ENV
+    from td3_rl.cli import run_recipe
+    from td3_rl.trainers.config import TD3Config
+
+    monkeypatch.chdir(Path(places["tmp"]) / "cwd")
+    monkeypatch.setenv(ENV, "of")
+    if argv == "recipe":
+        with pytest.raises(SystemExit) as exc:
+            run_recipe(TD3Config(task="Pendulum-v1"), ["--no-progress", "--run-dir", NEW.format(**places)])
+        code = exc.value.code
+    else:
+        code = main([a.format(**places) for a in argv])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1
+    assert lines[0].endswith(f"error: {ENV}='of' must be 'auto' (the default) or 'off'")
+    assert list((Path(places["tmp"]) / "cwd").iterdir()) == []
