@@ -56,6 +56,7 @@ def _check_eval_args(args: argparse.Namespace) -> None:
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    from td3_rl.envs.render import check_rendering
     from td3_rl.envs.tasks import make_env
     from td3_rl.run_folder.lock import RunLock
     from td3_rl.trainers import checkpoint
@@ -79,6 +80,8 @@ def run_eval(args: argparse.Namespace) -> int:
                 "env, 10) with env from that function"
             )
         with user_errors(ValueError, ImportError):  # a task that needs a package not installed (MuJoCo)
+            if args.video is not None:
+                check_rendering(config.task)  # a renderer that fails says so before any episode
             env = make_env(config.task, device=args.device, render=args.video is not None)
         seed = config.seed + 10_000 if args.seed is None else args.seed
         try:

@@ -50,8 +50,6 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
-from td3_rl.envs.unwrap import raw_gym_env
-
 __all__ = [
     "TaskSpec",
     "TASKS",
@@ -61,7 +59,6 @@ __all__ = [
     "pybullet_available",
     "resolve_env_id",
     "make_env",
-    "render_frame",
 ]
 
 SUITES = ("pybullet", "mujoco")
@@ -441,27 +438,3 @@ def _check_seed(seed: object) -> None:
         raise TypeError(f"make_env(seed=...) must be an integer >= 0 or None, got {type(seed).__name__} {seed!r}")
     if seed < 0:
         raise ValueError(f"make_env(seed=...) must be an integer >= 0 or None, got {seed}")
-
-
-def render_frame(env: EnvBase) -> np.ndarray:
-    """An RGB frame (``H x W x 3`` uint8) of an env made with ``render=True`` or ``from_pixels=True``.
-
-    Raises:
-        ValueError: the env was not made to render.
-        ImportError: the renderer's package is not installed (pygame-ce for classic control).
-
-    Example:
-        >>> env = make_env("reacher", render=True)
-        >>> _ = env.reset()
-        >>> render_frame(env).shape
-        (240, 320, 3)
-        >>> env.close()
-    """
-    gym_env = raw_gym_env(env)
-    if gym_env is None or getattr(gym_env, "render_mode", None) != "rgb_array":
-        raise ValueError("render_frame needs an env made with make_env(..., render=True)")
-    try:
-        frame = gym_env.render()
-    except gym.error.DependencyNotInstalled as err:  # raised on the first frame, not by make_env
-        raise ImportError(f"cannot render {gym_env.spec.id if gym_env.spec else 'this env'}: {err}") from err
-    return np.asarray(frame, dtype=np.uint8)

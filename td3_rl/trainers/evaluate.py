@@ -27,7 +27,7 @@ import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from td3_rl.envs.tasks import render_frame
+from td3_rl.envs.render import render_frame
 
 __all__ = ["evaluate_policy"]
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import io
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ from td3_rl._fast.denormal import set_flush_denormal
 from td3_rl._fast.replay_reader import UniformBatchReader
 from td3_rl.envs.state import env_state
 from td3_rl.envs.tasks import make_env
+from td3_rl.errors import first_line
 from td3_rl.run_folder.csv_rows import truncate_csv
 from td3_rl.trainers import checkpoint as ckpt
 from td3_rl.trainers.evaluate import evaluate_policy
@@ -118,14 +120,10 @@ class Schedule:
             self._check_health(now)
         if eval_due:
             self.evaluate(now)
-        if final and cfg.video:
-            env = make_env(cfg.task, seed=cfg.seed + EVAL_SEED_OFFSET, render=True)
-            try:
-                evaluate_policy(run.actor, env, 1, video_path=run.run_dir / "final.mp4")
-            finally:
-                env.close()
         if save_due:
             self.save(now)
+        if final and cfg.video:  # after the final checkpoint: a failing video loses nothing
+            self.record_video()
         if run.stop is not None and run.stop.requested:
             # A batch boundary: the state is whole. Checked last, so a signal that came
             # while this batch ran is answered here and not a batch later.
@@ -136,6 +134,23 @@ class Schedule:
             else:
                 run.interrupt_checkpoint = run.last_checkpoint
             self.trainer.request_stop(f"received {run.stop.name}")
+
+    def record_video(self) -> None:
+        """One deterministic episode to ``final.mp4``; a failure is a warning, the run being saved."""
+        run, cfg = self.run, self.run.config
+        path = run.run_dir / "final.mp4"
+        try:
+            env = make_env(cfg.task, seed=cfg.seed + EVAL_SEED_OFFSET, render=True)
+            try:
+                evaluate_policy(run.actor, env, 1, video_path=path)
+            finally:
+                env.close()
+        except Exception as err:  # noqa: BLE001 - the video is the run's last, optional output
+            warnings.warn(
+                f"could not record {path} ({first_line(err)}); the run is saved: record it with "
+                f"td3-rl eval {run.run_dir} --episodes 1 --video {path}",
+                stacklevel=2,
+            )
 
     def evaluate(self, now: int) -> dict[str, Any]:
         run = self.run

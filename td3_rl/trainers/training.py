@@ -31,6 +31,7 @@ import torch
 from torchrl.envs import EnvBase
 from torchrl.trainers import Trainer
 
+from td3_rl.envs.render import RenderError, check_rendering
 from td3_rl.envs.tasks import resolve_env_id
 from td3_rl.errors import first_line
 from td3_rl.run_folder.signals import GracefulStop, exit_code
@@ -110,8 +111,9 @@ def build_trainer(
             from the checkpoint's config.
 
     Raises:
-        ValueError: an invalid config value, an unknown task, clashing arguments or an
-            unusable run folder (:class:`~td3_rl.run_folder.state.RunFolderError`).
+        ValueError: an invalid config value, an unknown task, clashing arguments, an
+            unusable run folder (:class:`~td3_rl.run_folder.state.RunFolderError`) or
+            ``video`` where the task cannot be rendered.
         FileExistsError: a fresh run into a saved one, without ``overwrite``.
         FileNotFoundError: ``resume`` without a run in the folder, or an unknown ``checkpoint``.
         ConfigMismatchError: ``resume`` with a config that differs from the run's.
@@ -139,6 +141,11 @@ def _check_inputs(cfg: TD3Config, builders: Builders, checkpoint: str | Path | i
     create_env_fn = builders.create_env_fn
     if create_env_fn is None:
         resolve_env_id(cfg.task)  # unknown task: fail before touching the disk
+        if cfg.video:  # a renderer that fails would otherwise be found only after the whole run
+            try:
+                check_rendering(cfg.task)
+            except (ImportError, RenderError) as err:
+                raise RunSetupError(f"video=True, but no video can be recorded here: {err}") from err
     else:
         if isinstance(create_env_fn, EnvBase) or not callable(create_env_fn):
             raise TypeError(

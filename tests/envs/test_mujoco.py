@@ -15,7 +15,8 @@ from torchrl.envs.utils import check_env_specs
 
 import td3_rl.envs.tasks as tasks
 from td3_rl.cli import main
-from td3_rl.envs.tasks import TASKS, find_task, make_env, render_frame
+from td3_rl.envs.render import render_frame
+from td3_rl.envs.tasks import TASKS, find_task, make_env
 from td3_rl.trainers.config import TD3Config
 from td3_rl.trainers.training import train
 

@@ -14,7 +14,8 @@ import torch
 from torchrl.envs import DoubleToFloat, ParallelEnv
 from torchrl.envs.utils import check_env_specs
 
-from td3_rl.envs.tasks import TASKS, make_env, render_frame, resolve_env_id
+from td3_rl.envs.render import render_frame
+from td3_rl.envs.tasks import TASKS, make_env, resolve_env_id
 
 PYBULLET = [name for name, task in TASKS.items() if task.suite == "pybullet"]  # MuJoCo's: tests/envs/test_mujoco.py
 
