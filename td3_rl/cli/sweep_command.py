@@ -25,6 +25,7 @@ from td3_rl.cli.pool import LocalPool
 from td3_rl.cli.ray_sweep import RayTune
 from td3_rl.cli.results import markdown_table, summarize
 from td3_rl.cli.sweep import ABLATIONS, SWEEP_FILE, SWEEP_OWNED, Scheduler, Sweep, SweepError, cpu_count, run_sweep
+from td3_rl.envs.render import RenderError, check_rendering
 from td3_rl.envs.tasks import resolve_env_id
 from td3_rl.trainers.config import TD3Config
 
@@ -201,6 +202,11 @@ def sweep_and_scheduler(args: argparse.Namespace) -> tuple[Sweep, Scheduler]:
         options = {k: getattr(args, k) for k in _RAY_OPTIONS}
         return sweep, RayTune.for_sweep(sweep, max_concurrent=args.workers, **options)
     refuse_ray_options(args)
+    if given.video:  # every run would fail at its start: say so once (Ray's trials may run elsewhere)
+        try:
+            check_rendering(args.task)
+        except (ImportError, RenderError) as err:
+            raise SweepError(f"--video, but no video can be recorded here: {err}") from err
     workers = args.workers if args.workers is not None else min(len(sweep.seeds), cpu_count())
     if workers < 1:
         raise SweepError(f"--workers must be >= 1, got {workers}")

@@ -33,3 +33,29 @@ def test_eval_video_without_pygame_is_one_line(pendulum_run, tmp_path, capsys, m
     assert err.startswith("td3-rl eval: error: cannot render Pendulum-v1: pygame is not installed")
     assert "\n" not in err and "Traceback" not in err
     assert not video.exists()
+
+
+@pytest.mark.parametrize("command", ["train", "sweep"])
+def test_a_video_that_cannot_be_rendered_is_refused_before_any_run(command, tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pygame", None)
+    where = tmp_path / "out"
+    folder = ["--run-dir", str(where)] if command == "train" else ["--seeds", "0", "1", "--sweep-dir", str(where)]
+    argv = [
+        command,
+        "--task",
+        "Pendulum-v1",
+        "--total-steps",
+        "300",
+        "--init-random-steps",
+        "100",
+        "--video",
+        "--no-progress",
+        *folder,
+    ]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert (
+        err.startswith(f"td3-rl {command}: error: ")
+        and "no video can be recorded here: cannot render Pendulum-v1" in err
+    )
+    assert "\n" not in err and not where.exists()
