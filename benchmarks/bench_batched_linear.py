@@ -18,9 +18,13 @@ import argparse
 import statistics
 import time
 
-import torch
+from td3_rl._fast.mkl_kernels import use_avx2_kernels
 
-from td3_rl._fast.batched_linear import BatchedLinear, BatchedLinearVmap, batched_linear
+use_avx2_kernels()  # before torch loads, as td3-rl does (TD3_RL_MKL_AVX2=off: MKL's own kernels)
+
+import torch  # noqa: E402
+
+from td3_rl._fast.batched_linear import BatchedLinear, BatchedLinearVmap, batched_linear  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> None:

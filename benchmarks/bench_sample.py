@@ -18,11 +18,15 @@ import statistics
 import time
 from collections.abc import Callable
 
-import torch
-from tensordict import TensorDict
+from td3_rl._fast.mkl_kernels import use_avx2_kernels
 
-from td3_rl._fast.replay_reader import UniformBatchReader
-from td3_rl.data.replay import make_replay_buffer
+use_avx2_kernels()  # before torch loads, as td3-rl does (TD3_RL_MKL_AVX2=off: MKL's own kernels)
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from td3_rl._fast.replay_reader import UniformBatchReader  # noqa: E402
+from td3_rl.data.replay import make_replay_buffer  # noqa: E402
 
 OBS, ACT = 26, 6
 

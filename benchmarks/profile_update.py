@@ -12,8 +12,12 @@ import argparse
 import sys
 from pathlib import Path
 
-import torch
-from torch.profiler import ProfilerActivity, profile
+from td3_rl._fast.mkl_kernels import use_avx2_kernels
+
+use_avx2_kernels()  # before torch loads, as td3-rl does (TD3_RL_MKL_AVX2=off: MKL's own kernels)
+
+import torch  # noqa: E402
+from torch.profiler import ProfilerActivity, profile  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_update import make_batches, td3_rl_update  # noqa: E402
