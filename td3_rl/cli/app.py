@@ -132,8 +132,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
         "--from",
         dest="from_checkpoint",
         metavar="CHECKPOINT",
-        help="With --resume: continue from this checkpoint (step_N, interrupt_step_N, N or a path) instead "
-        "of the newest good one; newer checkpoints move to checkpoints/abandoned/.",
+        help="With --resume: continue from this checkpoint of the run (step_N, interrupt_step_N, N or its path) "
+        "instead of the newest good one; newer checkpoints, and best.pt if newer, move to checkpoints/abandoned/.",
     )
     p.add_argument(
         "--override",

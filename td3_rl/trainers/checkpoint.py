@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import errno
+import math
 import random
 import re
 import shutil
@@ -282,16 +283,29 @@ def find_checkpoint(run_dir: str | Path, which: str | int) -> Path:
 
 
 def set_aside_newer(run_dir: str | Path, step: int) -> list[Path]:
-    """Move the checkpoints newer than ``step`` to ``checkpoints/abandoned/``: a resume from an
-    older checkpoint starts a new branch, which rotation must not mix with the old one."""
+    """Move the checkpoints newer than ``step``, and ``best.pt`` when its state is newer (or
+    unreadable), to ``checkpoints/abandoned/``: a resume from an older checkpoint starts a new
+    branch, which rotation and the best checkpoint must not mix with the old one."""
+    newer = [p for p in list_checkpoints(run_dir) if checkpoint_step_of(p) > step]
+    best = checkpoint_dir(run_dir) / BEST
+    if best.is_file() and not _saved_step(best) <= step:
+        newer.append(best)
     moved = []
-    for p in [p for p in list_checkpoints(run_dir) if checkpoint_step_of(p) > step]:
+    for p in newer:
         target = checkpoint_dir(run_dir) / ABANDONED / p.name
         target.parent.mkdir(exist_ok=True)
         target.unlink(missing_ok=True)
         shutil.move(str(p), str(target))
         moved.append(target)
     return moved
+
+
+def _saved_step(path: Path) -> float:
+    """The step a checkpoint file holds (read memory-mapped); infinity when it cannot be read."""
+    try:
+        return int(torch.load(path, map_location="cpu", weights_only=True, mmap=True)["step"])
+    except Exception:  # noqa: BLE001 - damaged or foreign: not a state to keep
+        return math.inf
 
 
 # --------------------------------------------------------------------------- RNG

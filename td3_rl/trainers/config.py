@@ -321,7 +321,8 @@ def _disagreements(cfg: TD3Config) -> list[str]:
     per_batch = cfg.frames_per_batch * cfg.updates_per_step
     checks = [
         (
-            cfg.init_random_steps < cfg.total_steps,
+            # A resume may stop where it is (total_steps at its checkpoint), random phase or not.
+            cfg.init_random_steps < cfg.total_steps or cfg.resume,
             f"init_random_steps ({cfg.init_random_steps}) must be below total_steps ({cfg.total_steps}): "
             "the policy would never act; lower init_random_steps or raise total_steps",
         ),

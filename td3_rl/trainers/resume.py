@@ -27,6 +27,7 @@ from td3_rl._fast.collector import collector_carrier
 from td3_rl.envs.state import restore_env_state
 from td3_rl.errors import TD3RLError
 from td3_rl.run_folder.atomic import remove_temp_files
+from td3_rl.run_folder.csv_rows import truncate_csv
 from td3_rl.run_folder.lock import RunLock
 from td3_rl.run_folder.state import check_writable_folder, clear_outputs, folder_state
 from td3_rl.trainers import checkpoint as ckpt
@@ -249,7 +250,7 @@ def prepare_run_dir(
             plan.clear = "it holds no checkpoint (its run stopped before the first): starting from step 0"
             return plan
         if checkpoint is not None:
-            path = ckpt.find_checkpoint(run_dir, checkpoint)
+            path = _own_checkpoint(run_dir, ckpt.find_checkpoint(run_dir, checkpoint))
             payload = ckpt.load_checkpoint(path)
         else:
             payload = ckpt.load_latest(run_dir)
@@ -264,6 +265,18 @@ def prepare_run_dir(
     except BaseException:
         lock.release()
         raise
+
+
+def _own_checkpoint(run_dir: Path, path: Path) -> Path:
+    """``path``, if it is one of the run's current checkpoints: a file set aside in ``abandoned/``
+    (or another run's) belongs to another branch, whose rows and checkpoints would mix with these."""
+    if path.resolve().parent != ckpt.checkpoint_dir(run_dir).resolve():
+        raise RunSetupError(
+            f"{path} is not one of the checkpoints of {run_dir} (those in {ckpt.checkpoint_dir(run_dir)}): "
+            "a run resumes only from its current checkpoints, since the rows and checkpoints of another "
+            "branch would mix with them (nothing was changed)"
+        )
+    return path
 
 
 def abandon(plan: RunPlan) -> None:
@@ -303,12 +316,19 @@ def clean_run_dir(plan: RunPlan) -> None:
         if removed:
             warnings.warn(f"run folder {run_dir}: {plan.clear}", stacklevel=4)
     if plan.payload is not None:
-        moved = ckpt.set_aside_newer(run_dir, int(plan.payload["step"]))
-        # Without `checkpoint`, the newer ones were damaged: load_latest's warning named them.
+        step = int(plan.payload["step"])
+        # Rows logged after the checkpoint belong to the lost or abandoned part of the run; the
+        # resumed run logs its own (also when it has nothing left to train).
+        truncate_csv(run_dir / "evaluations.csv", step, has_header=True)
+        for scalar_file in (run_dir / "logs" / "scalars").glob("*.csv"):
+            truncate_csv(scalar_file, step, has_header=False)
+        moved = ckpt.set_aside_newer(run_dir, step)
+        # Without `checkpoint`, the newer ones were damaged (load_latest's warning named them)
+        # or a best.pt of the steps a kill lost.
         if moved and plan.chosen:
             warnings.warn(
-                f"resuming {run_dir} from {Path(plan.payload['path']).name}: its {len(moved)} newer checkpoint(s) "
-                f"moved to {moved[0].parent}",
+                f"resuming {run_dir} from {Path(plan.payload['path']).name}: what is newer moved to "
+                f"{moved[0].parent}: {', '.join(p.name for p in moved)}",
                 stacklevel=4,
             )
 

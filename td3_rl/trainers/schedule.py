@@ -1,7 +1,6 @@
 """The Trainer hooks of a run: the replay buffer's writes and reads, and the schedule
 of evaluations, checkpoints, health checks, the final video and signal stops, by env step.
-Evaluations go to ``evaluations.csv`` and the logger; a resumed run drops the rows logged
-after its checkpoint (:func:`~td3_rl.run_folder.csv_rows.truncate_csv`) once training starts.
+Evaluations go to ``evaluations.csv`` and the logger.
 """
 
 from __future__ import annotations
@@ -22,7 +21,6 @@ from td3_rl._fast.replay_reader import UniformBatchReader
 from td3_rl.envs.state import env_state
 from td3_rl.envs.tasks import make_env
 from td3_rl.errors import first_line
-from td3_rl.run_folder.csv_rows import truncate_csv
 from td3_rl.trainers import checkpoint as ckpt
 from td3_rl.trainers.evaluate import evaluate_policy
 from td3_rl.trainers.health import DivergenceError, find_divergence
@@ -220,12 +218,6 @@ class Schedule:
             run.lock.acquire()  # again, when trainer.train() runs after a shutdown released it
         # Per-thread CPU state: set here, in the thread that trains (and its OpenMP team), undone in shutdown.
         self._flushing = run.config.flush_denormal and set_flush_denormal(True) > 0
-        if run.resumed_from is not None:
-            # Rows logged after the checkpoint belong to the lost part of the run;
-            # the resumed run logs them again. Dropped only once training starts.
-            truncate_csv(run.run_dir / "evaluations.csv", run.resume_step, has_header=True)
-            for scalar_file in (run.run_dir / "logs" / "scalars").glob("*.csv"):
-                truncate_csv(scalar_file, run.resume_step, has_header=False)
         pbar = getattr(self.trainer, "_pbar", None)
         if pbar is not None:  # the Trainer's tqdm counts env steps: say so
             pbar.unit = "step"

@@ -109,7 +109,7 @@ def test_a_named_change_reaches_the_resumed_run(name, runs, tmp_path):
 
 def test_resume_from_a_named_older_checkpoint_sets_the_newer_ones_aside(runs, tmp_path):
     run_dir = _copy(runs, tmp_path)
-    with pytest.warns(UserWarning, match=r"its 1 newer checkpoint\(s\) moved to .*abandoned"):
+    with pytest.warns(UserWarning, match=r"what is newer moved to .*abandoned: step_000000200\.pt"):
         trainer = build_trainer(_cfg(run_dir, resume=True), checkpoint="step_100")
     trainer.td3.close()
     assert trainer.collected_frames == 100
@@ -117,3 +117,46 @@ def test_resume_from_a_named_older_checkpoint_sets_the_newer_ones_aside(runs, tm
     assert (run_dir / "checkpoints" / "abandoned" / "step_000000200.pt").is_file()
     with pytest.raises(FileNotFoundError, match="has no checkpoint 'step_150'"):
         build_trainer(_cfg(run_dir, resume=True), checkpoint="step_150")
+
+
+def _best_at_200(run_dir: Path) -> Path:
+    """Make best.pt the state of step 200 (which evaluation won depends on the seed)."""
+    best = ck.checkpoint_dir(run_dir) / ck.BEST
+    shutil.copy(ck.checkpoint_dir(run_dir) / "step_000000200.pt", best)
+    return best
+
+
+def _rows(path: Path) -> list[int]:
+    lines = path.read_text().splitlines()
+    return [int(float(line.split(",")[0])) for line in lines if line and line[0].isdigit()]
+
+
+def test_a_branch_from_an_older_checkpoint_keeps_nothing_of_the_abandoned_steps(runs, tmp_path):
+    run_dir = _copy(runs, tmp_path)
+    best = _best_at_200(run_dir)
+    assert _rows(run_dir / "evaluations.csv") == [100, 200]
+    # total_steps at the checkpoint: nothing is left to train, and the folder still branches.
+    with pytest.warns(UserWarning, match=r"moved to .*abandoned: step_000000200\.pt, best\.pt"):
+        train(_cfg(run_dir, resume=True, total_steps=100), checkpoint="step_100")
+    assert not best.exists() and (ck.checkpoint_dir(run_dir) / "abandoned" / ck.BEST).is_file()
+    assert _rows(run_dir / "evaluations.csv") == [100]
+    scalars = list((run_dir / "logs" / "scalars").glob("*.csv"))
+    assert scalars and all(max(_rows(f), default=0) <= 100 for f in scalars)
+    abandoned = ck.checkpoint_dir(run_dir) / "abandoned" / "step_000000200.pt"
+    with pytest.raises(RunSetupError, match="is not one of the checkpoints of"):
+        build_trainer(_cfg(run_dir, resume=True, total_steps=400), checkpoint=abandoned)
+    with pytest.raises(RunSetupError, match="is not one of the checkpoints of"):
+        build_trainer(
+            _cfg(run_dir, resume=True, total_steps=400),
+            checkpoint=runs["reference"] / "checkpoints" / "step_000000400.pt",
+        )
+
+
+def test_a_resume_after_a_kill_drops_the_best_checkpoint_of_the_lost_steps(runs, tmp_path):
+    run_dir = _copy(runs, tmp_path)
+    best = _best_at_200(run_dir)
+    (ck.checkpoint_dir(run_dir) / "step_000000200.pt").unlink()  # killed after the evaluation at 200
+    trainer = build_trainer(_cfg(run_dir, resume=True))
+    trainer.td3.close()
+    assert trainer.collected_frames == 100 and not best.exists()
+    assert _rows(run_dir / "evaluations.csv") == [100]
