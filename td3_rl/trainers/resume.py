@@ -118,14 +118,25 @@ def check_total_steps(cfg: TD3Config, checkpoint: str | Path | int | None = None
     if not cfg.resume or not isinstance(cfg.total_steps, int):  # a bad value is validate()'s to report
         return
     run_dir = cfg.resolved_run_dir
-    files = _candidates(run_dir, checkpoint) if step is None else []
-    step = ckpt.checkpoint_step_of(files[-1]) if files else step
+    if step is None:
+        step = _resume_step(_candidates(run_dir, checkpoint))
     if step is not None and cfg.total_steps < step:
         raise RunSetupError(
             f"run {run_dir} is already at step {step}; total_steps {cfg.total_steps} would end before it "
             f"and training cannot go back: give total_steps >= {step} (--total-steps {step} stops where it is), "
             "resume from an earlier checkpoint (--from) or start a new run (nothing was changed)"
         )
+
+
+def _resume_step(files: list[Path]) -> int | None:
+    """The step of the newest of ``files`` that passes its CRC check (the one a resume would load)."""
+    for path in reversed(files):
+        try:
+            ckpt.verify_checkpoint(path)
+        except ckpt.CheckpointError:
+            continue
+        return ckpt.checkpoint_step_of(path)
+    return None
 
 
 def _checkpoint_config(run_dir: Path, checkpoint: str | Path | int | None) -> tuple[dict[str, Any], Path] | None:

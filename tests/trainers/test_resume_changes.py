@@ -160,3 +160,14 @@ def test_a_resume_after_a_kill_drops_the_best_checkpoint_of_the_lost_steps(runs,
     trainer.td3.close()
     assert trainer.collected_frames == 100 and not best.exists()
     assert _rows(run_dir / "evaluations.csv") == [100]
+
+
+def test_total_steps_is_checked_against_the_checkpoint_a_resume_would_load(runs, tmp_path):
+    run_dir = _copy(runs, tmp_path)
+    newest = ck.checkpoint_dir(run_dir) / "step_000000200.pt"
+    data = bytearray(newest.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 64] = bytes(64)  # damaged: the resume falls back to step 100
+    newest.write_bytes(bytes(data))
+    with pytest.warns(ck.CheckpointWarning, match="using step_000000100.pt"):
+        summary = train(_cfg(run_dir, resume=True, total_steps=150))
+    assert summary["steps"] == 150
