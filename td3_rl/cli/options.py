@@ -113,7 +113,8 @@ def add_config_arguments(parser: argparse.ArgumentParser, defaults: TD3Config) -
         type=Path,
         metavar="FILE",
         help="Start from this config file: JSON, or YAML by its .yaml/.yml suffix (e.g. an earlier run's "
-        "config.json), read strictly; options given here override its values.",
+        "config.json), read strictly; options given here override its values. Its resume is ignored "
+        "(--resume continues a run), and a sweep sets seed and run_dir itself.",
     )
     types = _field_types()
     for f in dataclasses.fields(TD3Config):
@@ -152,10 +153,13 @@ def _apply_config_file(ns: argparse.Namespace) -> None:
     with user_errors(FileNotFoundError):
         data = read_config_file(path)
         config = TD3Config.from_dict(data, source=path)  # strict: a ConfigFileError names the file
-    for name in data:
-        if not hasattr(ns, name):
-            setattr(ns, name, getattr(config, name))
-    ns.config_applied = path  # not a TD3Config field: config_from_args ignores it
+    # A file says what to train; only --resume says to continue a run (a resumed run's
+    # config.json holds resume: true).
+    applied = [name for name in data if name != "resume" and not hasattr(ns, name)]
+    for name in applied:
+        setattr(ns, name, getattr(config, name))
+    ns.config_applied = path  # not TD3Config fields: config_from_args ignores them
+    ns.config_file_fields = frozenset(applied)
 
 
 def config_from_args(ns: argparse.Namespace, base: TD3Config) -> TD3Config:

@@ -189,8 +189,10 @@ def sweep_and_scheduler(args: argparse.Namespace) -> tuple[Sweep, Scheduler]:
     """The sweep and the scheduler that ``td3-rl sweep``'s options ask for (nothing is written);
     :class:`SweepError` for a user mistake."""
     given = config_from_args(args, TD3Config())
+    # A config file's seed and run_dir are those of the run that wrote it: the sweep sets its own.
     names = {f.name for f in fields(TD3Config)} - {"task", "progress"}
-    overrides = {k: getattr(given, k) for k in names if hasattr(args, k)}
+    from_file = getattr(args, "config_file_fields", frozenset()) & set(SWEEP_OWNED)
+    overrides = {k: getattr(given, k) for k in names - from_file if hasattr(args, k)}
     try:
         resolve_env_id(args.task)
     except (ValueError, ImportError) as err:  # unknown, or its package (MuJoCo, pybullet) missing

@@ -163,3 +163,21 @@ def test_the_resume_rules_follow_from_the_groups():
         "save_buffer",
         "video",
     }
+
+
+def test_a_resumed_runs_config_json_starts_new_runs_and_sweeps(fake_train, tmp_path, monkeypatch):
+    saved = TD3Config(task="Pendulum-v1", seed=3, run_dir=str(tmp_path / "old"), resume=True, tau=0.01)
+    path = tmp_path / "config.json"
+    saved.save(path)
+    assert main(["train", "--config", str(path), "--run-dir", str(tmp_path / "new"), "--no-progress"]) == 0
+    (config,) = fake_train
+    assert (config.resume, config.seed, config.tau) == (False, 3, 0.01)  # a file never asks to resume
+
+    from td3_rl.cli import pool
+
+    jobs = []
+    monkeypatch.setattr(pool, "run_jobs", lambda todo, *a, **k: jobs.extend(todo) or {j.name: 0 for j in todo})
+    argv = ["sweep", "--task", "Pendulum-v1", "--seeds", "0", "1", "--config", str(path)]
+    assert main([*argv, "--sweep-dir", str(tmp_path / "sweep")]) in (0, 1)
+    assert [j.name for j in jobs] == ["seed 0", "seed 1"]  # the sweep's seeds and folders, not the file's
+    assert all("--tau" in j.argv and str(tmp_path / "old") not in " ".join(j.argv) for j in jobs)
