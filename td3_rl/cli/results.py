@@ -72,8 +72,8 @@ class Curve:
 def find_runs(paths: Iterable[str | Path]) -> list[Path]:
     """Expand paths into runs: a folder with ``evaluations.csv`` is a run; any other folder
     stands for the runs below it or, holding none, for its ``seed*.csv`` files (the published
-    layout of ``docs/results/``); a CSV file is a run of its own. ``FileNotFoundError`` for a
-    path that does not exist or holds no run."""
+    layout of ``docs/results/``); a CSV file is a run of its own. A run named twice (``runs
+    runs/hopper``) counts once. ``FileNotFoundError`` for a path that does not exist or holds no run."""
     runs: list[Path] = []
     for p in map(Path, paths):
         if (p.is_file() and p.suffix == ".csv") or (p / EVALUATIONS_FILE).is_file():
@@ -87,7 +87,10 @@ def find_runs(paths: Iterable[str | Path]) -> list[Path]:
                 f"no {EVALUATIONS_FILE} in {p} or below it, nor seed*.csv files (has the run evaluated yet?)"
             )
         runs.extend(below)
-    return runs
+    unique: dict[Path, Path] = {}
+    for run in runs:
+        unique.setdefault(run.resolve(), run)
+    return list(unique.values())
 
 
 def load_curve(run_dir: str | Path) -> Curve:
@@ -103,7 +106,7 @@ def load_curve(run_dir: str | Path) -> Curve:
         path, cfg_path = run_dir / EVALUATIONS_FILE, run_dir / "config.json"
         if not path.is_file():
             raise FileNotFoundError(f"no {EVALUATIONS_FILE} in {run_dir}")
-        config = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
+        config = _read_config(cfg_path) if cfg_path.is_file() else {}
     rows = sorted(read_evaluations(path, warn=True), key=lambda r: r[0])
     return Curve(
         run_dir,
@@ -112,6 +115,17 @@ def load_curve(run_dir: str | Path) -> Curve:
         returns=np.array([r[1] for r in rows], dtype=np.float64),
         stds=np.array([r[2] for r in rows], dtype=np.float64),
     )
+
+
+def _read_config(path: Path) -> dict[str, Any]:
+    """A run's ``config.json`` as a dict; ``ValueError`` naming the file when it is not one."""
+    try:
+        config = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"{path} cannot be read as a run's config ({err}): repair or remove it") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{path} is not a run's config (a JSON {type(config).__name__}, not an object)")
+    return config
 
 
 def load_curves(run_dirs: Iterable[str | Path], key: str | Callable[[Curve], str] = "task") -> dict[str, list[Curve]]:

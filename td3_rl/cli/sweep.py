@@ -35,6 +35,7 @@ from td3_rl.errors import TD3RLError
 from td3_rl.run_folder.atomic import write_json_atomic
 from td3_rl.run_folder.checkpoint_files import newest_step
 from td3_rl.run_folder.lock import RunLock, RunLockedError
+from td3_rl.run_folder.state import SWEEP_FILE, folder_state
 from td3_rl.trainers.config import TD3Config
 
 __all__ = [
@@ -61,7 +62,6 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "no_smoothing": {"policy_noise": 0.0},  # no target policy smoothing
     "ddpg_style": {"num_critics": 1, "policy_delay": 1, "policy_noise": 0.0},
 }
-SWEEP_FILE = "sweep.json"
 # Fields that do not make runs different experiments: per seed, per machine, or the budget.
 NOT_IDENTITY = ("seed", "run_dir", "resume", "progress", "threads", "total_steps")
 # Options of `td3-rl train` that a sweep sets itself.
@@ -217,6 +217,10 @@ class Sweep:
         self.sweep_dir = Path(self.sweep_dir) if self.sweep_dir else Path("runs") / "sweeps" / name
         if self.sweep_dir.exists() and not self.sweep_dir.is_dir():
             raise SweepError(f"sweep folder {self.sweep_dir} is a file, not a folder; use another --sweep-dir")
+        if folder_state(self.sweep_dir) not in ("absent", "empty"):  # its run would hide the sweep's seeds
+            raise SweepError(
+                f"sweep folder {self.sweep_dir} holds a run (config.json, checkpoints); use another --sweep-dir"
+            )
         try:
             for seed in self.seeds:
                 self.template.replace(seed=seed).validate()

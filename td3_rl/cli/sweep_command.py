@@ -24,9 +24,10 @@ from td3_rl.cli.options import add_config_arguments, config_from_args, parse_int
 from td3_rl.cli.pool import LocalPool
 from td3_rl.cli.ray_sweep import RayTune
 from td3_rl.cli.results import markdown_table, summarize
-from td3_rl.cli.sweep import ABLATIONS, SWEEP_FILE, SWEEP_OWNED, Scheduler, Sweep, SweepError, cpu_count, run_sweep
+from td3_rl.cli.sweep import ABLATIONS, SWEEP_OWNED, Scheduler, Sweep, SweepError, cpu_count, run_sweep
 from td3_rl.envs.render import RenderError, check_rendering
 from td3_rl.envs.tasks import resolve_env_id
+from td3_rl.run_folder.state import SWEEP_FILE
 from td3_rl.trainers.config import TD3Config
 
 __all__ = [

@@ -32,12 +32,21 @@ from pathlib import Path
 from td3_rl.errors import TD3RLError
 from td3_rl.run_folder.checkpoint_files import list_checkpoints
 
-__all__ = ["OUTPUTS", "RunFolderError", "folder_state", "clear_outputs", "check_writable_folder"]
+__all__ = [
+    "OUTPUTS",
+    "SWEEP_FILE",
+    "RunFolderError",
+    "folder_state",
+    "clear_outputs",
+    "check_writable_folder",
+    "check_not_a_sweep",
+]
 
 NAME_MAX = 255  # bytes in one file or folder name (Linux, macOS and Windows file systems)
 PATH_MAX = 4096  # bytes in a whole path (Linux)
 # Everything a run writes into its folder (the lock file and a sweep's stdout.log stay).
 OUTPUTS = ("config.json", "evaluations.csv", "logs", "checkpoints", "final.mp4", "replay", "wandb")
+SWEEP_FILE = "sweep.json"  # what marks a sweep folder, which holds run folders (seed<k>/), never a run
 
 
 class RunFolderError(TD3RLError, ValueError):
@@ -89,6 +98,16 @@ def check_writable_folder(path: str | Path, what: str = "run_dir") -> None:
         reason = "is read-only" if _read_only_fs(probe) else "is not writable by this user"
         where = "" if probe == path else f" (its parent {probe} {reason})"
         raise RunFolderError(f"{what} {path} cannot be written{where}" + ("" if where else f": the folder {reason}"))
+
+
+def check_not_a_sweep(run_dir: str | Path) -> None:
+    """Refuse a run folder that is a sweep folder: tables and plots read a folder with a run's
+    outputs as one run, and would drop the sweep's seeds under it."""
+    if (Path(run_dir) / SWEEP_FILE).is_file():
+        raise RunFolderError(
+            f"run_dir {run_dir} is a sweep folder (it holds {SWEEP_FILE}): train into one of its seed "
+            "folders with td3-rl sweep, or choose another run_dir"
+        )
 
 
 def _short(path: Path, limit: int = 80) -> str:

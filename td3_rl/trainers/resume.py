@@ -29,7 +29,7 @@ from td3_rl.errors import TD3RLError
 from td3_rl.run_folder.atomic import remove_temp_files
 from td3_rl.run_folder.csv_rows import truncate_csv
 from td3_rl.run_folder.lock import RunLock
-from td3_rl.run_folder.state import check_writable_folder, clear_outputs, folder_state
+from td3_rl.run_folder.state import check_not_a_sweep, check_writable_folder, clear_outputs, folder_state
 from td3_rl.trainers import checkpoint as ckpt
 from td3_rl.trainers.config import Hyperparameters, RunSettings, TD3Config, read_config_file
 from td3_rl.trainers.run import EnvFactory, RunSetupError, TD3Run
@@ -241,6 +241,7 @@ def prepare_run_dir(
     run_dir = cfg.resolved_run_dir
     allowed = _check_arguments(cfg, overwrite, checkpoint, allow_changes)
     check_writable_folder(run_dir)
+    check_not_a_sweep(run_dir)
     if cfg.resume and folder_state(run_dir) in ("absent", "empty"):
         raise FileNotFoundError(f"cannot resume: {run_dir / 'config.json'} does not exist (no run in {run_dir})")
     created = not run_dir.exists()

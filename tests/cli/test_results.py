@@ -228,3 +228,18 @@ def test_td3_rl_table_prints_no_spread_for_a_single_seed(tmp_path, capsys):
     walker = next(line for line in lines if line.startswith("| walker2d |"))
     assert hopper == "| hopper | 1 | 15000 | 30.0 | 10000 | 20.0 |" and "±" not in hopper
     assert walker == "| walker2d | 2 | 15000 | 30.5 ± 0.5 | 10000 | 20.5 ± 0.5 |"
+
+
+def test_a_run_named_twice_counts_once(runs):
+    root, hop, _ = runs
+    assert find_runs([root / "hopper", root / "hopper"]) == hop
+    assert sorted(find_runs([root / "hopper", hop[0], root])) == sorted(find_runs([root]))
+    assert len(find_runs([root])) == 5
+
+
+@pytest.mark.parametrize(("text", "message"), [("{bad", "cannot be read as a run's config"), ("[1, 2]", "a JSON list")])
+def test_a_damaged_config_json_is_named(text, message, tmp_path):
+    run = make_run(tmp_path, "hopper", 0, [1.0, 2.0])
+    (run / "config.json").write_text(text)
+    with pytest.raises(ValueError, match=f"{run / 'config.json'}.*{message}"):
+        load_curve(run)

@@ -258,3 +258,25 @@ def test_sweep_never_clears_a_live_run_it_did_not_start(tmp_path):
         except subprocess.TimeoutExpired:
             live.kill()
             live.wait()
+
+
+def test_a_run_folder_and_a_sweep_folder_are_never_one_folder(tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text("{}")
+    code, _, err = _run(["sweep", *TINY, "--seeds", "0", "--sweep-dir", str(run_dir)])
+    assert (
+        code == 2
+        and err.strip()
+        == f"td3-rl sweep: error: sweep folder {run_dir} holds a run (config.json, checkpoints); use another --sweep-dir"
+    )
+    sweep_dir = tmp_path / "sweep"
+    sweep_dir.mkdir()
+    (sweep_dir / "sweep.json").write_text("{}")
+    code, _, err = _run(["train", *TINY[:-2], "--run-dir", str(sweep_dir), "--no-progress"])
+    errors = [line for line in err.splitlines() if ": error: " in line]  # pytest shows torchrl's deprecations
+    assert code == 2 and len(errors) == 1 and "Traceback" not in err
+    assert f"run_dir {sweep_dir} is a sweep folder (it holds sweep.json)" in errors[0]
+    assert sorted(p.name for p in sweep_dir.iterdir()) == ["sweep.json"] and sorted(
+        p.name for p in run_dir.iterdir()
+    ) == ["config.json"]
