@@ -139,6 +139,21 @@ def text_type(hint: Any) -> Any:
     return hint
 
 
+# Floats with an exponent that YAML 1.1 reads as text: 1e6, 1.5e5 (it wants a sign: 1.5e+5).
+_EXPONENT_FLOAT = re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$")
+
+
+def _decimal_int(loader: Any, node: Any) -> int:
+    """A YAML integer with YAML 1.2's leading zeros (``010`` is 10; YAML 1.1 reads 8); hex,
+    binary and base 60 as YAML 1.1 reads them."""
+    import yaml
+
+    text = str(loader.construct_scalar(node)).replace("_", "")
+    if ":" in text or text.lstrip("+-").startswith(("0b", "0x")):
+        return yaml.SafeLoader.construct_yaml_int(loader, node)
+    return int(text, 10)
+
+
 def is_yaml(path: str | Path | None) -> bool:
     return path is not None and Path(path).suffix.lower() in (".yaml", ".yml")
 
@@ -166,10 +181,11 @@ def read_config_file(path: str | Path) -> Any:
             raise ConfigFileError(f"{path} is not valid JSON: {err}") from None
     import yaml
 
-    class Loader(yaml.SafeLoader):  # YAML 1.2's floats: 1e6 as well as 1.0e6
+    class Loader(yaml.SafeLoader):  # YAML 1.2's numbers: 1e6 and 1.5e5 are floats, 010 is ten
         pass
 
-    Loader.add_implicit_resolver("tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*[eE][-+]?[0-9]+$"), None)
+    Loader.add_implicit_resolver("tag:yaml.org,2002:float", _EXPONENT_FLOAT, None)
+    Loader.add_constructor("tag:yaml.org,2002:int", _decimal_int)
     try:
         return yaml.load(text, Loader=Loader)  # noqa: S506 - a SafeLoader
     except yaml.YAMLError as err:

@@ -181,3 +181,12 @@ def test_a_resumed_runs_config_json_starts_new_runs_and_sweeps(fake_train, tmp_p
     assert main([*argv, "--sweep-dir", str(tmp_path / "sweep")]) in (0, 1)
     assert [j.name for j in jobs] == ["seed 0", "seed 1"]  # the sweep's seeds and folders, not the file's
     assert all("--tau" in j.argv and str(tmp_path / "old") not in " ".join(j.argv) for j in jobs)
+
+
+def test_yaml_numbers_read_as_yaml_1_2_does(tmp_path):
+    path = tmp_path / "numbers.yaml"
+    path.write_text("total_steps: 1.5e5\nlr_critic: 1.5E-4\nseed: 010\nbatch_size: 1_000\neval_every: 0x10\n")
+    data = read_config_file(path)
+    assert data == {"total_steps": 150000.0, "lr_critic": 1.5e-4, "seed": 10, "batch_size": 1000, "eval_every": 16}
+    config = TD3Config.load(path)
+    assert (config.total_steps, config.seed) == (150_000, 10)
