@@ -275,7 +275,7 @@ def resolve_checkpoint(run: str | Path, which: str | int | Path = "latest") -> P
     """The checkpoint file that ``which`` names in run folder ``run`` (or ``run`` itself, a file).
 
     ``which`` is ``"latest"`` (``None`` is returned: the loader picks the newest good one),
-    ``"best"`` (``checkpoints/best.pt``), a step (``300000``, ``"step_300000"``) or a file.
+    ``"best"`` or ``"best.pt"`` (``checkpoints/best.pt``), a step (``300000``, ``"step_300000"``) or a file.
 
     Raises:
         FileNotFoundError: no run folder, or no such checkpoint (the message says what there is).
@@ -290,7 +290,7 @@ def resolve_checkpoint(run: str | Path, which: str | int | Path = "latest") -> P
     text = str(which).strip()
     if text == "latest":
         return None
-    if text == "best":
+    if text in ("best", ckpt.BEST):
         best = ckpt.checkpoint_dir(run) / ckpt.BEST
         if not best.is_file():
             raise FileNotFoundError(
@@ -300,7 +300,12 @@ def resolve_checkpoint(run: str | Path, which: str | int | Path = "latest") -> P
         return best
     if Path(text).is_file():
         return Path(text)
-    return ckpt.find_checkpoint(run, text)
+    try:
+        return ckpt.find_checkpoint(run, text)
+    except FileNotFoundError as err:
+        if (ckpt.checkpoint_dir(run) / ckpt.BEST).is_file():
+            raise FileNotFoundError(str(err).removesuffix(")") + ", best)") from None
+        raise
 
 
 def actor_from_payload(payload: dict[str, Any], actor: TensorDictModule | None = None) -> tuple[TensorDictModule, Any]:

@@ -81,6 +81,9 @@ def test_best_checkpoint_holds_the_best_evaluation_and_is_never_rotated(run):
     assert (ck.checkpoint_dir(run) / "best.pt").is_file()
     best = load_policy(run, "best")
     assert best.path.name == "best.pt" and best.step == best_step
+    assert load_policy(run, "best.pt").step == best_step
+    with pytest.raises(FileNotFoundError, match=r"\(it has: step_000000400, step_000000600, best\)"):
+        load_policy(run, 123)
     assert best.evaluation["mean"] == pytest.approx(best_mean)
     if best_step in (400, 600):  # the same state as the periodic checkpoint of that step
         same = load_policy(run, best_step)
