@@ -43,8 +43,8 @@ _REPRODUCED = (StepCounter, RewardSum, InitTracker, DoubleToFloat)
 def lean_collector_fits(env: EnvBase) -> bool:
     """Whether :class:`TransitionCollector` collects from ``env`` what TorchRL's ``Collector`` would.
 
-    True for one gymnasium-backed env without pixels, with a single ``"observation"``,
-    bare or under :func:`td3_rl.make_env`'s transforms only.
+    True for one gymnasium-backed env without pixels or a frame skip of the wrapper's, with a
+    single ``"observation"``, bare or under :func:`td3_rl.make_env`'s transforms only.
 
     Example:
         >>> from torchrl.envs import ObservationNorm, TransformedEnv
@@ -55,6 +55,8 @@ def lean_collector_fits(env: EnvBase) -> bool:
     """
     base, transforms = unwrap_transforms(env)
     if not isinstance(base, GymWrapper) or base.from_pixels or tuple(env.batch_size):
+        return False
+    if getattr(base, "wrapper_frame_skip", 1) != 1:  # TorchRL repeats each action; the raw env would not
         return False
     if list(base.observation_spec.keys()) != ["observation"]:
         return False

@@ -7,7 +7,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from tiny_runs import config_factory, restore_threads_fixture, tiny_pendulum
 from torchrl.collectors import Collector
-from torchrl.envs import ObservationNorm, RenameTransform, SerialEnv, StepCounter
+from torchrl.envs import GymEnv, ObservationNorm, RenameTransform, SerialEnv, StepCounter
 
 from td3_rl._fast.collector import TransitionCollector, lean_collector_fits
 from td3_rl.cli import main
@@ -59,6 +59,15 @@ def test_the_lean_collector_serves_only_envs_it_reproduces():
     assert not lean_collector_fits(_pendulum_times(2.0)())
     assert not lean_collector_fits(make_env("Pendulum-v1").append_transform(StepCounter(max_steps=10)))
     assert not lean_collector_fits(make_env("Pendulum-v1", from_pixels=True))
+    assert not lean_collector_fits(GymEnv("Pendulum-v1", frame_skip=4))  # TorchRL repeats each action
+
+
+def test_a_frame_skipping_env_trains_on_torchrls_collector(tmp_path):
+    trainer = build_trainer(_cfg(tmp_path, "skip"), create_env_fn=lambda: GymEnv("Pendulum-v1", frame_skip=4))
+    try:
+        assert isinstance(trainer.td3.collector, Collector)
+    finally:
+        trainer.td3.close()
 
 
 def test_make_env_as_factory_is_the_default_run(tmp_path):
