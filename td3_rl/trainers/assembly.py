@@ -263,6 +263,10 @@ def _make_networks(
         critic = make_critic(spec, obs_dim, hidden_sizes=cfg.hidden_sizes)
     else:
         critic = _make_network(builders.critic_fn, eval_env, cfg, "critic_fn")
+    if not obs_dim:  # the size of the actor's one input, which a loaded policy takes
+        keys = list(getattr(actor, "in_keys", ()))
+        if len(keys) == 1 and keys[0] in observations.keys(True, True):
+            obs_dim = int(observations[keys[0]].shape[-1])
     return obs_dim, actor.to(device), critic.to(device)
 
 

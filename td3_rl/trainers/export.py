@@ -42,14 +42,43 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 
 from td3_rl.run_folder.atomic import atomic_write
-from td3_rl.trainers.policy import Policy
+from td3_rl.trainers.policy import ACTION, Policy
 
 __all__ = ["FORMATS", "METADATA", "export_policy", "read_metadata"]
 
 FORMATS = ("export", "torchscript")
 METADATA = "td3_rl.json"  # the extra file holding the policy's description
+
+
+class _ActionOf(torch.nn.Module):
+    """A TensorDict module that is not one network (a ``TensorDictSequential``) as a network:
+    observations in, its ``"action"`` out (called with keyword tensors, as ``torch.export`` takes it)."""
+
+    def __init__(self, module: TensorDictModuleBase) -> None:
+        super().__init__()
+        self.module = module
+        (self.in_key,) = module.in_keys
+        out_keys = list(module.out_keys)
+        self.index = out_keys.index(ACTION) if ACTION in out_keys else None
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        out = self.module(**{self.in_key: obs})
+        return out if self.index is None else out[self.index]
+
+
+def _network(module: TensorDictModuleBase, format: str) -> torch.nn.Module:
+    """The plain network of the actor, or the actor called on tensors where it is several."""
+    if isinstance(module, TensorDictModule) and not isinstance(module, TensorDictSequential):
+        return module.module
+    if format != "export":
+        raise ValueError(
+            f"a {type(module).__name__} actor exports with format='export' only (TorchScript cannot trace "
+            "a TensorDict module)"
+        )
+    return _ActionOf(module)
 
 
 class _Program(torch.nn.Module):
@@ -103,7 +132,7 @@ def export_policy(policy: Policy, path: str | Path, *, format: str = "export") -
         warnings.warn(f"the exported program takes {policy.input}", UserWarning, stacklevel=2)
     transform = copy.deepcopy(policy.observation_transform)
     # the plain nn.Module inside the TensorDictModule, behind the cast and the env's transforms
-    net = _Program(copy.deepcopy(policy.module.module), transform).cpu().eval()
+    net = _Program(copy.deepcopy(_network(policy.module, format)), transform).cpu().eval()
     for p in net.parameters():
         p.requires_grad_(False)
     example = torch.zeros(2, policy.obs_dim)

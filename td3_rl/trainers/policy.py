@@ -43,7 +43,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from td3_rl.trainers import checkpoint as ckpt
 from td3_rl.trainers.config import TD3Config
 
-__all__ = ["Policy", "ObservationTransform", "load_policy", "resolve_checkpoint", "actor_from_payload"]
+__all__ = ["ACTION", "Policy", "ObservationTransform", "load_policy", "resolve_checkpoint", "actor_from_payload"]
+
+ACTION = "action"  # what an actor writes (td3_rl's builders, and the actor_fn contract)
 
 
 class ObservationTransform(torch.nn.Module):
@@ -244,7 +246,8 @@ class Policy:
         tensor = torch.from_numpy(x).to(self.device)
         if self.observation_transform is not None:
             tensor = self.observation_transform.to(self.device)(tensor)
-        (in_key,), (out_key,) = self.module.in_keys, self.module.out_keys
+        (in_key,), out_keys = self.module.in_keys, list(self.module.out_keys)
+        out_key = ACTION if ACTION in out_keys else out_keys[-1]  # a TensorDictSequential writes more
         td = TensorDict({in_key: tensor}, batch_size=tensor.shape[:-1], device=tensor.device)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             action = self.module(td).get(out_key)

@@ -199,3 +199,51 @@ def test_bad_factories_and_builders_are_refused(tmp_path):
 def test_config_refuses(changes, match, tmp_path):
     with pytest.raises(ValueError, match=match):
         _cfg(tmp_path, **changes).validate()
+
+
+def _state_env():
+    return make_env("Pendulum-v1").append_transform(RenameTransform(["observation"], ["state"], create_copy=False))
+
+
+def _on_state(builder):
+    return lambda env, cfg: builder(env.action_spec, 3, hidden_sizes=(16, 16), observation_key="state")
+
+
+def test_a_policy_of_an_env_without_a_flat_observation_loads_and_exports(tmp_path):
+    import numpy as np
+
+    from td3_rl.modules.networks import make_critic
+    from td3_rl.trainers.export import export_policy
+
+    cfg = _cfg(tmp_path, total_steps=200)
+    train(cfg, create_env_fn=_state_env, actor_fn=_on_state(make_actor), critic_fn=_on_state(make_critic))
+    with pytest.warns(UserWarning, match="takes observations"):
+        policy = load_policy(cfg.run_dir, actor=_on_state(make_actor)(_state_env(), cfg))
+    assert policy.obs_dim == 3 and policy.predict(np.zeros(3)).shape == (1,)
+    with pytest.warns(UserWarning):
+        path = export_policy(policy, tmp_path / "actor.pt2")
+    assert torch.export.load(str(path)).module()(torch.zeros(4, 3)).shape == (4, 1)
+
+
+def test_a_sequential_actor_predicts_and_exports_its_action(tmp_path):
+    import numpy as np
+    from tensordict.nn import TensorDictSequential
+
+    from td3_rl.trainers.export import export_policy
+
+    def actor_fn(env, cfg):
+        body = TensorDictModule(
+            torch.nn.Sequential(torch.nn.Linear(3, 16), torch.nn.ReLU()), ["observation"], ["hidden"]
+        )
+        head = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(16, 1), torch.nn.Tanh()), ["hidden"], ["action"])
+        return TensorDictSequential(body, head)
+
+    cfg = _cfg(tmp_path, total_steps=200)
+    train(cfg, actor_fn=actor_fn)
+    policy = load_policy(cfg.run_dir, actor=actor_fn(None, cfg))
+    action = policy.predict(np.zeros((2, 3)))
+    assert action.shape == (2, 1)
+    program = torch.export.load(str(export_policy(policy, tmp_path / "actor.pt2"))).module()
+    assert np.allclose(program(torch.zeros(2, 3)).numpy(), action)
+    with pytest.raises(ValueError, match="exports with format='export' only"):
+        export_policy(policy, tmp_path / "actor.ts", format="torchscript")
