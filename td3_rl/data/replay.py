@@ -18,6 +18,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -106,7 +107,7 @@ def make_replay_buffer(
         prioritized, alpha, beta: prioritized replay and its two exponents.
 
     Raises:
-        ValueError: an out-of-range size, an unknown storage, memmap without a folder.
+        ValueError: an out-of-range size or exponent, an unknown storage, memmap without a folder.
         RuntimeError: prioritized replay without torchrl's compiled extension.
     """
     given = dict(capacity=capacity, batch_size=batch_size, storage=storage, device=device)
@@ -128,6 +129,9 @@ def make_replay_buffer(
                 f"does not load against torch {torch.__version__}; install the torch build "
                 "torchrl was compiled for (see the Makefile: torch==2.14.1) or set prioritized=False"
             )
+        for name in ("alpha", "beta"):
+            if not 0 <= float(values[name]) < math.inf:  # NaN fails too: it would make every weight 1
+                raise ValueError(f"prioritized replay's {name} must be a finite number >= 0, got {values[name]}")
         sampler = TorchSeededPrioritizedSampler(capacity, alpha=float(values["alpha"]), beta=float(values["beta"]))
     else:
         sampler = RandomSampler()

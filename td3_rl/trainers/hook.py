@@ -141,12 +141,18 @@ class DelayedUpdateHook(OptimizationStepper):
             ``scheduler``.
 
         Raises:
-            ValueError: it schedules neither of the hook's optimizers, or is added twice.
+            ValueError: it schedules neither of the hook's optimizers, is added twice, or needs
+                a metric to step (``ReduceLROnPlateau``).
         """
         optimizer = getattr(scheduler, "optimizer", None)
         if not callable(getattr(scheduler, "step", None)) or optimizer is None:
             raise ValueError(
                 f"add_scheduler takes a learning-rate scheduler (step() and .optimizer), got {type(scheduler).__name__}"
+            )
+        if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
+            raise ValueError(
+                "ReduceLROnPlateau steps on a metric the hook does not have: step it yourself, "
+                "scheduler.step(metric), e.g. after each evaluation"
             )
         if optimizer is self.critic_optimizer:
             role, schedulers = "critic", self.critic_schedulers

@@ -150,3 +150,11 @@ def test_extension_is_available_with_the_pinned_torch():
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         make_replay_buffer(**kwargs)
+
+
+@pytest.mark.needs_per
+@pytest.mark.parametrize("exponent", ["alpha", "beta"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -0.5])
+def test_prioritized_exponents_must_be_finite_and_non_negative(exponent, value):
+    with pytest.raises(ValueError, match=f"prioritized replay's {exponent} must be a finite number >= 0"):
+        make_replay_buffer(capacity=100, batch_size=8, prioritized=True, **{exponent: value})

@@ -14,7 +14,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
-from torch.optim.lr_scheduler import ExponentialLR, StepLR
+from torch.optim.lr_scheduler import ExponentialLR, ReduceLROnPlateau, StepLR
 from torchrl.data import Bounded, LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
 from torchrl.objectives import SoftUpdate
 from torchrl.trainers import Trainer
@@ -386,3 +386,10 @@ def test_scheduler_states_resume_with_the_hook_even_when_added_after_loading():
         resumed.add_scheduler(StepLR(torch.optim.SGD(loss.parameters(), lr=1.0), step_size=1))
     with pytest.raises(ValueError, match="already added"):
         resumed.add_scheduler(scheduler)
+
+
+def test_a_scheduler_that_steps_on_a_metric_is_refused():
+    hook = _hook(_loss())
+    with pytest.raises(ValueError, match="ReduceLROnPlateau steps on a metric the hook does not have"):
+        hook.add_scheduler(ReduceLROnPlateau(hook.critic_optimizer))
+    assert hook.critic_schedulers == []
