@@ -20,7 +20,9 @@ from typing import Any
 
 import torch
 
-__all__ = ["compile_losses"]
+__all__ = ["compile_losses", "without_compiled", "recompile"]
+
+_COMPILED = ("value_loss", "actor_loss")
 
 
 def compile_losses(loss: Any, **compile_kwargs: Any) -> Any:
@@ -30,6 +32,7 @@ def compile_losses(loss: Any, **compile_kwargs: Any) -> Any:
     ``compile_kwargs`` go to ``torch.compile`` (default ``dynamic=False``; ``options`` are
     merged with ``fallback_random=True``).
     """
+    loss._compile_kwargs = dict(compile_kwargs)  # a copy or an unpickled loss compiles its own
     options = {"fallback_random": True, **compile_kwargs.pop("options", {})}
     compile_kwargs.setdefault("dynamic", False)
     # The class's methods, not loss.value_loss: a second call must not compile a compiled function.
@@ -38,3 +41,15 @@ def compile_losses(loss: Any, **compile_kwargs: Any) -> Any:
     loss.actor_loss = torch.compile(eager_actor, options=options, **compile_kwargs)
     loss._losses_compiled = True
     return loss
+
+
+def without_compiled(state: dict[str, Any]) -> dict[str, Any]:
+    """A loss's ``__getstate__`` without its compiled losses: they are bound to that loss, so a
+    copy that kept them would compute the original's losses with the original's parameters."""
+    return {k: v for k, v in state.items() if k not in _COMPILED}
+
+
+def recompile(loss: Any) -> None:
+    """Compile a copied or unpickled loss's losses again, as its original's were (if they were)."""
+    if getattr(loss, "_losses_compiled", False):
+        compile_losses(loss, **loss._compile_kwargs)

@@ -61,7 +61,7 @@ from torchrl.objectives.value import TD0Estimator
 
 from td3_rl._fast.fused_calls import FusedCalls
 from td3_rl.modules.networks import action_bounds, ensemble_members
-from td3_rl.objectives.compile import compile_losses
+from td3_rl.objectives.compile import compile_losses, recompile, without_compiled
 from td3_rl.objectives.network_calls import TensorDictCalls
 
 __all__ = ["TD3Loss", "distance"]
@@ -396,6 +396,13 @@ class TD3Loss(LossModule):
     def compile_losses(self, **compile_kwargs: Any) -> TD3Loss:
         """``torch.compile`` both losses in place (:func:`~td3_rl.objectives.compile.compile_losses`)."""
         return compile_losses(self, **compile_kwargs)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return without_compiled(super().__getstate__())
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        recompile(self)
 
     @property
     def is_compiled(self) -> bool:

@@ -279,6 +279,29 @@ def test_compile_losses_trains_like_eager():
     assert any(not torch.equal(moved[k], eager[k]) for k in eager)
 
 
+def test_a_copy_of_a_compiled_loss_computes_with_its_own_parameters():
+    import copy
+    import pickle
+
+    low, high = BOUNDS["asymmetric"]
+    loss = build(low, high).compile_losses(dynamic=False)
+    batch = make_batch(low, high, seed=3)
+    for other in (copy.deepcopy(loss), pickle.loads(pickle.dumps(loss))):
+        assert other.is_compiled and other.value_loss is not loss.value_loss
+        with torch.no_grad():
+            for p in other.qvalue_network_params.values(True, True):
+                p.mul_(2.0)
+        values = []
+        for module in (loss, other):
+            torch.manual_seed(0)
+            values.append(module.value_loss(batch.clone())[0])
+        reference = copy.deepcopy(other)
+        reference.__dict__.pop("value_loss")  # the class's eager value_loss, on the copy's parameters
+        torch.manual_seed(0)
+        torch.testing.assert_close(values[1], reference.value_loss(batch.clone())[0], atol=1e-5, rtol=1e-5)
+        assert not torch.allclose(values[0], values[1])
+
+
 def test_bf16_matmuls_stay_close_to_fp32_with_fp32_outputs_and_grads():
     low, high = BOUNDS["asymmetric"]
     ref = build(low, high)
