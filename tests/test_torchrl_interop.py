@@ -102,3 +102,20 @@ def test_real_torchrl_trainer_runs_our_loss():
     trainer.train()
     assert not (loss.qvalue_network_params == before).all()
     collector.shutdown()
+
+
+def test_state_dicts_load_both_ways_with_torchrls_td3loss():
+    from torchrl.objectives import TD3Loss as TorchRLTD3Loss
+
+    spec = Bounded(torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 5.0]), shape=(2,))
+    actor, critic = make_actor(spec, 3, hidden_sizes=(8,)), make_critic(spec, 3, hidden_sizes=(8,))
+    ours, theirs = TD3Loss(actor, critic, action_spec=spec), TorchRLTD3Loss(actor, critic, action_spec=spec)
+    assert set(ours.state_dict()) == set(theirs.state_dict())
+    theirs.load_state_dict(ours.state_dict())
+    wider = Bounded(torch.tensor([-4.0, 0.0]), torch.tensor([4.0, 1.0]), shape=(2,))
+    other = TorchRLTD3Loss(actor, critic, action_spec=wider)
+    ours.load_state_dict(other.state_dict())  # the bounds come with it, and the noise scale follows them
+    assert ours.action_scale.tolist() == [4.0, 0.5]
+    old = {**ours.state_dict(), "action_scale": torch.ones(2)}  # a checkpoint of an earlier td3_rl
+    ours.load_state_dict(old)
+    assert ours.action_scale.tolist() == [4.0, 0.5]

@@ -5,7 +5,8 @@ parameter attributes and output keys, so TorchRL's ``SoftUpdate``,
 ``TD3OptimizationStepper`` and prioritized replay buffers work with it unchanged.
 Where TorchRL departs from the paper, we follow the paper: the critic loss defaults
 to ``"l2"`` (TorchRL: ``"smooth_l1"``); the smoothing noise is scaled by the action
-half-range; the extra critics start as fresh layers; the actor loss evaluates only ``Q1``.
+half-range; the extra critics start as fresh layers; the actor loss evaluates only ``Q1``
+(its ``state_action_value_actor`` is ``[B]``, TorchRL's every critic's ``[N, B]``).
 
 The math (Fujimoto et al., 2018), with ``scale = (high − low) / 2``::
 
@@ -219,6 +220,9 @@ class TD3Loss(LossModule):
         )
         self.qvalue_network_params = _as_leaves(self.qvalue_network_params)
         self._set_bounds(low, high, next(iter(self.actor_network_params.values(True, True))).device)
+        # action_scale follows from the bounds, so state dicts hold TorchRL's keys (either way)
+        self.register_load_state_dict_pre_hook(_drop_action_scale)
+        self.register_load_state_dict_post_hook(_rescale)
 
         # The backends: reference calls always, fused programs when the networks allow.
         self._matmul_dtype = None if matmul_dtype in (None, torch.float32) else matmul_dtype
@@ -342,7 +346,7 @@ class TD3Loss(LossModule):
     def _set_bounds(self, low: torch.Tensor, high: torch.Tensor, device: torch.device) -> None:
         self.register_buffer("max_action", high.to(device))
         self.register_buffer("min_action", low.to(device))
-        self.register_buffer("action_scale", ((high - low) / 2).to(device))
+        self.register_buffer("action_scale", ((high - low) / 2).to(device), persistent=False)
 
     @property
     def matmul_dtype(self) -> torch.dtype:
@@ -458,6 +462,15 @@ def _check_actor_and_bounds(actor_network, action_spec, bounds) -> None:
         )
     if not isinstance(actor_network, TensorDictModule) and not hasattr(actor_network, "out_keys"):
         raise TypeError("actor_network must be a TensorDictModule (with in_keys/out_keys)")
+
+
+def _drop_action_scale(module: TD3Loss, state_dict: dict, prefix: str, *_: Any) -> None:
+    state_dict.pop(prefix + "action_scale", None)  # held by checkpoints written before it followed the bounds
+
+
+def _rescale(module: TD3Loss, _: Any) -> None:
+    with torch.no_grad():
+        module.action_scale.copy_((module.max_action - module.min_action) / 2)
 
 
 def _bounds(action_spec: TensorSpec | None, bounds: tuple[Any, Any] | None, action_key: NestedKey, actor_keys):
