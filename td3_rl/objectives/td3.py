@@ -202,6 +202,7 @@ class TD3Loss(LossModule):
         super().__init__()
         self.use_prioritized_weights = use_prioritized_weights
         self._losses_compiled = False  # set by compile_losses
+        self._compile_kwargs: dict[str, Any] = {}  # its options, for a copy to compile its own
         self._in_keys = None
         self._set_deprecated_ctor_keys(priority=priority_key)
         self._composite_spec = action_spec if isinstance(action_spec, Composite) else None
