@@ -50,7 +50,7 @@ def wanted(cpuinfo: str | None = None, machine: str | None = None, setting: str 
         >>> wanted("vendor_id : GenuineIntel\\nflags : avx2 fma\\n", "x86_64", "auto")
         'an Intel CPU: MKL picks its own kernels'
     """
-    setting = (os.environ.get(ENV, "auto") if setting is None else setting).strip().lower()
+    setting = _setting() if setting is None else setting.strip().lower()
     if setting != "auto":
         return f"{ENV}=off" if setting == "off" else _bad_setting(setting)
     if not sys.platform.startswith("linux") or (machine or platform.machine()) != "x86_64":
@@ -79,8 +79,12 @@ def setting_problem() -> str | None:
         "TD3_RL_MKL_AVX2='of' must be 'auto' (the default) or 'off'"
         >>> del os.environ[ENV]
     """
-    setting = os.environ.get(ENV, "auto").strip().lower()
+    setting = _setting()
     return None if setting in ("auto", "off") else _bad_setting(setting)
+
+
+def _setting() -> str:
+    return os.environ.get(ENV, "auto").strip().lower()
 
 
 def _bad_setting(setting: str) -> str:

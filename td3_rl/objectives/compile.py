@@ -20,9 +20,29 @@ from typing import Any
 
 import torch
 
-__all__ = ["compile_losses", "without_compiled", "recompile"]
+__all__ = ["compile_losses", "CompiledCopies"]
 
 _COMPILED = ("value_loss", "actor_loss")
+
+
+class CompiledCopies:
+    """A loss base whose copies (``copy.deepcopy``, pickling) compile their own losses.
+
+    :func:`compile_losses` binds the compiled functions to one loss, so a copy that kept them
+    would compute the original's losses with the original's parameters: they stay out of the
+    state, and a copy compiles again with the same options.
+    """
+
+    _losses_compiled = False  # set by compile_losses
+    _compile_kwargs: dict[str, Any] = {}  # compile_losses' options; replaced, never mutated
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in super().__getstate__().items() if k not in _COMPILED}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        if self._losses_compiled:
+            compile_losses(self, **self._compile_kwargs)
 
 
 def compile_losses(loss: Any, **compile_kwargs: Any) -> Any:
@@ -41,15 +61,3 @@ def compile_losses(loss: Any, **compile_kwargs: Any) -> Any:
     loss.actor_loss = torch.compile(eager_actor, options=options, **compile_kwargs)
     loss._losses_compiled = True
     return loss
-
-
-def without_compiled(state: dict[str, Any]) -> dict[str, Any]:
-    """A loss's ``__getstate__`` without its compiled losses: they are bound to that loss, so a
-    copy that kept them would compute the original's losses with the original's parameters."""
-    return {k: v for k, v in state.items() if k not in _COMPILED}
-
-
-def recompile(loss: Any) -> None:
-    """Compile a copied or unpickled loss's losses again, as its original's were (if they were)."""
-    if getattr(loss, "_losses_compiled", False):
-        compile_losses(loss, **loss._compile_kwargs)

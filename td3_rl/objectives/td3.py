@@ -62,7 +62,7 @@ from torchrl.objectives.value import TD0Estimator
 
 from td3_rl._fast.fused_calls import FusedCalls
 from td3_rl.modules.networks import action_bounds, ensemble_members
-from td3_rl.objectives.compile import compile_losses, recompile, without_compiled
+from td3_rl.objectives.compile import CompiledCopies, compile_losses
 from td3_rl.objectives.network_calls import TensorDictCalls
 
 __all__ = ["TD3Loss", "distance"]
@@ -105,7 +105,7 @@ def _critic_list(qvalue_network: Any, num_qvalue_nets: int) -> list[nn.Module]:
     return critics
 
 
-class TD3Loss(LossModule):
+class TD3Loss(CompiledCopies, LossModule):
     """TD3's critic and actor losses over a batch of flat transitions.
 
     Args:
@@ -202,7 +202,6 @@ class TD3Loss(LossModule):
         super().__init__()
         self.use_prioritized_weights = use_prioritized_weights
         self._losses_compiled = False  # set by compile_losses
-        self._compile_kwargs: dict[str, Any] = {}  # its options, for a copy to compile its own
         self._in_keys = None
         self._set_deprecated_ctor_keys(priority=priority_key)
         self._composite_spec = action_spec if isinstance(action_spec, Composite) else None
@@ -221,9 +220,7 @@ class TD3Loss(LossModule):
         )
         self.qvalue_network_params = _as_leaves(self.qvalue_network_params)
         self._set_bounds(low, high, next(iter(self.actor_network_params.values(True, True))).device)
-        # action_scale follows from the bounds, so state dicts hold TorchRL's keys (either way)
-        self.register_load_state_dict_pre_hook(_drop_action_scale)
-        self.register_load_state_dict_post_hook(_rescale)
+        self._follow_bounds_on_load()
 
         # The backends: reference calls always, fused programs when the networks allow.
         self._matmul_dtype = None if matmul_dtype in (None, torch.float32) else matmul_dtype
@@ -349,6 +346,11 @@ class TD3Loss(LossModule):
         self.register_buffer("min_action", low.to(device))
         self.register_buffer("action_scale", ((high - low) / 2).to(device), persistent=False)
 
+    def _follow_bounds_on_load(self) -> None:
+        """action_scale follows from the loaded bounds, so state dicts hold TorchRL's keys (either way)."""
+        self.register_load_state_dict_pre_hook(_drop_action_scale)
+        self.register_load_state_dict_post_hook(_rescale)
+
     @property
     def matmul_dtype(self) -> torch.dtype:
         """The dtype of the hidden layers' matrix products (``torch.float32`` unless set)."""
@@ -401,13 +403,6 @@ class TD3Loss(LossModule):
     def compile_losses(self, **compile_kwargs: Any) -> TD3Loss:
         """``torch.compile`` both losses in place (:func:`~td3_rl.objectives.compile.compile_losses`)."""
         return compile_losses(self, **compile_kwargs)
-
-    def __getstate__(self) -> dict[str, Any]:
-        return without_compiled(super().__getstate__())
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        super().__setstate__(state)
-        recompile(self)
 
     @property
     def is_compiled(self) -> bool:

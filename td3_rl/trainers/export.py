@@ -45,7 +45,7 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 
 from td3_rl.run_folder.atomic import atomic_write
-from td3_rl.trainers.policy import ACTION, Policy
+from td3_rl.trainers.policy import Policy, action_key
 
 __all__ = ["FORMATS", "METADATA", "export_policy", "read_metadata"]
 
@@ -55,18 +55,18 @@ METADATA = "td3_rl.json"  # the extra file holding the policy's description
 
 class _ActionOf(torch.nn.Module):
     """A TensorDict module that is not one network (a ``TensorDictSequential``) as a network:
-    observations in, its ``"action"`` out (called with keyword tensors, as ``torch.export`` takes it)."""
+    observations in, its action (:func:`~td3_rl.trainers.policy.action_key`) out, called with
+    keyword tensors as ``torch.export`` takes it."""
 
     def __init__(self, module: TensorDictModuleBase) -> None:
         super().__init__()
         self.module = module
         (self.in_key,) = module.in_keys
-        out_keys = list(module.out_keys)
-        self.index = out_keys.index(ACTION) if ACTION in out_keys else None
+        self.index = list(module.out_keys).index(action_key(module))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        out = self.module(**{self.in_key: obs})
-        return out if self.index is None else out[self.index]
+        out = self.module(**{self.in_key: obs})  # a tuple when the module writes several keys
+        return out[self.index] if isinstance(out, tuple) else out
 
 
 def _network(module: TensorDictModuleBase, format: str) -> torch.nn.Module:

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.envs import Compose, DTypeCastTransform, EnvBase, ObservationNorm, TransformedEnv
 from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -43,9 +43,14 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from td3_rl.trainers import checkpoint as ckpt
 from td3_rl.trainers.config import TD3Config
 
-__all__ = ["ACTION", "Policy", "ObservationTransform", "load_policy", "resolve_checkpoint", "actor_from_payload"]
+__all__ = ["Policy", "ObservationTransform", "action_key", "load_policy", "resolve_checkpoint", "actor_from_payload"]
 
-ACTION = "action"  # what an actor writes (td3_rl's builders, and the actor_fn contract)
+
+def action_key(actor: TensorDictModuleBase) -> Any:
+    """The key of the action among an actor's out_keys: ``"action"`` (td3_rl's builders, the
+    ``actor_fn`` contract), else its last (a ``TensorDictSequential`` writes more than one)."""
+    out_keys = list(actor.out_keys)
+    return "action" if "action" in out_keys else out_keys[-1]
 
 
 class ObservationTransform(torch.nn.Module):
@@ -246,8 +251,7 @@ class Policy:
         tensor = torch.from_numpy(x).to(self.device)
         if self.observation_transform is not None:
             tensor = self.observation_transform.to(self.device)(tensor)
-        (in_key,), out_keys = self.module.in_keys, list(self.module.out_keys)
-        out_key = ACTION if ACTION in out_keys else out_keys[-1]  # a TensorDictSequential writes more
+        (in_key,), out_key = self.module.in_keys, action_key(self.module)
         td = TensorDict({in_key: tensor}, batch_size=tensor.shape[:-1], device=tensor.device)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             action = self.module(td).get(out_key)

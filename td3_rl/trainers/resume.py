@@ -119,7 +119,7 @@ def check_total_steps(cfg: TD3Config, checkpoint: str | Path | int | None = None
         return
     run_dir = cfg.resolved_run_dir
     if step is None:
-        step = _resume_step(_candidates(run_dir, checkpoint))
+        step = _resume_step(_candidates(run_dir, checkpoint), cfg.total_steps)
     if step is not None and cfg.total_steps < step:
         raise RunSetupError(
             f"run {run_dir} is already at step {step}; total_steps {cfg.total_steps} would end before it "
@@ -128,14 +128,21 @@ def check_total_steps(cfg: TD3Config, checkpoint: str | Path | int | None = None
         )
 
 
-def _resume_step(files: list[Path]) -> int | None:
-    """The step of the newest of ``files`` that passes its CRC check (the one a resume would load)."""
+def _resume_step(files: list[Path], total_steps: int) -> int | None:
+    """The step of the newest of ``files`` that passes its CRC check (the one a resume would load).
+
+    Only a checkpoint beyond ``total_steps`` is checked, since only it could make a refusal:
+    the load checks the others anyway, and a buffer makes a check cost a whole read.
+    """
     for path in reversed(files):
+        step = ckpt.checkpoint_step_of(path)
+        if step is not None and step <= total_steps:
+            return step
         try:
             ckpt.verify_checkpoint(path)
         except ckpt.CheckpointError:
             continue
-        return ckpt.checkpoint_step_of(path)
+        return step
     return None
 
 
@@ -404,7 +411,7 @@ def restore(trainer: Trainer, run: TD3Run, payload: dict[str, Any], changed: Col
     run.best_eval_mean = float(evaluation.get("best_eval_mean", -math.inf))
     run.best_eval_step = int(evaluation.get("best_eval_step", -1))
     run.last_checkpoint, run.last_checkpoint_step = payload["path"], int(payload["step"])
-    run.resumed_from, run.resume_step = payload["path"], int(payload["step"])
+    run.resumed_from = payload["path"]
     apply_changes(run, trainer, changed)
     ckpt.set_rng_state(payload["rng"])
 

@@ -59,7 +59,6 @@ class TD3Run:
     obs_dim: int
     batch_reader: UniformBatchReader  # the training batches: replay_buffer.sample() or its direct read
     resumed_from: str | None = None
-    resume_step: int = -1
     exact_resume: bool = False
     last_eval: dict[str, Any] | None = None
     last_eval_step: int = -1
